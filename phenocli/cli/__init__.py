@@ -1,0 +1,1 @@
+"""The ``pheno`` command line: parses, calls the library, reports. Nothing else lives here."""

@@ -1,0 +1,84 @@
+"""``pheno map``: a survey bag (or a map file) to a voxelised point-cloud map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+
+
+def _crop(text: str | None) -> tuple[float, float, float, float, float, float] | None:
+    if text is None:
+        return None
+    from phenocli.errors import InputError
+
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise InputError(f"--crop needs six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {text!r}") from exc
+    if len(v) != 6 or any(v[k] >= v[k + 3] for k in range(3)):
+        raise InputError(f"--crop needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {text!r}")
+    return v  # type: ignore[return-value]
+
+
+def map_command(
+    ctx: typer.Context,
+    source: Annotated[Path, typer.Argument(help="Survey bag (ROS1 .bag, ROS2 folder or .mcap) "
+                                           "or a PLY/PCD/LAS/LAZ map to clean.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map to write (.ply, .pcd, .las, .laz).")],
+    voxel: Annotated[float, typer.Option(help="Voxel side in metres; 0 keeps every point.")] = 0.05,
+    cloud_topic: Annotated[Optional[str], typer.Option(help="PointCloud2 topic (found when only one).")] = None,
+    odom_topic: Annotated[Optional[str], typer.Option(help="Odometry topic (found when only one).")] = None,
+    map_frame: Annotated[Optional[str], typer.Option(help="Output frame (default: root of the pose tree).")] = None,
+    min_range: Annotated[float, typer.Option(help="Drop returns closer to the sensor (m).")] = 0.5,
+    max_range: Annotated[float, typer.Option(help="Drop returns farther from the sensor (m).")] = 80.0,
+    crop: Annotated[Optional[str], typer.Option(help="xmin,ymin,zmin,xmax,ymax,zmax in the map frame.")] = None,
+    min_points: Annotated[int, typer.Option(help="Drop voxels with fewer points (stray returns).")] = 1,
+    drop_nan: Annotated[bool, typer.Option(help="Drop NaN points instead of refusing the input.")] = False,
+    preview: Annotated[Optional[Path], typer.Option(help="Also write a top-view PNG of the map.")] = None,
+    verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
+) -> None:
+    """Build the structure map: scans placed with the pose at their stamp, voxel-downsampled.
+
+    Example: pheno map survey.bag -o map.ply --voxel 0.05 --preview map.png
+    """
+    start(ctx, verbose, quiet, seed)
+    from phenocli.errors import InputError
+    from phenocli.io.pointcloud import CLOUD_SUFFIXES, read_cloud, write_cloud
+    from phenocli.log import get_logger
+    from phenocli.mapping import MapSettings, clean_cloud, map_from_bag
+
+    log = get_logger("map")
+    if output.suffix.lower() not in CLOUD_SUFFIXES:
+        raise InputError(f"output must end in one of {', '.join(CLOUD_SUFFIXES)}", output)
+    box = _crop(crop)
+    extra = {}
+    if source.suffix.lower() in CLOUD_SUFFIXES and source.is_file():
+        cloud = read_cloud(source, allow_nan=drop_nan)
+        n_in = len(cloud)
+        cloud = clean_cloud(cloud, voxel, box, min_points)
+        log.info(f"{source}: {n_in} points -> {len(cloud)}")
+    else:
+        # NaN returns inside scans are no-returns of organised clouds: dropped unless refused.
+        settings = MapSettings(voxel=voxel, cloud_topic=cloud_topic, odom_topic=odom_topic,
+                               map_frame=map_frame, min_range=min_range, max_range=max_range,
+                               crop=box, min_points=min_points)
+        cloud, rep = map_from_bag(source, settings)
+        extra = {"report": {k: v for k, v in vars(rep).items() if k != "extra"}}
+        log.info(f"{source}: {rep.scans_used}/{rep.scans_read} scans from {rep.cloud_topic} "
+                 f"({rep.pose_source}, frame {rep.map_frame}): {rep.points_kept} points -> {len(cloud)}")
+    write_cloud(output, cloud)
+    write_settings(output, ctx, extra)
+    if preview is not None:
+        from phenocli.viz import render_cloud_top
+
+        render_cloud_top(cloud, preview, title=f"{output.name}: {len(cloud)} points")
+    if not quiet:
+        typer.echo(f"wrote {output} ({len(cloud)} points)", err=True)
+
+
+def register(app: typer.Typer, eval_app: typer.Typer) -> None:
+    app.command("map", no_args_is_help=True)(map_command)

@@ -1,0 +1,83 @@
+"""``pheno synth``: write a synthetic farm with its ground truth."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+
+
+class SceneKind(str, Enum):
+    orchard = "orchard"
+    greenhouse = "greenhouse"
+
+
+class Format(str, Enum):
+    rosbag1 = "rosbag1"
+    mcap = "mcap"
+    sqlite3 = "sqlite3"
+
+
+def synth_command(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Argument(help="Output folder (survey bag, truth/).")],
+    scene: Annotated[SceneKind, typer.Option(help="Which farm.")] = SceneKind.orchard,
+    format: Annotated[Format, typer.Option("--format", help="Bag format: ROS1 .bag, or ROS2 mcap / sqlite3.")] = Format.rosbag1,
+    rows: Annotated[Optional[int], typer.Option(help="Number of rows (scene default when unset).")] = None,
+    plants_per_row: Annotated[Optional[int], typer.Option(help="Plant slots per row.")] = None,
+    missing: Annotated[Optional[int], typer.Option(help="Empty plant slots (never at a row end).")] = None,
+    row_yaw: Annotated[Optional[float], typer.Option(help="Row direction in the map frame (degrees).")] = None,
+    origin: Annotated[str, typer.Option(help="Map coordinates x,y,z of the farm origin (e.g. UTM).")] = "0,0,0",
+    lidar_columns: Annotated[int, typer.Option(help="LiDAR azimuth steps per revolution.")] = 1024,
+    lidar_rate: Annotated[float, typer.Option(help="LiDAR revolutions per second.")] = 10.0,
+    lidar_height: Annotated[float, typer.Option(help="LiDAR height above base_link (m).")] = 0.9,
+    lidar_pitch: Annotated[float, typer.Option(help="LiDAR downward tilt (degrees).")] = 10.0,
+    range_noise: Annotated[float, typer.Option(help="LiDAR range noise, standard deviation (m).")] = 0.01,
+    max_range: Annotated[float, typer.Option(help="LiDAR maximum range (m).")] = 40.0,
+    speed: Annotated[float, typer.Option(help="Survey driving speed (m/s).")] = 1.0,
+    drift: Annotated[float, typer.Option(help="Odometry drift: heading random walk rad/sqrt(m) and scale error.")] = 0.0,
+    verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
+) -> None:
+    """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static) and ground truth.
+
+    Example: pheno synth farm/ --scene orchard --seed 1
+    """
+    start(ctx, verbose, quiet, seed)
+    from phenocli.errors import InputError
+    from phenocli.synth import synthesize
+    from phenocli.synth.lidar import LidarModel
+    from phenocli.synth.scene import SceneParams
+    from phenocli.synth.survey import DriveParams
+
+    try:
+        o = tuple(float(x) for x in origin.split(","))
+    except ValueError as exc:
+        raise InputError(f"--origin needs x,y,z, got {origin!r}") from exc
+    if len(o) != 3:
+        raise InputError(f"--origin needs x,y,z, got {origin!r}")
+    params = SceneParams.defaults(scene.value)  # type: ignore[arg-type]
+    for name, val in (("rows", rows), ("plants_per_row", plants_per_row), ("missing", missing),
+                      ("yaw_deg", row_yaw)):
+        if val is not None:
+            setattr(params, name, val)
+    params.origin = o  # type: ignore[assignment]
+    if params.rows < 1 or params.plants_per_row < 3:
+        raise InputError("a farm needs at least 1 row of at least 3 plant slots")
+    if lidar_columns < 8 or lidar_rate <= 0 or speed <= 0 or drift < 0:
+        raise InputError("--lidar-columns must be >= 8; --lidar-rate and --speed > 0; --drift >= 0")
+    lidar = LidarModel(columns=lidar_columns, rate_hz=lidar_rate, range_noise=range_noise, max_range=max_range)
+    drive = DriveParams(speed=speed, drift=drift, lidar_height=lidar_height,
+                        lidar_pitch_deg=lidar_pitch)
+    res = synthesize(out, params, seed, lidar, drive, format.value)  # type: ignore[arg-type]
+    write_settings(out, ctx)
+    if not quiet:
+        typer.echo(f"wrote {res.survey_bag} ({res.n_scans} scans) and {res.truth_json} "
+                   f"({len(res.scene.plants)} plants)", err=True)
+
+
+def register(app: typer.Typer, eval_app: typer.Typer) -> None:
+    app.command("synth", no_args_is_help=True)(synth_command)

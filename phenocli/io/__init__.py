@@ -1,0 +1,1 @@
+"""One module per file format. Every step reads and writes through these."""

@@ -1,0 +1,132 @@
+"""``instances.json``: the plant instances found in a map (SPEC.md), plus a GeoJSON copy."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from phenocli.errors import InputError
+from phenocli.io.artefact import check_schema, load_json, require, schema_tag
+from phenocli.io.atomic import write_json
+
+__all__ = ["SCHEMA", "Instance", "InstanceSet", "read_instances", "write_geojson", "write_instances"]
+
+KIND, VERSION = "instances", 1
+SCHEMA = schema_tag(KIND, VERSION)
+
+
+@dataclass
+class Instance:
+    """One plant. ``center`` is [x, y, z_ground] (stem or crown centre), ``size`` [sx, sy, sz]
+    of the box in its own frame (x along ``yaw``), ``height`` top minus ground under the centre."""
+
+    id: int
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+    height: float
+    score: float = 1.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def corners_xy(self, margin: float = 0.0) -> np.ndarray:
+        """(4, 2) float64: box corners grown by ``margin``, counter-clockwise from (-x, -y)."""
+        hx, hy = self.size[0] / 2 + margin, self.size[1] / 2 + margin
+        local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        R = np.array([[c, -s], [s, c]])
+        return local @ R.T + np.asarray(self.center[:2])
+
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "id": int(self.id),
+            "center": [float(v) for v in self.center],
+            "size": [float(v) for v in self.size],
+            "yaw": float(self.yaw),
+            "height": float(self.height),
+            "score": float(self.score),
+        }
+        d.update(self.extra)
+        return d
+
+
+@dataclass
+class InstanceSet:
+    instances: list[Instance]
+    frame: str = "map"
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def by_id(self) -> dict[int, Instance]:
+        return {i.id: i for i in self.instances}
+
+    def centers(self) -> np.ndarray:
+        """(n, 3) float64."""
+        return np.array([i.center for i in self.instances], dtype=np.float64).reshape(-1, 3)
+
+
+def _vec(obj: Any, key: str, n: int, path: Path, where: str) -> tuple[float, ...]:
+    v = require(obj, key, list, path, where)
+    if len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise InputError(f"field '{where}.{key}' must be {n} numbers", path)
+    if not all(math.isfinite(x) for x in v):
+        raise InputError(f"field '{where}.{key}' has a non-finite number", path)
+    return tuple(float(x) for x in v)
+
+
+def read_instances(path: str | Path) -> InstanceSet:
+    p = Path(path)
+    data = load_json(p)
+    check_schema(data, KIND, (VERSION,), p)
+    items = require(data, "instances", list, p)
+    out: list[Instance] = []
+    seen: set[int] = set()
+    known = {"id", "center", "size", "yaw", "height", "score"}
+    for k, item in enumerate(items):
+        where = f"instances[{k}]"
+        iid = require(item, "id", int, p, where)
+        if iid in seen:
+            raise InputError(f"duplicate instance id {iid}", p)
+        seen.add(iid)
+        out.append(
+            Instance(
+                id=iid,
+                center=_vec(item, "center", 3, p, where),  # type: ignore[arg-type]
+                size=_vec(item, "size", 3, p, where),  # type: ignore[arg-type]
+                yaw=require(item, "yaw", float, p, where),
+                height=require(item, "height", float, p, where),
+                score=float(item.get("score", 1.0)),
+                extra={k2: v for k2, v in item.items() if k2 not in known},
+            )
+        )
+    meta = {k: v for k, v in data.items() if k not in ("schema", "frame", "instances")}
+    return InstanceSet(out, str(data.get("frame", "map")), meta)
+
+
+def write_instances(path: str | Path, inst: InstanceSet) -> None:
+    data: dict[str, Any] = {"schema": SCHEMA, "frame": inst.frame}
+    data.update(inst.meta)
+    data["instances"] = [i.to_json() for i in inst.instances]
+    write_json(path, data)
+
+
+def write_geojson(path: str | Path, inst: InstanceSet, crs: str | None = None) -> None:
+    """GeoJSON FeatureCollection: each instance as its box polygon with the fields as properties.
+
+    Coordinates are the map frame's; ``crs`` (e.g. ``EPSG:32633``) is recorded when known.
+    """
+    features = []
+    for i in inst.instances:
+        ring = i.corners_xy().tolist()
+        ring.append(ring[0])
+        props = i.to_json()
+        features.append(
+            {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]},
+             "properties": props}
+        )
+    data: dict[str, Any] = {"type": "FeatureCollection", "features": features}
+    if crs:
+        data["crs"] = {"type": "name", "properties": {"name": crs}}
+    write_json(path, data)

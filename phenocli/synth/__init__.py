@@ -1,0 +1,114 @@
+"""``pheno synth``: the synthetic farm with ground truth (scenes, survey bag, truth files)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from phenocli.io.atomic import atomic_path
+from phenocli.io.instances import Instance, InstanceSet
+from phenocli.io.npz import write_npz
+from phenocli.io.truth import Truth, write_truth
+from phenocli.ros.writer import BagFormat, bag_path_for
+from phenocli.synth.lidar import LidarModel
+from phenocli.synth.scene import Part, Scene, SceneParams, build_scene
+from phenocli.synth.survey import DriveParams, plan_survey, write_survey_bag
+
+__all__ = ["SynthResult", "synthesize"]
+
+
+@dataclass
+class SynthResult:
+    scene: Scene
+    survey_bag: Path
+    truth_json: Path
+    n_scans: int
+    files: list[Path] = field(default_factory=list)
+
+
+def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    import trimesh
+
+    m = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(trimesh.exchange.ply.export_ply(m, encoding="binary", include_attributes=False))
+
+
+def _merge(scene: Scene, parts: list[Part]) -> tuple[np.ndarray, np.ndarray]:
+    verts, faces, off = [], [], 0
+    for p in parts:
+        verts.append(p.vertices)
+        faces.append(p.faces + off)
+        off += len(p.vertices)
+    return scene.to_map(np.vstack(verts)), np.vstack(faces)
+
+
+def _truth(scene: Scene, seed: int, out: Path) -> Truth:
+    yaw = scene.yaw
+    plants = []
+    for pt in scene.plants:
+        u, v = pt.stem_uv
+        umin, umax, vmin, vmax = pt.extent_uv
+        center = scene.to_map(np.array([u, v, pt.ground_z]))
+        box_c = scene.to_map(np.array([(umin + umax) / 2, (vmin + vmax) / 2, pt.ground_z]))
+        crown = scene.to_map(np.array([*pt.crown_uv, pt.ground_z]))
+        plants.append(Instance(
+            id=pt.id, center=tuple(center.tolist()),  # type: ignore[arg-type]
+            size=(umax - umin, vmax - vmin, pt.top_z - pt.ground_z),
+            yaw=math.atan2(math.sin(yaw), math.cos(yaw)), height=pt.top_z - pt.ground_z,
+            extra={"row": pt.row, "slot": pt.slot, "box_center": box_c[:2].tolist(),
+                   "crown_center": crown[:2].tolist(), "mesh": f"plants/plant_{pt.id:04d}.ply"}))
+    rows = []
+    for r, v in enumerate(scene.row_v):
+        ends = scene.to_map(np.array([[scene.row_u[0], v], [scene.row_u[1], v]]))
+        rows.append({"id": r, "plants": [p.id for p in scene.plants if p.row == r],
+                     "start": ends[0].tolist(), "end": ends[1].tolist()})
+    meta: dict[str, object] = {
+        "T_map_local": scene.T_map_local().tolist(),
+        "row_yaw": yaw, "slope_deg": scene.params.slope_deg,
+        "posts": scene.to_map(np.array(scene.posts_uv)).tolist(),
+        "other_meshes": ["structures.ply"] + (["grass.ply"] if any(p.material == "grass" for p in scene.parts) else []),
+    }
+    if scene.ditch:
+        d = scene.ditch
+        u0, u1 = scene.terrain.u0, scene.terrain.u0 + scene.terrain.res * (scene.terrain.z.shape[1] - 1)
+        half = d["width"] / 2
+        ring = scene.to_map(np.array([[u0, d["v_center"] - half], [u1, d["v_center"] - half],
+                                      [u1, d["v_center"] + half], [u0, d["v_center"] + half]]))
+        meta["ditch"] = {"polygon": ring.tolist(), "width": d["width"], "depth": d["depth"]}
+    return Truth(scene.params.kind, seed, InstanceSet(plants), rows, "terrain.ply", meta, out)
+
+
+def synthesize(out: Path, params: SceneParams, seed: int, lidar: LidarModel, drive: DriveParams,
+               fmt: BagFormat = "rosbag1") -> SynthResult:
+    """Write ``out/survey.bag`` (or ``out/survey/`` for ROS2) and ``out/truth/``."""
+    rng = np.random.default_rng(seed)
+    scene = build_scene(params, int(rng.integers(2**31)))
+    tdir = out / "truth"
+    truth = _truth(scene, seed, tdir)
+    files: list[Path] = []
+    tv, tf = _merge(scene, [scene.parts[0]])
+    _write_mesh(tdir / "terrain.ply", tv, tf)
+    for pt in scene.plants:
+        v, f = _merge(scene, [p for p in scene.parts if p.plant == pt.id])
+        _write_mesh(tdir / "plants" / f"plant_{pt.id:04d}.ply", v, f)
+    v, f = _merge(scene, [p for p in scene.parts if p.material == "post"])
+    _write_mesh(tdir / "structures.ply", v, f)
+    grass = [p for p in scene.parts if p.material == "grass"]
+    if grass:
+        v, f = _merge(scene, grass)
+        _write_mesh(tdir / "grass.ply", v, f)
+    drive_rng = np.random.default_rng(int(rng.integers(2**31)))
+    traj = plan_survey(scene, drive, drive_rng)
+    write_npz(tdir / "survey_trajectory.npz", {"stamps_ns": traj.stamps_ns,
+                                                "T_map_base": traj.T_map_base, "T_odom_base": traj.T_odom_base})
+    truth.meta["survey_trajectory"] = "survey_trajectory.npz"
+    truth_json = tdir / "truth.json"
+    write_truth(truth_json, truth)
+    bag = bag_path_for(out / "survey", fmt)
+    n = write_survey_bag(bag, fmt, scene, traj, lidar, drive, np.random.default_rng(int(rng.integers(2**31))))
+    files += [bag, truth_json]
+    return SynthResult(scene, bag, truth_json, n, files)
