@@ -24,8 +24,8 @@ Config = Annotated[
     Optional[Path],
     typer.Option(
         "--config",
-        help="TOML file setting any option: top-level keys, or a [command] table "
-        "(e.g. [map] voxel = 0.05). Options given on the command line win.",
+        help="TOML file setting any option: top-level keys, or a table named after the command "
+        "(map.voxel = 0.05). Options given on the command line win.",
     ),
 ]
 
@@ -37,7 +37,7 @@ def start(ctx: typer.Context, verbose: int, quiet: bool, seed: int) -> dict[str,
     try:
         import numpy as np
 
-        np.random.seed(seed % (2**32))
+        np.random.seed(seed % (2**32))  # noqa: NPY002 - seeds code that uses the global generator
     except ImportError:  # pragma: no cover
         pass
     return resolved(ctx)

@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
-import click
+import tomllib
 import typer
 
 from phenocli import __version__
@@ -76,11 +75,10 @@ def _config_default_map(argv: list[str]) -> dict[str, Any] | None:
 
     common = norm(data)
     out: dict[str, Any] = {}
-    root = typer.main.get_command(app)
-    assert isinstance(root, click.Group)
+    root: Any = typer.main.get_command(app)
     for name, cmd in root.commands.items():
         section = data.get(name, {})
-        if isinstance(cmd, click.Group):
+        if hasattr(cmd, "commands"):
             out[name] = {
                 sub: {**common, **norm(section), **norm(section.get(sub, {}))}
                 for sub in cmd.commands
@@ -91,6 +89,8 @@ def _config_default_map(argv: list[str]) -> dict[str, Any] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from typer._click import exceptions as cx  # typer vendors click: catch its own classes
+
     from phenocli.errors import PhenoError
 
     args = list(sys.argv[1:] if argv is None else argv)
@@ -109,16 +109,16 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except click.exceptions.NoArgsIsHelpError as exc:
+    except cx.NoArgsIsHelpError as exc:
         print(exc.ctx.get_help() if exc.ctx else str(exc))
         return 0
-    except click.exceptions.UsageError as exc:
+    except cx.UsageError as exc:
         hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx else ""
         print(f"error: {exc.format_message()}{hint}", file=sys.stderr)
         return 2
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         return int(exc.exit_code)
-    except click.exceptions.Abort:
+    except typer.Abort:
         print("error: interrupted", file=sys.stderr)
         return 130
     except KeyboardInterrupt:

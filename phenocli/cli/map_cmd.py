@@ -38,6 +38,8 @@ def map_command(
     crop: Annotated[Optional[str], typer.Option(help="xmin,ymin,zmin,xmax,ymax,zmax in the map frame.")] = None,
     min_points: Annotated[int, typer.Option(help="Drop voxels with fewer points (stray returns).")] = 1,
     drop_nan: Annotated[bool, typer.Option(help="Drop NaN points instead of refusing the input.")] = False,
+    clock_offset: Annotated[Optional[float], typer.Option(
+        help="Seconds added to pose stamps (default: aligned only when scan and pose clocks differ).")] = None,
     preview: Annotated[Optional[Path], typer.Option(help="Also write a top-view PNG of the map.")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
@@ -65,7 +67,7 @@ def map_command(
         # NaN returns inside scans are no-returns of organised clouds: dropped unless refused.
         settings = MapSettings(voxel=voxel, cloud_topic=cloud_topic, odom_topic=odom_topic,
                                map_frame=map_frame, min_range=min_range, max_range=max_range,
-                               crop=box, min_points=min_points)
+                               crop=box, min_points=min_points, clock_offset=clock_offset)
         cloud, rep = map_from_bag(source, settings)
         extra = {"report": {k: v for k, v in vars(rep).items() if k != "extra"}}
         log.info(f"{source}: {rep.scans_used}/{rep.scans_read} scans from {rep.cloud_topic} "

@@ -26,7 +26,8 @@ def synth_command(
     ctx: typer.Context,
     out: Annotated[Path, typer.Argument(help="Output folder (survey bag, truth/).")],
     scene: Annotated[SceneKind, typer.Option(help="Which farm.")] = SceneKind.orchard,
-    format: Annotated[Format, typer.Option("--format", help="Bag format: ROS1 .bag, or ROS2 mcap / sqlite3.")] = Format.rosbag1,
+    format: Annotated[Format, typer.Option(
+        "--format", help="Bag format: ROS1 .bag, or ROS2 mcap / sqlite3.")] = Format.rosbag1,
     rows: Annotated[Optional[int], typer.Option(help="Number of rows (scene default when unset).")] = None,
     plants_per_row: Annotated[Optional[int], typer.Option(help="Plant slots per row.")] = None,
     missing: Annotated[Optional[int], typer.Option(help="Empty plant slots (never at a row end).")] = None,
@@ -39,7 +40,8 @@ def synth_command(
     range_noise: Annotated[float, typer.Option(help="LiDAR range noise, standard deviation (m).")] = 0.01,
     max_range: Annotated[float, typer.Option(help="LiDAR maximum range (m).")] = 40.0,
     speed: Annotated[float, typer.Option(help="Survey driving speed (m/s).")] = 1.0,
-    drift: Annotated[float, typer.Option(help="Odometry drift: heading random walk rad/sqrt(m) and scale error.")] = 0.0,
+    drift: Annotated[float, typer.Option(
+        help="Odometry drift: heading random walk rad/sqrt(m) and scale error.")] = 0.0,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static) and ground truth.

@@ -82,7 +82,7 @@ def read_cloud(path: str | Path, *, allow_nan: bool = False) -> Cloud:
     cloud = _read_las(p) if suffix in (".las", ".laz") else _read_o3d(p)
     if len(cloud) == 0:
         raise InputError("the point cloud is empty (or not a readable " + suffix[1:].upper() + ")", p)
-    finite = np.isfinite(cloud.xyz).all(axis=1)
+    finite = np.asarray(np.isfinite(cloud.xyz).all(axis=1), dtype=bool)
     if not finite.all():
         bad = int((~finite).sum())
         if not allow_nan:

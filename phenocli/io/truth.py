@@ -31,7 +31,7 @@ class Truth:
     rows: list[dict[str, Any]]
     terrain: str
     meta: dict[str, Any] = field(default_factory=dict)
-    root: Path = Path(".")
+    root: Path = Path()
 
     def plant_rows(self) -> dict[int, int]:
         return {i.id: int(i.extra["row"]) for i in self.plants.instances}

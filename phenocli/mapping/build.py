@@ -48,6 +48,9 @@ class MapSettings:
     """Voxels with fewer points are dropped (removes stray returns)."""
     drop_nan: bool = True
     """Drop NaN returns in scans (no-return points of organised clouds)."""
+    clock_offset: float | None = None
+    """Seconds added to every pose stamp. None: automatic, only when scans and poses do not
+    overlap at all and their clocks differ by more than an hour (sim time vs wall time)."""
 
 
 @dataclass
@@ -79,7 +82,7 @@ def _load_tf(reader: Any, info: Any, settings: MapSettings) -> tuple[TfBuffer, s
     for topic, _rec, msg in iter_messages(reader, topics, info.path):
         ty = info.topics[topic]
         if ty in ODOM_TYPES:
-            odom_child = msg.child_frame_id.lstrip("/")
+            odom_child = msg.child_frame_id.lstrip("/") or "base_link"
             buf.add_message(ty, msg)
         elif topic.endswith("tf_static"):
             buf.add_message(ty, msg, static=True)
@@ -98,6 +101,28 @@ def _xyz_intensity(arr: np.ndarray) -> tuple[npt.NDArray[np.float64], np.ndarray
     xyz = np.column_stack([arr["x"], arr["y"], arr["z"]]).astype(np.float64)
     inten = next((arr[n].astype(np.float32) for n in INTENSITY_FIELDS if n in names), None)
     return xyz, inten
+
+
+def _first_scan_checks(buf: TfBuffer, s: MapSettings, map_frame: str, frame: str, stamp: int,
+                       report: MapReport) -> str:
+    """Clock alignment and a missing sensor extrinsic, decided once on the first scan."""
+    span = buf.timed_span()
+    if s.clock_offset is not None:
+        buf.shift_timed(int(s.clock_offset * 1e9))
+    elif span is not None and not (span[0] - 3_600 * 10**9 <= stamp <= span[1] + 3_600 * 10**9):
+        offset = stamp - span[0]
+        log.warning(f"scan stamps and pose stamps use different clocks ({offset / 1e9:.1f} s apart); "
+                    "aligning the first pose with the first scan (set --clock-offset to override)")
+        buf.shift_timed(offset)
+        report.extra["clock_offset_s"] = offset / 1e9
+    if frame != map_frame and frame not in buf.frames():
+        base = next((c for c in buf.timed_children() if buf.root_of(c) == map_frame), None)
+        if base is not None:
+            log.warning(f"no transform from {base!r} to the scan frame {frame!r} in /tf_static; "
+                        f"taking the sensor to sit at {base!r}")
+            report.extra["sensor_frame_alias"] = base
+            return base
+    return frame
 
 
 def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple[Cloud, MapReport]:
@@ -132,6 +157,9 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
                         f"no poses: the bag has no odometry or /tf for the scans in {frame!r}; "
                         + info.listing(), p)
                 map_frame = roots[0]
+            if report.scans_read == 1:
+                frame = _first_scan_checks(buf, s, map_frame, frame, stamp, report)
+            frame = report.extra.get("sensor_frame_alias", frame)
             if frame == map_frame:
                 T = np.eye(4)
             else:
@@ -142,7 +170,7 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
                 T = buf.lookup(map_frame, frame, [stamp])[0]
             xyz, inten = _xyz_intensity(pointcloud2.decode(msg))
             report.points_in += len(xyz)
-            finite = np.isfinite(xyz).all(axis=1)
+            finite = np.asarray(np.isfinite(xyz).all(axis=1), dtype=bool)
             if not finite.all():
                 report.nan_points += int((~finite).sum())
                 if not s.drop_nan:
@@ -153,7 +181,7 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
             inten = None if inten is None else inten[keep]
             if s.crop is not None:
                 c = np.asarray(s.crop)
-                inside = np.all((xyz >= c[:3]) & (xyz <= c[3:]), axis=1)
+                inside = ((xyz >= c[:3]) & (xyz <= c[3:])).all(axis=1)
                 xyz, inten = xyz[inside], None if inten is None else inten[inside]
             report.points_kept += len(xyz)
             report.scans_used += 1

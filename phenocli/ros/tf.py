@@ -47,7 +47,8 @@ class TfBuffer:
         """Feed a TFMessage or an Odometry message."""
         if msgtype in ODOM_TYPES:
             p, o = msg.pose.pose.position, msg.pose.pose.orientation
-            self.add_timed(msg.header.frame_id, msg.child_frame_id, stamp_ns(msg.header),
+            # an empty child frame is common in simulators: it is the robot's base
+            self.add_timed(msg.header.frame_id, msg.child_frame_id or "base_link", stamp_ns(msg.header),
                            (o.x, o.y, o.z, o.w), (p.x, p.y, p.z))
             return
         for tr in msg.transforms:
@@ -57,6 +58,24 @@ class TfBuffer:
             else:
                 self.add_timed(tr.header.frame_id, tr.child_frame_id, stamp_ns(tr.header),
                                (r.x, r.y, r.z, r.w), (t.x, t.y, t.z))
+
+    def shift_timed(self, offset_ns: int) -> None:
+        """Move every timed edge by ``offset_ns`` (bags whose topics use different clocks)."""
+        for child, (parent, stamps, poses) in list(self._timed.items()):
+            self._timed[child] = (parent, [s + offset_ns for s in stamps], poses)
+        self._built.clear()
+
+    def timed_children(self) -> list[str]:
+        return list(self._timed)
+
+    def root_of(self, frame: str) -> str:
+        return self._chain(frame)[-1]
+
+    def timed_span(self) -> tuple[int, int] | None:
+        spans = [(min(v[1]), max(v[1])) for v in self._timed.values() if v[1]]
+        if not spans:
+            return None
+        return min(a for a, _ in spans), max(b for _, b in spans)
 
     # -- queries ---------------------------------------------------------------------------------
     def timed(self, child: str) -> tuple[str, Trajectory]:

@@ -7,6 +7,7 @@ one ``numpy.random.Generator``, so a seed gives the same farm.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -145,7 +146,7 @@ class Scene:
         """Centre lines of the aisles: between rows and one beyond each outer row."""
         rs = self.params.row_spacing
         v = self.row_v
-        return [v[0] - rs / 2] + [(a + b) / 2 for a, b in zip(v[:-1], v[1:], strict=True)] + [v[-1] + rs / 2]
+        return [v[0] - rs / 2] + [(a + b) / 2 for a, b in itertools.pairwise(v)] + [v[-1] + rs / 2]
 
 
 # -- primitives ------------------------------------------------------------------------------------
@@ -153,7 +154,7 @@ def _cylinder(radius: float, z0: float, z1: float, sections: int = 12) -> tuple[
     import trimesh
 
     m = trimesh.creation.cylinder(radius=radius, height=z1 - z0, sections=sections)
-    v = np.asarray(m.vertices) + [0, 0, (z0 + z1) / 2]
+    v = np.asarray(m.vertices, dtype=np.float64) + np.array([0.0, 0.0, (z0 + z1) / 2])
     return v, np.asarray(m.faces, dtype=np.int32)
 
 
@@ -174,7 +175,7 @@ def _box(sx: float, sy: float, z0: float, z1: float) -> tuple[F64, npt.NDArray[n
     import trimesh
 
     m = trimesh.creation.box(extents=[sx, sy, z1 - z0])
-    return np.asarray(m.vertices) + [0, 0, (z0 + z1) / 2], np.asarray(m.faces, dtype=np.int32)
+    return np.asarray(m.vertices, dtype=np.float64) + np.array([0.0, 0.0, (z0 + z1) / 2]), np.asarray(m.faces, dtype=np.int32)
 
 
 def _blob(rng: np.random.Generator, radii: tuple[float, float, float], shape: str,
@@ -213,7 +214,7 @@ def _layout(p: SceneParams, rng: np.random.Generator) -> tuple[list[float], F64,
     slots_u = np.arange(p.plants_per_row) * p.spacing
     inner = [(r, s) for r in range(p.rows) for s in range(1, p.plants_per_row - 1)]
     pick = rng.choice(len(inner), size=min(p.missing, len(inner)), replace=False)
-    return row_v, slots_u, {inner[int(k)] for k in pick}
+    return row_v, slots_u.astype(np.float64), {inner[int(k)] for k in pick}
 
 
 def _terrain(p: SceneParams, rng: np.random.Generator, row_v: list[float], slots_u: F64,
@@ -222,7 +223,7 @@ def _terrain(p: SceneParams, rng: np.random.Generator, row_v: list[float], slots
     res = 0.1 if ditch else 0.25
     u0, u1 = slots_u[0] - margin, slots_u[-1] + margin
     v0, v1 = row_v[0] - margin, row_v[-1] + margin
-    nu, nv = int(math.ceil((u1 - u0) / res)) + 1, int(math.ceil((v1 - v0) / res)) + 1
+    nu, nv = math.ceil((u1 - u0) / res) + 1, math.ceil((v1 - v0) / res) + 1
     uu, vv = np.meshgrid(u0 + res * np.arange(nu), v0 + res * np.arange(nv))
     z = math.tan(math.radians(p.slope_deg)) * uu
     if p.slope_deg:
@@ -280,7 +281,7 @@ def _tree(rng: np.random.Generator, u: float, v: float, g: float, pid: int) -> l
     # the crown top must be where the height says: rescale z about the crown base
     top = cv[:, 2].max()
     cv[:, 2] = crown_base + (cv[:, 2] - crown_base) * (height - crown_base) / (top - crown_base)
-    return [Part(tv + [u, v, g], tf, "bark", pid), Part(cv + [u, v, g], cf, "leaf", pid)]
+    return [Part(tv + np.array([u, v, g]), tf, "bark", pid), Part(cv + np.array([u, v, g]), cf, "leaf", pid)]
 
 
 def _potted(rng: np.random.Generator, u: float, v: float, g: float, pid: int, spacing: float) -> list[Part]:
@@ -293,8 +294,8 @@ def _potted(rng: np.random.Generator, u: float, v: float, g: float, pid: int, sp
     rz = rng.uniform(0.14, 0.28)
     cv, cf = _blob(rng, (ra, rb, rz), str(rng.choice(["ellipsoid", "vase"])), subdivisions=3)
     cv += [rng.normal(0, 0.01), rng.normal(0, 0.02), stem_top + rz]
-    return [Part(pv + [u, v, g], pf, "pot", pid), Part(sv + [u, v, g], sf, "bark", pid),
-            Part(cv + [u, v, g], cf, "leaf", pid)]
+    return [Part(pv + np.array([u, v, g]), pf, "pot", pid), Part(sv + np.array([u, v, g]), sf, "bark", pid),
+            Part(cv + np.array([u, v, g]), cf, "leaf", pid)]
 
 
 def build_scene(params: SceneParams, seed: int) -> Scene:
@@ -333,7 +334,7 @@ def build_scene(params: SceneParams, seed: int) -> Scene:
         for u in (slots_u[0] - post_gap, slots_u[-1] + post_gap):
             g = float(terrain.height(u, v_row))
             bv, bf = _box(0.08, 0.08, -0.2, 1.8 if orchard else 2.2)
-            parts.append(Part(bv + [u, v_row, g], bf, "post"))
+            parts.append(Part(bv + np.array([u, v_row, g]), bf, "post"))
             posts.append((float(u), float(v_row)))
     if orchard and p.grass_density > 0:
         parts.append(_grass(p, rng, terrain, row_v, slots_u, ditch))

@@ -105,7 +105,7 @@ def plan_survey(scene: Scene, drive: DriveParams, rng: np.random.Generator) -> R
         step_d = np.column_stack([c * step[:, 0] - sn * step[:, 1], sn * step[:, 0] + c * step[:, 1],
                                   step[:, 2]]) * (1 + drive.drift)
         T_odom[1:, :3, 3] = T_map[0, :3, 3] + np.cumsum(step_d, axis=0)
-        Rz = Rotation.from_euler("z", dpsi).as_matrix()
+        Rz = Rotation.from_euler("z", dpsi[:, None]).as_matrix()
         T_odom[:, :3, :3] = Rz @ T_map[:, :3, :3]
     stamps = T0_NS + np.round(t * 1e9).astype(np.int64)
     return RobotTrajectory(stamps, T_map, T_odom)

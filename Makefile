@@ -1,0 +1,64 @@
+# phenocli: `make demo` runs the chain on the sample data, `make test` runs the tests.
+SHELL := bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DELETE_ON_ERROR:
+.DEFAULT_GOAL := help
+MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+PHENO  := $(BIN)/pheno
+WORK   ?= work
+SAMPLE := sample_data
+SCENES := orchard greenhouse
+STAMP  := $(VENV)/.installed
+
+.PHONY: help setup sample-data demo test lint bench clean
+
+help: ## Show the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
+
+setup: $(STAMP) ## Create .venv and install phenocli with its test extras
+
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (open3d needs it)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else \
+	    echo "warning: open3d needs the system library libusb-1.0: sudo apt-get install libusb-1.0-0" >&2; \
+	  fi; \
+	fi
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch 2.13.0 first: on machines that keep its CPU wheel on disk this avoids a multi-GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+sample-data: setup ## Regenerate sample_data/ (deterministic) with the recipes' settings
+	for s in $(SCENES); do \
+	  rm -rf $(SAMPLE)/$$s; $(PHENO) synth $(SAMPLE)/$$s --config recipes/sample-$$s.toml -q; \
+	done
+	du -sh $(SAMPLE)/*/
+
+demo: setup ## Run the chain on the sample data into work/
+	@mkdir -p $(WORK)
+	for s in $(SCENES); do \
+	  $(PHENO) map $(SAMPLE)/$$s/survey.bag -o $(WORK)/$$s/map.ply --preview $(WORK)/$$s/map.png; \
+	done
+	@echo "demo outputs in $(WORK)/"
+
+test: setup ## Run the tests
+	$(BIN)/pytest -q
+
+lint: setup ## ruff and mypy
+	$(BIN)/ruff check phenocli tests bench
+	$(BIN)/mypy
+
+bench: setup ## Benchmarks (print tables; medians)
+	$(BIN)/python bench/bench_map.py
+
+clean: ## Remove work/ (not the venv)
+	rm -rf $(WORK)
