@@ -107,10 +107,11 @@ def _intrinsics(d: dict[str, Any], inherit: Intrinsics | None, path: Path) -> In
     if not all(k in vals for k in need):
         return None
     try:
-        out = Intrinsics(**{k: float(v) for k, v in vals.items() if k in Intrinsics.__dataclass_fields__})
+        dist = {k: float(vals.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3", "k4")}
+        out = Intrinsics(float(vals["fl_x"]), float(vals["fl_y"]), float(vals["cx"]), float(vals["cy"]),
+                         int(vals["w"]), int(vals["h"]), **dist)
     except (TypeError, ValueError) as exc:
         raise InputError(f"bad intrinsics: {exc}", path) from exc
-    out.w, out.h = int(out.w), int(out.h)
     if out.fl_x <= 0 or out.fl_y <= 0 or out.w <= 0 or out.h <= 0:
         raise InputError("intrinsics must be positive (fl_x, fl_y, w, h)", path)
     return out
