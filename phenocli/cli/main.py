@@ -45,6 +45,9 @@ def _register() -> None:
 
     for mod in (map_cmd, synth_cmd):
         mod.register(app, eval_app)
+    from phenocli.cli import detect_cmd, eval_detect_cmd, graph_cmd  # issue 3: perception
+    for mod3 in (detect_cmd, eval_detect_cmd, graph_cmd):
+        mod3.register(app, eval_app)
 
 
 _register()

@@ -1,0 +1,1 @@
+"""Measuring outputs against ground truth (``pheno eval``)."""

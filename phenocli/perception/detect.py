@@ -1,0 +1,320 @@
+"""Plant instances from a point-cloud map: the classical BEV detector (paper III-A-1).
+
+1. A local origin is subtracted (maps in UTM keep millimetres); CSF finds the ground and a
+   terrain model gives every point its height above ground.
+2. Points lower than ``min_height`` above the terrain are ground, grass and litter.
+3. Stems: the height band where the vegetation's footprint is narrowest (trunks under crowns,
+   pots under canopies) is found from the data; its clusters, thinned to ``min_spacing``, seed
+   the plants and give the stem position.
+4. The vegetation footprint (a BEV raster) is split by a watershed of its distance transform
+   from those seeds, plus one seed per crown where no stem is seen, so canopies that touch
+   along a row part at their neck.
+5. Each region's points give the oriented box (along the row direction estimated from the
+   plant layout), the height (top minus ground under the centre) and a score. Posts (too thin),
+   grass (too low) and stray returns (too few points) are dropped.
+
+Every step is vectorised over points; loops run over plants only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import InputError
+from phenocli.io.instances import Instance, InstanceSet
+from phenocli.log import get_logger
+from phenocli.perception.bev import Grid, footprint_markers, split_footprint
+from phenocli.perception.ground import CSFParams, Terrain, ground_and_terrain
+
+__all__ = ["DetectParams", "Detection", "detect", "dominant_direction", "stem_band"]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+log = get_logger("detect")
+
+
+@dataclass
+class DetectParams:
+    csf: CSFParams = field(default_factory=CSFParams)
+    terrain_resolution: float = 0.25
+    """Cell of the terrain model (m)."""
+    resolution: float = 0.05
+    """Cell of the bird's-eye-view rasters (m)."""
+    min_height: float = 0.2
+    """Points lower than this above the terrain are ground or grass (m)."""
+    stem_band: tuple[float, float] | None = None
+    """Heights above ground (m) where stems are looked for; None: found from the data."""
+    min_plant_height: float = 0.3
+    min_crown: float = 0.2
+    """Narrowest crown width of a plant (m); posts and poles are thinner."""
+    min_points: int = 20
+    """Fewer points than this are stray returns, not a plant."""
+    min_spacing: float = 0.3
+    """Stems closer than this are one plant (m)."""
+    yaw: float | None = None
+    """Box direction (radians, map frame); None: the row direction from the plant layout."""
+
+
+@dataclass
+class Detection:
+    instances: InstanceSet
+    origin: F64
+    """(3,) local origin subtracted from the map (map frame)."""
+    terrain: Terrain
+    grid: Grid
+    labels: npt.NDArray[np.int32]
+    """(ny, nx) instance region of each BEV cell (0: none), local frame grid."""
+    stats: dict[str, Any]
+
+
+def _timed(stats: dict[str, Any], name: str, t0: float) -> float:
+    t = time.perf_counter()
+    stats.setdefault("seconds", {})[name] = round(t - t0, 3)
+    return t
+
+
+def stem_band(h: F64, xy: F64, res: float, min_height: float) -> tuple[float, float]:
+    """Height band (above ground) where the vegetation footprint is narrowest.
+
+    Under a crown only stems (or pots) stand: the occupied BEV area per 0.1 m slice has its
+    minimum there. The band grows around that slice while the area stays within 30 % of it.
+    """
+    veg = h > min_height
+    if veg.sum() < 10:
+        return (min_height, min_height + 0.2)
+    h95 = float(np.percentile(h[veg], 95))
+    top = max(min_height + 0.2, 0.5 * h95)
+    step = 0.1
+    nb = max(2, math.ceil((top - min_height) / step))
+    m = veg & (h < min_height + nb * step)
+    b = ((h[m] - min_height) / step).astype(np.int64)
+    cell = np.floor(xy[m] / res).astype(np.int64)
+    cell -= cell.min(axis=0)
+    ncx, ncy = int(cell[:, 0].max()) + 1, int(cell[:, 1].max()) + 1
+    key = np.unique(b * (ncx * ncy) + cell[:, 0] * ncy + cell[:, 1])
+    area = np.bincount(key // (ncx * ncy), minlength=nb).astype(float)[:nb]
+    k = int(np.argmin(area))
+    lo = hi = k
+    cap = max(2, round(0.2 * h95 / step))
+    limit = 1.3 * max(area[k], 1.0)
+    while hi - lo + 1 < cap:
+        left = area[lo - 1] if lo > 0 else np.inf
+        right = area[hi + 1] if hi + 1 < nb else np.inf
+        if min(left, right) > limit:
+            break
+        if left <= right:
+            lo -= 1
+        else:
+            hi += 1
+    return (min_height + lo * step, min_height + (hi + 1) * step)
+
+
+def dominant_direction(xy: F64) -> float:
+    """Direction (radians, modulo π) of the vectors to each point's nearest neighbours:
+    the row direction of a planted layout (plants stand closer along a row than across)."""
+    from scipy.spatial import cKDTree
+
+    if len(xy) < 3:
+        return 0.0
+    k = min(3, len(xy))
+    d, j = cKDTree(xy).query(xy, k=k)
+    d, j = d[:, 1:], j[:, 1:]
+    vec = xy[j] - xy[:, None, :]
+    ok = (d > 0) & (d <= 1.5 * np.median(d[:, 0]))
+    ang = 2.0 * np.arctan2(vec[..., 1], vec[..., 0])[ok]
+    if len(ang) == 0:
+        return 0.0
+    return float(0.5 * math.atan2(np.sin(ang).sum(), np.cos(ang).sum()))
+
+
+def _groups(labels: I64) -> tuple[I64, I64, I64]:
+    """Order that sorts by label, and the start and end of each label's run."""
+    order = np.argsort(labels, kind="stable")
+    ls = labels[order]
+    starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]]) if len(ls) else np.zeros(0, np.int64)
+    ends = np.r_[starts[1:], len(ls)]
+    return order, starts, ends
+
+
+def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: float,
+           base: float = 0.05, slice_h: float = 0.05, trim: float = 5.0) -> F64:
+    """(k, 2) stem positions, none closer than ``min_spacing``.
+
+    A stem (trunk, or pot and stem) is a column that is occupied at most heights between
+    ``base`` and the top of the stem band; grass fills only the lowest slices, crown bottoms
+    only the highest. Per BEV cell (with its 8 neighbours) the occupied 5 cm slices are
+    counted; peaks covering at least half the column are stems, placed at the middle of the
+    extent of the column points around them (both sides of a stem are seen from the two
+    aisles; the mean would lean to the side with more returns).
+    """
+    from scipy import ndimage as ndi
+    from scipy.spatial import cKDTree
+
+    col = (h >= base) & (h < band[1])
+    if col.sum() < 3:
+        return np.zeros((0, 2))
+    pc = xy[col]
+    grid = Grid.around(pc, res, pad=3)
+    n_sl = max(1, math.ceil((band[1] - base) / slice_h))
+    sl = np.clip(((h[col] - base) / slice_h).astype(np.int64), 0, n_sl - 1)
+    flat = grid.flat(pc)
+    cover = np.zeros(grid.shape, dtype=np.float64)
+    box = np.ones((3, 3), bool)
+    for k in range(n_sl):  # loop over height slices, not points
+        occ = np.zeros(grid.nx * grid.ny, dtype=bool)
+        occ[flat[sl == k]] = True
+        cover += ndi.binary_dilation(occ.reshape(grid.shape), structure=box)
+    dens = ndi.gaussian_filter(grid.count(pc).astype(np.float64), 1.0)
+    score = cover + dens / (dens.max() + 1e-9)  # density breaks ties between equal covers
+    win = max(3, round(min_spacing / res) | 1)
+    peak = (score == ndi.maximum_filter(score, size=win)) & (cover >= 0.5 * n_sl)
+    iy, ix = np.nonzero(peak)
+    if len(iy) == 0:
+        return np.zeros((0, 2))
+    c = grid.centers(iy, ix)
+    c = c[np.argsort(-score[iy, ix], kind="stable")]
+    tree = cKDTree(pc)
+    out: list[F64] = []
+    for q0 in c:
+        q = q0
+        for _ in range(3):  # re-centre the window on the column it finds
+            near = pc[tree.query_ball_point(q, 0.5 * min_spacing)]
+            if len(near) < 3:
+                break
+            lo, hi = np.percentile(near, [trim, 100 - trim], axis=0)
+            q = 0.5 * (lo + hi)
+        if len(near) < 3:
+            continue
+        if not out or np.min(np.hypot(*(np.asarray(out) - q).T)) >= min_spacing:
+            out.append(q)
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
+    """Detect plants in a map.
+
+    xyz_map : (n, 3) float64, map frame (metres, z up)
+    """
+    from scipy import ndimage as ndi
+
+    p = params or DetectParams()
+    stats: dict[str, Any] = {"points": len(xyz_map)}
+    t = time.perf_counter()
+    if len(xyz_map) == 0:
+        raise InputError("the point cloud is empty")
+    if not np.isfinite(xyz_map).all():
+        raise InputError("the point cloud has NaN or infinite coordinates")
+    origin = np.floor(xyz_map.min(axis=0))
+    xyz = xyz_map - origin
+    t = _timed(stats, "origin", t)
+
+    ground, terrain = ground_and_terrain(xyz, p.csf, p.terrain_resolution)
+    stats["ground_points"] = int(ground.sum())
+    if ground.sum() < 3:
+        raise InputError("no ground found in the cloud")
+    t = _timed(stats, "ground (CSF + terrain)", t)
+    h = terrain.above(xyz)
+    veg = h > p.min_height
+    stats["vegetation_points"] = int(veg.sum())
+    t = _timed(stats, "height above ground", t)
+    vxy, vh, vz = xyz[veg, :2], h[veg], xyz[veg, 2]
+    empty = InstanceSet([], "map", {})
+    grid = Grid.around(xyz[:, :2], p.resolution)
+    if len(vxy) < p.min_points:
+        log.warning("no vegetation above the ground: no instances")
+        return Detection(empty, origin, terrain, grid, np.zeros(grid.shape, np.int32), stats)
+
+    band = p.stem_band or stem_band(vh, vxy, p.resolution, p.min_height)
+    stats["stem_band"] = [round(band[0], 3), round(band[1], 3)]
+    col = h > 0.03
+    stems = _stems(xyz[col, :2], h[col], band, p.resolution, p.min_spacing)
+    stats["stem_candidates"] = len(stems)
+    t = _timed(stats, "stems", t)
+
+    count = grid.count(vxy)
+    occ = count > 0
+    occ = ndi.binary_closing(occ, structure=np.ones((3, 3), bool)) | occ
+    occ = ndi.binary_fill_holes(occ)
+    comp, _ = ndi.label(occ, structure=np.ones((3, 3)))
+    siy, six = grid.index(stems)
+    stem_pix = np.column_stack([siy, six]).astype(np.float64)
+    in_occ = occ[siy, six]
+    stem_pix, stems = stem_pix[in_occ], stems[in_occ]
+    # crowns whose stem is hidden: a footprint peak farther from every stem than 1.5 times
+    # its own radius belongs to another plant
+    peaks, radius = footprint_markers(occ, comp)
+    if len(stem_pix) and len(peaks):
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(stem_pix).query(peaks)
+        peaks = peaks[dist > 1.5 * radius]
+    markers = np.vstack([stem_pix, peaks])
+    stats["crown_seeds"] = len(peaks)
+    t = _timed(stats, "BEV rasters + seeds", t)
+    if len(markers) == 0:
+        return Detection(empty, origin, terrain, grid, np.zeros(grid.shape, np.int32), stats)
+    lab = split_footprint(occ, markers)
+    t = _timed(stats, "watershed", t)
+
+    iy, ix = grid.index(vxy)
+    pl = lab[iy, ix].astype(np.int64)
+    sel = pl > 0
+    pl, pxy, pz, ph = pl[sel], vxy[sel], vz[sel], vh[sel]
+    order, starts, ends = _groups(pl)
+    ids = pl[order][starts]
+    counts = ends - starts
+    sx, sy, sz = pxy[order, 0], pxy[order, 1], pz[order]
+    mean = np.column_stack([np.add.reduceat(sx, starts), np.add.reduceat(sy, starts)]) / counts[:, None]
+    has_stem = ids <= len(stems)
+    center = mean.copy()
+    center[has_stem] = stems[ids[has_stem] - 1]
+    yaw = p.yaw if p.yaw is not None else dominant_direction(center[counts >= p.min_points])
+    cu, su = math.cos(yaw), math.sin(yaw)
+    u = sx * cu + sy * su
+    v = -sx * su + sy * cu
+    umin, umax = np.minimum.reduceat(u, starts), np.maximum.reduceat(u, starts)
+    vmin, vmax = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+    top = np.maximum.reduceat(sz, starts)
+    hmax = np.maximum.reduceat(ph[order], starts)
+    # crown centre where no stem is seen: the middle of the box
+    bu, bv = 0.5 * (umin + umax), 0.5 * (vmin + vmax)
+    box_c = np.column_stack([bu * cu - bv * su, bu * su + bv * cu])
+    center[~has_stem] = box_c[~has_stem]
+    gz = terrain.height(center)
+    height = top - gz
+    size_u, size_v = umax - umin, vmax - vmin
+    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height)
+            & (np.minimum(size_u, size_v) >= p.min_crown))
+    stats["regions"] = len(ids)
+    stats["dropped"] = {
+        "few_points": int((counts < p.min_points).sum()),
+        "low": int(((counts >= p.min_points) & (hmax < p.min_plant_height)).sum()),
+        "thin": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
+                     & (np.minimum(size_u, size_v) < p.min_crown)).sum()),
+    }
+    yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
+    score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, 0.85)
+    out: list[Instance] = []
+    remap = np.zeros(int(lab.max()) + 1, dtype=np.int32)
+    for new_id, k in enumerate(np.flatnonzero(keep)):
+        remap[ids[k]] = new_id + 1
+        c = center[k] + origin[:2]
+        out.append(Instance(
+            id=new_id,
+            center=(float(c[0]), float(c[1]), float(gz[k] + origin[2])),
+            size=(float(size_u[k]), float(size_v[k]), float(height[k])),
+            yaw=yaw_n, height=float(height[k]), score=round(float(score[k]), 4),
+            extra={"box_center": [float(box_c[k, 0] + origin[0]), float(box_c[k, 1] + origin[1])],
+                   "stem_visible": bool(has_stem[k]), "points": int(counts[k])}))
+    labels = remap[lab]
+    stats["instances"] = len(out)
+    _timed(stats, "instances", t)
+    meta = {"detector": "bev-classical", "origin": [float(v) for v in origin],
+            "stem_band": stats["stem_band"]}
+    return Detection(InstanceSet(out, "map", meta), origin, terrain, grid, labels, stats)

@@ -1,0 +1,215 @@
+"""Ground from the Cloth Simulation Filter (CSF), a terrain model and height above ground.
+
+CSF (Zhang et al. 2016) drops a cloth onto the inverted cloud; points within ``class_threshold``
+of the settled cloth are ground. The terrain model is a regular grid of the ground points' low
+quantile per cell, holes filled by interpolation, so the height above ground of any point (plant,
+post, stray return) is one bilinear look-up.
+
+Everything here works in a *local* frame (the caller subtracts a local origin), so float32 inside
+CSF keeps millimetres even for UTM-sized map coordinates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import DependencyError, InputError, RunError
+
+__all__ = ["CSFParams", "Terrain", "csf_ground", "ground_and_terrain", "terrain_from_ground"]
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass
+class CSFParams:
+    """Cloth Simulation Filter settings (the package's names, with physical units).
+
+    The defaults suit flat farms (rigidness 3, no slope smoothing); ``slope=True`` is the
+    recommended setting for sloped terrain: rigidness 1 plus slope post-processing.
+    """
+
+    cloth_resolution: float = 0.5
+    """Cloth grid spacing (m): about the width of the largest gap in the ground to bridge."""
+    rigidness: int = 3
+    """1 steep slopes, 2 terraces and gentle relief, 3 flat ground."""
+    class_threshold: float = 0.3
+    """Distance to the cloth under which a point is ground (m)."""
+    time_step: float = 0.65
+    iterations: int = 500
+    slope_smooth: bool = False
+    """CSF's slope post-processing ('bSloopSmooth'): keeps steep ground points."""
+    max_points: int = 2_000_000
+    """Above this the cloth is dropped on the lowest points of a fine grid only (same
+    cloth, much less work); every point is then classified against the terrain model."""
+
+    @classmethod
+    def for_slopes(cls, **kw: float | int | bool) -> CSFParams:
+        p = cls(rigidness=1, slope_smooth=True)
+        for k, v in kw.items():
+            setattr(p, k, v)
+        return p
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """CSF prints its progress on the C-level stdout; keep it out of our output."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # pytest capture, notebooks
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with Path(os.devnull).open("wb") as null:
+            os.dup2(null.fileno(), fd)
+            yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+def _lowest_per_cell(xyz: F64, cell: float) -> npt.NDArray[np.intp]:
+    """Indices of the lowest point of each ``cell`` x ``cell`` column."""
+    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    order = np.lexsort((xyz[:, 2], key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    return order[first]
+
+
+def csf_ground(xyz: F64, params: CSFParams | None = None) -> npt.NDArray[np.bool_]:
+    """Classify ground with CSF.
+
+    xyz : (n, 3) float64, local frame (metres, z up, near the origin)
+    Returns (n,) bool, True for ground. When the cloud has more than ``params.max_points``
+    points, CSF runs on the lowest point of each cell of side cloth_resolution / 4 and the
+    returned mask covers those points only through ``Terrain.classify`` (see ``detect``).
+    """
+    p = params or CSFParams()
+    try:
+        import CSF
+    except ImportError as exc:  # pragma: no cover - a dependency
+        raise DependencyError("ground filtering needs CSF: pip install cloth-simulation-filter") from exc
+    if len(xyz) < 3:
+        raise InputError("too few points for ground filtering")
+    csf = CSF.CSF()
+    csf.params.cloth_resolution = float(p.cloth_resolution)
+    csf.params.rigidness = int(p.rigidness)
+    csf.params.class_threshold = float(p.class_threshold)
+    csf.params.time_step = float(p.time_step)
+    csf.params.interations = int(p.iterations)
+    csf.params.bSloopSmooth = bool(p.slope_smooth)
+    csf.setPointCloud(np.ascontiguousarray(xyz, dtype=np.float64))
+    ground, rest = CSF.VecInt(), CSF.VecInt()
+    with _quiet_stdout():
+        csf.do_filtering(ground, rest, exportCloth=False)
+    mask = np.zeros(len(xyz), dtype=bool)
+    mask[np.asarray(ground, dtype=np.int64)] = True
+    return mask
+
+
+@dataclass
+class Terrain:
+    """A digital terrain model on a regular grid, local frame.
+
+    z : (ny, nx) float64, ground height of the cell centres; indexed [iy, ix]
+    x0, y0 : corner of cell [0, 0]; res : cell side (m)
+    """
+
+    z: F64
+    x0: float
+    y0: float
+    res: float
+
+    def height(self, xy: F64) -> F64:
+        """(n,) ground height under (n, 2) points, bilinear, clamped at the border."""
+        from scipy.ndimage import map_coordinates
+
+        fx = (xy[:, 0] - self.x0) / self.res - 0.5
+        fy = (xy[:, 1] - self.y0) / self.res - 0.5
+        return np.asarray(map_coordinates(self.z, [fy, fx], order=1, mode="nearest"))
+
+    def above(self, xyz: F64) -> F64:
+        """(n,) height above ground of (n, 3) points."""
+        return xyz[:, 2] - self.height(xyz[:, :2])
+
+
+def terrain_from_ground(xyz: F64, ground: npt.NDArray[np.bool_], res: float,
+                        quantile: float = 0.3) -> Terrain:
+    """Grid the ground points: per cell their ``quantile`` height, holes interpolated.
+
+    A low quantile rather than the mean keeps grass tufts and the bases of stems that CSF
+    counted as ground from lifting the terrain.
+    """
+    from scipy.interpolate import griddata
+
+    g = xyz[ground]
+    if len(g) < 3:
+        raise InputError("no ground found in the cloud (CSF classified fewer than 3 ground "
+                         "points); is it a cloud of a farm seen from above the ground?")
+    lo = xyz[:, :2].min(axis=0) - res
+    hi = xyz[:, :2].max(axis=0) + res
+    nx, ny = (np.ceil((hi - lo) / res).astype(int) + 1).tolist()
+    if nx * ny > 80_000_000:
+        raise InputError(f"terrain grid of {nx} x {ny} cells at {res} m is too large; "
+                         "raise --terrain-resolution")
+    ix = np.clip(((g[:, 0] - lo[0]) / res).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((g[:, 1] - lo[1]) / res).astype(np.int64), 0, ny - 1)
+    key = iy * nx + ix
+    order = np.lexsort((g[:, 2], key))
+    ks = key[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    counts = np.diff(np.r_[starts, len(ks)])
+    pick = starts + np.floor(quantile * (counts - 1)).astype(np.int64)
+    cells = ks[starts]
+    zc = g[order[pick], 2]
+    z = np.full(ny * nx, np.nan)
+    z[cells] = zc
+    z = z.reshape(ny, nx)
+    known = np.isfinite(z)
+    if (~known).any():
+        yy, xx = np.nonzero(known)
+        qy, qx = np.nonzero(~known)
+        vals = z[known]
+        if known.sum() >= 4 and np.ptp(xx) > 0 and np.ptp(yy) > 0:
+            fill = griddata(np.column_stack([xx, yy]), vals, np.column_stack([qx, qy]), method="linear")
+        else:
+            fill = np.full(len(qx), np.nan)
+        bad = ~np.isfinite(fill)
+        if bad.any():
+            fill[bad] = griddata(np.column_stack([xx, yy]), vals, np.column_stack([qx[bad], qy[bad]]),
+                                 method="nearest")
+        z[qy, qx] = fill
+    if not np.isfinite(z).all():  # pragma: no cover - nearest always fills
+        raise RunError("the terrain model has holes that could not be filled")
+    return Terrain(z, float(lo[0]), float(lo[1]), float(res))
+
+
+def ground_and_terrain(xyz: F64, params: CSFParams | None = None,
+                       res: float = 0.25) -> tuple[npt.NDArray[np.bool_], Terrain]:
+    """CSF ground mask (n,) and the terrain model from it, local frame.
+
+    Clouds larger than ``params.max_points`` give CSF the lowest point of each fine column
+    (side cloth_resolution / 4: the cloth only ever touches those), then every point within
+    ``class_threshold`` of the terrain model is ground.
+    """
+    p = params or CSFParams()
+    if len(xyz) > p.max_points:
+        sub = _lowest_per_cell(xyz, p.cloth_resolution / 4)
+        g_sub = csf_ground(xyz[sub], p)
+        terrain = terrain_from_ground(xyz[sub], g_sub, res, quantile=0.5)
+        ground = np.abs(terrain.above(xyz)) <= p.class_threshold
+        return ground, terrain
+    ground = csf_ground(xyz, p)
+    return ground, terrain_from_ground(xyz, ground, res)
