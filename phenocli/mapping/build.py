@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from phenocli.errors import InputError
 from phenocli.io.pointcloud import Cloud
@@ -94,13 +93,9 @@ def _load_tf(reader: Any, info: Any, settings: MapSettings) -> tuple[TfBuffer, s
     return buf, source
 
 
-def _xyz_intensity(arr: np.ndarray) -> tuple[npt.NDArray[np.float64], np.ndarray | None]:
+def _intensity(arr: np.ndarray) -> np.ndarray | None:
     names = arr.dtype.names or ()
-    if not {"x", "y", "z"} <= set(names):
-        raise InputError(f"PointCloud2 has no x, y, z fields (fields: {', '.join(names)})")
-    xyz = np.column_stack([arr["x"], arr["y"], arr["z"]]).astype(np.float64)
-    inten = next((arr[n].astype(np.float32) for n in INTENSITY_FIELDS if n in names), None)
-    return xyz, inten
+    return next((arr[n] for n in INTENSITY_FIELDS if n in names), None)
 
 
 def _first_scan_checks(buf: TfBuffer, s: MapSettings, map_frame: str, frame: str, stamp: int,
@@ -168,17 +163,19 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
                     t_read = time.perf_counter()
                     continue
                 T = buf.lookup(map_frame, frame, [stamp])[0]
-            xyz, inten = _xyz_intensity(pointcloud2.decode(msg))
-            report.points_in += len(xyz)
-            finite = np.asarray(np.isfinite(xyz).all(axis=1), dtype=bool)
-            if not finite.all():
-                report.nan_points += int((~finite).sum())
-                if not s.drop_nan:
-                    raise InputError(f"scan at {stamp} ns has {int((~finite).sum())} NaN points", p)
-            r = np.linalg.norm(np.where(finite[:, None], xyz, 0.0), axis=1)
-            keep = finite & (r >= s.min_range) & (r <= s.max_range)
-            xyz = xyz[keep] @ T[:3, :3].T + T[:3, 3]
-            inten = None if inten is None else inten[keep]
+            arr = pointcloud2.decode(msg)
+            xyz_s = pointcloud2.xyz_view(arr)  # sensor frame, as stored (float32 mostly)
+            inten = _intensity(arr)
+            report.points_in += len(xyz_s)
+            if not msg.is_dense:  # the driver says there may be NaN returns
+                n_bad = int((~np.isfinite(xyz_s).all(axis=1)).sum())
+                report.nan_points += n_bad
+                if n_bad and not s.drop_nan:
+                    raise InputError(f"scan at {stamp} ns has {n_bad} NaN points", p)
+            r2 = np.einsum("ij,ij->i", xyz_s, xyz_s)
+            keep = (r2 >= s.min_range**2) & (r2 <= s.max_range**2)  # NaN fails both: dropped
+            xyz = xyz_s[keep].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+            inten = None if inten is None else inten[keep].astype(np.float32)
             if s.crop is not None:
                 c = np.asarray(s.crop)
                 inside = ((xyz >= c[:3]) & (xyz <= c[3:])).all(axis=1)

@@ -12,7 +12,7 @@ import numpy.typing as npt
 
 from phenocli.errors import InputError
 
-__all__ = ["DATATYPES", "cloud_dtype", "decode", "encode_fields"]
+__all__ = ["DATATYPES", "cloud_dtype", "decode", "encode_fields", "xyz_view"]
 
 # sensor_msgs/PointField datatypes
 DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -50,7 +50,7 @@ def decode(msg: Any) -> npt.NDArray[np.void]:
     if row_step != row_bytes:  # rows padded: drop the padding, still without a loop over points
         data = data[: int(msg.height) * row_step].reshape(int(msg.height), row_step)[:, :row_bytes]
         data = np.ascontiguousarray(data).reshape(-1)
-    return np.frombuffer(data[: n * int(msg.point_step)].tobytes(), dtype=dt, count=n)
+    return np.frombuffer(data, dtype=dt, count=n)  # a view: no copy of the buffer
 
 
 def encode_fields(names_types: list[tuple[str, str]]) -> tuple[list[tuple[str, int, int, int]], int]:
@@ -64,3 +64,13 @@ def encode_fields(names_types: list[tuple[str, str]]) -> tuple[list[tuple[str, i
         out.append((name, offset, _CODES[dt.str.lstrip("<>|=")], 1))
         offset += dt.itemsize
     return out, offset
+
+
+def xyz_view(points: npt.NDArray[np.void]) -> npt.NDArray[np.floating]:
+    """(n, 3) x, y, z of decoded points, without a copy when the fields allow it."""
+    from numpy.lib import recfunctions as rfn
+
+    names = points.dtype.names or ()
+    if not {"x", "y", "z"} <= set(names):
+        raise InputError(f"PointCloud2 has no x, y, z fields (fields: {', '.join(names)})")
+    return rfn.structured_to_unstructured(points[["x", "y", "z"]], copy=False)
