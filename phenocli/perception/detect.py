@@ -216,10 +216,26 @@ def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
 
     ground, terrain = ground_and_terrain(xyz, p.csf, p.terrain_resolution)
     stats["ground_points"] = int(ground.sum())
-    if ground.sum() < 3:
-        raise InputError("no ground found in the cloud")
-    t = _timed(stats, "ground (CSF + terrain)", t)
+    cells = Grid.around(xyz[:, :2], p.terrain_resolution)
+    occupied = np.unique(cells.flat(xyz[:, :2]))
+    covered = np.unique(cells.flat(xyz[ground, :2]))
+    stats["ground_cover"] = round(len(covered) / max(len(occupied), 1), 4)
+    if ground.sum() < 3 or len(covered) < max(4, 0.1 * len(occupied)):
+        raise InputError(f"no ground found: CSF put {int(ground.sum())} points on the ground, "
+                         f"under {100 * stats['ground_cover']:.0f} % of the cloud's footprint; "
+                         "is the ground in this cloud (not cropped off)?")
     h = terrain.above(xyz)
+    # a cloud cropped above the ground (canopies only) still gives CSF a lowest layer to
+    # settle on, but not a surface: its "ground" returns scatter around a jagged terrain
+    rough = float(np.median(np.abs(h[ground])))
+    gy, gx = np.gradient(terrain.z, terrain.res)
+    steep = float(np.percentile(np.degrees(np.arctan(np.hypot(gx, gy))), 90))
+    stats["ground_roughness"], stats["terrain_slope_p90_deg"] = round(rough, 4), round(steep, 2)
+    if rough > 0.04 and steep > 15.0:
+        raise InputError(f"no ground found: what CSF calls ground is rough ({rough:.3f} m median "
+                         f"from the terrain) and steep ({steep:.0f} degrees at the 90th percentile)"
+                         "; is the ground in this cloud (not cropped off)?")
+    t = _timed(stats, "ground (CSF + terrain)", t)
     veg = h > p.min_height
     stats["vegetation_points"] = int(veg.sum())
     t = _timed(stats, "height above ground", t)

@@ -1,0 +1,141 @@
+"""pheno detect on the sample farms, against their ground truth; bad input; far-away maps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phenocli.errors import InputError
+from phenocli.evaluation.detect import evaluate_detection
+from phenocli.io.instances import read_instances
+from phenocli.io.pointcloud import Cloud, read_cloud, write_cloud
+from phenocli.io.truth import read_truth
+from phenocli.perception.detect import DetectParams, detect, dominant_direction
+from phenocli.perception.ground import CSFParams, csf_ground, ground_and_terrain
+from tests.conftest import run_pheno
+
+
+@pytest.fixture(scope="module")
+def orchard_det(orchard_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("det-orchard") / "instances.json"
+    run_pheno("detect", orchard_map, "-o", out, "--preview", out.with_suffix(".png"), "-q", check=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def greenhouse_det(greenhouse_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("det-greenhouse") / "instances.json"
+    run_pheno("detect", greenhouse_map, "-o", out, "-q", check=True)
+    return out
+
+
+@pytest.mark.parametrize("scene", ["orchard", "greenhouse"])
+def test_detect_meets_targets(scene: str, request: pytest.FixtureRequest) -> None:
+    det = read_instances(request.getfixturevalue(f"{scene}_det"))
+    truth = read_truth(request.getfixturevalue(scene) / "truth")
+    m = evaluate_detection(det, truth.plants)
+    assert m["recall"] >= 0.97 and m["precision"] >= 0.97, m
+    assert m["mean_position_error"] <= 0.05
+    assert m["mean_box_size_error"] <= 0.05
+    assert m["mean_height_error"] <= 0.05
+    # box direction is the row direction (modulo π)
+    d = np.remainder(det.instances[0].yaw - truth.plants.instances[0].yaw + np.pi / 2, np.pi) - np.pi / 2
+    assert abs(d) < np.radians(3)
+
+
+def test_detect_outputs(orchard_det: Path) -> None:
+    data = json.loads(orchard_det.read_text())
+    assert data["schema"] == "phenocli.instances/1"
+    gj = json.loads(orchard_det.with_suffix(".geojson").read_text())
+    assert gj["type"] == "FeatureCollection" and len(gj["features"]) == len(data["instances"])
+    assert orchard_det.with_suffix(".png").stat().st_size > 10_000
+    assert (orchard_det.parent / "instances.settings.json").is_file()
+    for i in data["instances"]:
+        assert 0 < i["score"] <= 1 and i["height"] > 1.0  # orchard trees are 1.6-2.7 m
+
+
+def test_posts_and_grass_ignored(orchard_det: Path, orchard: Path) -> None:
+    """No instance stands on a post; none is grass-low."""
+    truth = read_truth(orchard / "truth")
+    posts = np.asarray(truth.meta["posts"], dtype=float)
+    c = read_instances(orchard_det).centers()[:, :2]
+    d = np.linalg.norm(c[:, None] - posts[None], axis=2)
+    assert d.min() > 0.3
+
+
+def test_far_from_origin_and_rotated(orchard_map: Path, orchard: Path) -> None:
+    """The same map shifted to UTM-sized coordinates and turned gives the same plants."""
+    cloud = read_cloud(orchard_map)
+    a = np.radians(40)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    off = np.array([512_345.678, 5_403_210.123, 312.5])
+    xyz = cloud.xyz.copy()
+    xyz[:, :2] = xyz[:, :2] @ R.T
+    det = detect(xyz + off)
+    truth = read_truth(orchard / "truth").plants
+    for i in truth.instances:
+        x, y = np.array(i.center[:2]) @ R.T
+        i.center = (float(x + off[0]), float(y + off[1]), i.center[2] + off[2])
+        i.yaw += a
+    m = evaluate_detection(det.instances, truth)
+    assert m["recall"] >= 0.97 and m["precision"] >= 0.97
+    assert m["mean_position_error"] <= 0.05 and m["mean_ground_z_error"] <= 0.05
+
+
+def test_ground_is_the_terrain(orchard_map: Path) -> None:
+    xyz = read_cloud(orchard_map).xyz
+    xyz = xyz - xyz.min(axis=0)
+    ground, terrain = ground_and_terrain(xyz, CSFParams.for_slopes())
+    h = terrain.above(xyz)
+    assert np.median(np.abs(h[ground])) < 0.03
+    # the large-cloud path (CSF on the lowest points) agrees with the full one
+    g2, t2 = ground_and_terrain(xyz, CSFParams(max_points=10_000))
+    assert np.mean(g2 == csf_ground(xyz)) > 0.97
+    assert np.median(np.abs(t2.above(xyz[ground]))) < 0.03
+
+
+def test_dominant_direction() -> None:
+    u, v = np.meshgrid(np.arange(6) * 2.0, np.arange(3) * 3.0)
+    a = 0.6
+    xy = np.column_stack([u.ravel(), v.ravel()]) @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    assert abs(dominant_direction(xy) - a) < 1e-6
+
+
+def test_bad_inputs(tmp_path: Path, orchard_map: Path) -> None:
+    out = tmp_path / "instances.json"
+    empty = tmp_path / "empty.ply"
+    empty.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
+                     "property float y\nproperty float z\nend_header\n")
+    nan = tmp_path / "nan.ply"
+    xyz = np.random.default_rng(0).uniform(0, 5, (500, 3))
+    xyz[7] = np.nan
+    write_cloud(nan, Cloud(xyz))
+    sky = tmp_path / "crowns.ply"  # the orchard with everything below 1 m cropped off
+    xyz = read_cloud(orchard_map).xyz
+    _, terrain = ground_and_terrain(xyz - xyz.min(axis=0))
+    write_cloud(sky, Cloud(xyz[terrain.above(xyz - xyz.min(axis=0)) > 1.0]))
+    bad_json = tmp_path / "x.json"
+    bad_json.write_text('{"schema": "phenocli.instances/9", "instances": []}')
+    for src, needle in ((empty, "empty"), (nan, "NaN"), (tmp_path / "missing.ply", "no such file"),
+                        (sky, "ground")):
+        proc = run_pheno("detect", src, "-o", out)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.startswith("error: ") and needle in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+        assert not out.exists() and not out.with_suffix(".geojson").exists()
+    assert list(tmp_path.glob(".*tmp*")) == []
+
+
+def test_no_ground_raises() -> None:
+    line = np.column_stack([np.zeros(50), np.zeros(50), np.linspace(0, 5, 50)])
+    with pytest.raises(InputError, match="ground"):
+        detect(line)
+
+
+def test_params_change_the_result(orchard_map: Path) -> None:
+    xyz = read_cloud(orchard_map).xyz
+    det = detect(xyz, DetectParams(min_crown=5.0))
+    assert det.instances.instances == []

@@ -1,0 +1,53 @@
+"""pheno eval detect: Hungarian matching and the metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from phenocli.evaluation.detect import evaluate_detection, match
+from phenocli.io.instances import Instance, InstanceSet, write_instances
+from tests.conftest import run_pheno
+
+
+def test_match_is_one_to_one_and_optimal() -> None:
+    truth = np.array([[0.0, 0.0], [1.0, 0.0]])
+    det = np.array([[0.55, 0.0], [1.05, 0.0], [5.0, 5.0]])
+    pairs = match(det, truth, 0.6)
+    # greedy would give det 0 to truth 1; the optimum pairs det 0-truth 0 and det 1-truth 1
+    assert sorted((i, j) for i, j, _ in pairs) == [(0, 0), (1, 1)]
+
+
+def test_metrics_values() -> None:
+    t = InstanceSet([Instance(k, (2.0 * k, 0.0, 0.0), (1.0, 0.8, 2.0), 0.0, 2.0) for k in range(4)])
+    d = InstanceSet([
+        Instance(0, (0.03, 0.04, 0.0), (1.1, 0.8, 2.1), 0.0, 2.1),
+        Instance(1, (2.0, 0.0, 0.0), (0.8, 1.0, 2.0), np.pi / 2, 2.0),  # turned box, same box
+        Instance(2, (9.0, 9.0, 0.0), (1.0, 1.0, 1.0), 0.0, 1.0),  # false positive
+    ])
+    m = evaluate_detection(d, t, radius=0.5)
+    assert m["matched"] == 2 and m["recall"] == 0.5 and abs(m["precision"] - 2 / 3) < 1e-9
+    assert abs(m["mean_position_error"] - 0.025) < 1e-9
+    assert abs(m["mean_box_size_error"] - (0.2 / 3) / 2) < 1e-9
+    assert abs(m["mean_height_error"] - 0.05) < 1e-9
+    assert m["missed"] == [2, 3] and m["false_positives"] == [2]
+
+
+def test_cli(orchard: Path, tmp_path: Path) -> None:
+    from phenocli.io.truth import read_truth
+
+    truth = read_truth(orchard / "truth")
+    inst = tmp_path / "instances.json"
+    write_instances(inst, InstanceSet(truth.plants.instances[:-1]))
+    out = tmp_path / "metrics.json"
+    proc = run_pheno("eval", "detect", inst, "--truth", orchard / "truth", "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "recall" in proc.stdout
+    m = json.loads(out.read_text())
+    n = len(truth.plants.instances)
+    assert m["precision"] == 1.0 and abs(m["recall"] - (n - 1) / n) < 1e-9
+    assert m["mean_position_error"] == 0.0
+    proc = run_pheno("eval", "detect", tmp_path / "nope.json", "--truth", orchard / "truth", "-o", out)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ")
