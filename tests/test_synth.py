@@ -13,7 +13,7 @@ from phenocli.io.truth import read_truth
 from tests.conftest import run_pheno
 
 TINY = ["--rows", "2", "--plants-per-row", "4", "--missing", "1", "--lidar-columns", "64",
-        "--lidar-rate", "2", "--speed", "2", "-q"]
+        "--lidar-rate", "2", "--speed", "2", "--no-phenotyping", "-q"]
 
 
 def _files(d: Path) -> dict[str, bytes]:

@@ -42,11 +42,24 @@ def synth_command(
     speed: Annotated[float, typer.Option(help="Survey driving speed (m/s).")] = 1.0,
     drift: Annotated[float, typer.Option(
         help="Odometry drift: heading random walk rad/sqrt(m) and scale error.")] = 0.0,
+    phenotyping: Annotated[bool, typer.Option(
+        help="Also write the phenotyping bag (camera round a few plants).")] = True,
+    pheno_plants: Annotated[Optional[str], typer.Option(
+        help="Plant ids the phenotyping drive circles, e.g. 3,7 (default: both ends of the middle row).")] = None,
+    plan: Annotated[Optional[Path], typer.Option(
+        help="A plan.json whose trajectory the phenotyping drive follows (when the file exists).")] = None,
+    camera_size: Annotated[str, typer.Option(help="Camera image size WxH.")] = "320x240",
+    camera_rate: Annotated[float, typer.Option(help="Camera frames per second.")] = 10.0,
+    camera_fov: Annotated[float, typer.Option(help="Camera horizontal field of view (degrees).")] = 90.0,
+    blur_fraction: Annotated[float, typer.Option(help="Share of motion-blurred frames.")] = 0.08,
+    sample_speed: Annotated[float, typer.Option(help="Speed while circling a plant (m/s).")] = 0.4,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the images (1-100).")] = 88,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
-    """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static) and ground truth.
+    """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static), phenotyping bag
+    (JPEG camera round a few plants, CameraInfo, odometry, tf_static) and ground truth.
 
-    Example: pheno synth farm/ --scene orchard --seed 1
+    Example: pheno synth farm/ --scene orchard --seed 1 --pheno-plants 6,11
     """
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
@@ -74,11 +87,35 @@ def synth_command(
     lidar = LidarModel(columns=lidar_columns, rate_hz=lidar_rate, range_noise=range_noise, max_range=max_range)
     drive = DriveParams(speed=speed, drift=drift, lidar_height=lidar_height,
                         lidar_pitch_deg=lidar_pitch)
-    res = synthesize(out, params, seed, lidar, drive, format.value)  # type: ignore[arg-type]
+    pheno = _pheno_params(pheno_plants, plan, camera_size, camera_rate, camera_fov, blur_fraction,
+                          sample_speed, jpeg_quality) if phenotyping else None
+    res = synthesize(out, params, seed, lidar, drive, format.value, pheno)  # type: ignore[arg-type]
     write_settings(out, ctx)
     if not quiet:
         typer.echo(f"wrote {res.survey_bag} ({res.n_scans} scans) and {res.truth_json} "
                    f"({len(res.scene.plants)} plants)", err=True)
+        if res.phenotyping_bag is not None:
+            typer.echo(f"wrote {res.phenotyping_bag} ({res.n_images} images)", err=True)
+
+
+def _pheno_params(plants: str | None, plan: Path | None, size: str, rate: float, fov: float, blur: float,
+                  speed: float, quality: int) -> object:
+    from phenocli.errors import InputError
+    from phenocli.synth.camera import CameraModel
+    from phenocli.synth.phenotyping import PhenoParams
+
+    try:
+        w, h = (int(x) for x in size.lower().split("x"))
+        ids = [int(x) for x in plants.split(",")] if plants else None
+    except ValueError as exc:
+        raise InputError(f"--camera-size needs WxH and --pheno-plants ids like 3,7 ({exc})") from exc
+    if w < 16 or h < 16 or rate <= 0 or not 10 <= fov < 170 or not 0 <= blur <= 1 or speed <= 0 \
+            or not 1 <= quality <= 100:
+        raise InputError("--camera-size >= 16x16, --camera-rate > 0, --camera-fov 10..170, "
+                         "--blur-fraction 0..1, --sample-speed > 0, --jpeg-quality 1..100")
+    return PhenoParams(plants=ids, plan=plan, speed_sample=speed,
+                       camera=CameraModel(width=w, height=h, hfov_deg=fov, rate_hz=rate, blur_fraction=blur,
+                                          jpeg_quality=quality))
 
 
 def register(app: typer.Typer, eval_app: typer.Typer) -> None:

@@ -146,3 +146,33 @@ class BagWriter:
             fields=[pf(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields],
             is_bigendian=False, point_step=step, row_step=step * len(points),
             data=np.frombuffer(packed.tobytes(), dtype=np.uint8), is_dense=True)
+
+    # -- camera messages (issue 5) -----------------------------------------------------------------
+    def compressed_image(self, stamp_ns: int, frame: str, jpeg: bytes, fmt: str = "jpeg") -> Any:
+        """sensor_msgs/CompressedImage from encoded bytes (``format`` as image_transport writes it)."""
+        return self.types["sensor_msgs/msg/CompressedImage"](
+            header=self.header(stamp_ns, frame), format=fmt, data=np.frombuffer(jpeg, dtype=np.uint8))
+
+    def image(self, stamp_ns: int, frame: str, pixels: npt.NDArray[Any], encoding: str) -> Any:
+        """sensor_msgs/Image from an (h, w) or (h, w, c) array whose layout matches ``encoding``
+        (rgb8, bgr8, mono8, mono16, ...); little-endian."""
+        a = np.ascontiguousarray(pixels)
+        h, w = a.shape[:2]
+        return self.types["sensor_msgs/msg/Image"](
+            header=self.header(stamp_ns, frame), height=h, width=w, encoding=encoding, is_bigendian=0,
+            step=int(a.strides[0]), data=np.frombuffer(a.astype(a.dtype.newbyteorder("<")).tobytes(), dtype=np.uint8))
+
+    def camera_info(self, stamp_ns: int, frame: str, width: int, height: int, K: npt.ArrayLike,
+                    D: npt.ArrayLike = (0, 0, 0, 0, 0), distortion_model: str = "plumb_bob") -> Any:
+        """sensor_msgs/CameraInfo; K (3, 3) in the ROS/OpenCV pixel convention (pixel centres at
+        integer coordinates); R identity and P = [K | 0] (a monocular camera)."""
+        T = self.types
+        k = np.asarray(K, dtype=np.float64).reshape(3, 3)
+        p = np.hstack([k, np.zeros((3, 1))])
+        arrays = {"D": np.asarray(D, dtype=np.float64), "K": k.ravel(), "R": np.eye(3).ravel(), "P": p.ravel()}
+        if self.fmt != "rosbag1":
+            arrays = {name.lower(): v for name, v in arrays.items()}
+        roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        return T["sensor_msgs/msg/CameraInfo"](
+            header=self.header(stamp_ns, frame), height=int(height), width=int(width),
+            distortion_model=distortion_model, binning_x=0, binning_y=0, roi=roi, **arrays)

@@ -14,6 +14,7 @@ from phenocli.io.npz import write_npz
 from phenocli.io.truth import Truth, write_truth
 from phenocli.ros.writer import BagFormat, bag_path_for
 from phenocli.synth.lidar import LidarModel
+from phenocli.synth.phenotyping import PhenoParams
 from phenocli.synth.scene import Part, Scene, SceneParams, build_scene
 from phenocli.synth.survey import DriveParams, plan_survey, write_survey_bag
 
@@ -27,6 +28,8 @@ class SynthResult:
     truth_json: Path
     n_scans: int
     files: list[Path] = field(default_factory=list)
+    phenotyping_bag: Path | None = None
+    n_images: int = 0
 
 
 def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -83,8 +86,9 @@ def _truth(scene: Scene, seed: int, out: Path) -> Truth:
 
 
 def synthesize(out: Path, params: SceneParams, seed: int, lidar: LidarModel, drive: DriveParams,
-               fmt: BagFormat = "rosbag1") -> SynthResult:
-    """Write ``out/survey.bag`` (or ``out/survey/`` for ROS2) and ``out/truth/``."""
+               fmt: BagFormat = "rosbag1", pheno: PhenoParams | None = None) -> SynthResult:
+    """Write ``out/survey.bag`` (or ``out/survey/`` for ROS2), ``out/truth/`` and, unless
+    ``pheno`` is None, ``out/phenotyping.bag`` with the camera poses in the truth."""
     rng = np.random.default_rng(seed)
     scene = build_scene(params, int(rng.integers(2**31)))
     tdir = out / "truth"
@@ -111,4 +115,32 @@ def synthesize(out: Path, params: SceneParams, seed: int, lidar: LidarModel, dri
     bag = bag_path_for(out / "survey", fmt)
     n = write_survey_bag(bag, fmt, scene, traj, lidar, drive, np.random.default_rng(int(rng.integers(2**31))))
     files += [bag, truth_json]
-    return SynthResult(scene, bag, truth_json, n, files)
+    res = SynthResult(scene, bag, truth_json, n, files)
+    if pheno is not None:
+        # drawn after every earlier seed, so the survey bag and its truth stay byte-identical
+        pheno_rng = np.random.default_rng(int(rng.integers(2**31)))
+        _phenotyping(out, fmt, scene, truth, pheno, pheno_rng, res)
+    return res
+
+
+def _phenotyping(out: Path, fmt: BagFormat, scene: Scene, truth: Truth, pheno: PhenoParams,
+                 rng: np.random.Generator, res: SynthResult) -> None:
+    from phenocli.synth.phenotyping import CAMERA_FRAME, IMAGE_TOPIC, plan_phenotyping, write_phenotyping_bag
+
+    tdir = out / "truth"
+    route = plan_phenotyping(scene, pheno)
+    bag = bag_path_for(out / "phenotyping", fmt)
+    ph = write_phenotyping_bag(bag, fmt, scene, route, pheno, rng)
+    write_npz(tdir / "camera_poses.npz", {"stamps_ns": ph.stamps_ns, "T_map_cam": ph.T_map_cam,
+                                          "blurred": ph.blurred, "stamps_odom_ns": route.stamps_ns,
+                                          "T_map_base": route.T_map_base})
+    k = pheno.camera.intrinsics()
+    truth.meta["phenotyping"] = {
+        "bag": bag.name, "route": route.source, "plants": route.plants, "windows": route.windows,
+        "camera_poses": "camera_poses.npz", "camera_frame": CAMERA_FRAME, "image_topic": IMAGE_TOPIC,
+        "camera_convention": "T_map_cam: optical frame, OpenCV (x right, y down, z forward)",
+        "intrinsics": k.to_json(), "n_images": ph.n_images, "n_blurred": int(ph.blurred.sum()),
+    }
+    write_truth(res.truth_json, truth)
+    res.phenotyping_bag, res.n_images = bag, ph.n_images
+    res.files.append(bag)
