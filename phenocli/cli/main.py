@@ -48,6 +48,8 @@ def _register() -> None:
     from phenocli.cli import detect_cmd, eval_detect_cmd, graph_cmd  # issue 3: perception
     for mod3 in (detect_cmd, eval_detect_cmd, graph_cmd):
         mod3.register(app, eval_app)
+    from phenocli.cli import traverse_cmd  # issue 4: traversability and planning
+    traverse_cmd.register(app, eval_app)
 
 
 _register()
