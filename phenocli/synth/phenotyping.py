@@ -11,6 +11,7 @@ between plants. The bag holds ``/camera/image_raw/compressed`` (JPEG), ``/camera
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,8 @@ class PhenoRoute:
     windows: list[dict[str, int]]  # {"instance", "start_ns", "stop_ns"}
     plants: list[int]
     source: str  # "plan" | "scripted"
+    pose_at: Callable[[npt.NDArray[np.int64]], F64] | None = None
+    """True T_map_base at any stamps (the continuous route, not the odometry samples)."""
 
 
 def T_base_camera(params: PhenoParams, scene: Scene) -> tuple[F64, F64]:
@@ -244,9 +247,19 @@ def plan_phenotyping(scene: Scene, params: PhenoParams) -> PhenoRoute:
         for pid, a, b in ranges:
             inst[(t >= ts[a]) & (t <= ts[b])] = pid
         source = "scripted"
-    T_map = T_map_local[None] @ _pose_on_terrain(scene, uv, yaw)
     stamps = T0_PHENO_NS + np.round(t * 1e9).astype(np.int64)
-    return PhenoRoute(stamps, T_map, _windows_from_flags(stamps, inst), plants, source)
+    key_t, key_uv, key_yaw = t, uv, yaw
+    if source == "scripted":  # the dense path itself, finer than the odometry samples
+        key_t, key_uv = ts, path
+        tang_k = np.gradient(path, axis=0)
+        key_yaw = np.unwrap(np.arctan2(tang_k[:, 1], tang_k[:, 0]))
+
+    def pose_at(stamps_ns: npt.NDArray[np.int64]) -> F64:
+        tt = (np.asarray(stamps_ns, dtype=np.int64) - T0_PHENO_NS).astype(np.float64) * 1e-9
+        q_uv = np.column_stack([np.interp(tt, key_t, key_uv[:, 0]), np.interp(tt, key_t, key_uv[:, 1])])
+        return T_map_local[None] @ _pose_on_terrain(scene, q_uv, np.interp(tt, key_t, key_yaw))
+
+    return PhenoRoute(stamps, pose_at(stamps), _windows_from_flags(stamps, inst), plants, source, pose_at)
 
 
 @dataclass
@@ -270,12 +283,12 @@ def write_phenotyping_bag(path: Path, fmt: BagFormat, scene: Scene, route: Pheno
     renderer = CameraRenderer(scene)
     T_bl, T_lo = T_base_camera(params, scene)
     T_base_opt = T_bl @ T_lo
-    truth = Trajectory(route.stamps_ns, route.T_map_base)
     # images between odometry samples (7 ms after), so the pose must be interpolated
     span = int(route.stamps_ns[-1] - route.stamps_ns[0])
     step = round(1e9 / cam.rate_hz)
     img_stamps = route.stamps_ns[0] + 7_000_000 + np.arange(0, span - 7_000_000, step, dtype=np.int64)
-    T_map_cam = truth.interpolate(img_stamps) @ T_base_opt
+    pose_at = route.pose_at or Trajectory(route.stamps_ns, route.T_map_base).interpolate
+    T_map_cam = pose_at(img_stamps) @ T_base_opt
     blurred = rng.random(len(img_stamps)) < cam.blur_fraction
     shakes = [renderer.shake_for(cam, rng) for _ in range(len(img_stamps))]
     T_local_map = invert(scene.T_map_local())
