@@ -4,10 +4,10 @@
 from __future__ import annotations
 
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
-import tomllib
 import typer
 
 from phenocli import __version__
@@ -50,6 +50,9 @@ def _register() -> None:
         mod3.register(app, eval_app)
     from phenocli.cli import traverse_cmd  # issue 4: traversability and planning
     traverse_cmd.register(app, eval_app)
+    from phenocli.cli import eval_mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
+    for mod7 in (eval_mesh_cmd, scene_cmd):
+        mod7.register(app, eval_app)
 
 
 _register()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,12 +11,12 @@ import typer
 from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
 
 
-class SceneKind(str, Enum):
+class SceneKind(StrEnum):
     orchard = "orchard"
     greenhouse = "greenhouse"
 
 
-class Format(str, Enum):
+class Format(StrEnum):
     rosbag1 = "rosbag1"
     mcap = "mcap"
     sqlite3 = "sqlite3"

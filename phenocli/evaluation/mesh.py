@@ -1,0 +1,131 @@
+"""Mesh accuracy against a ground-truth mesh: Chamfer distance, F-score, and trait errors."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["chamfer_fscore", "evaluate_mesh_files", "point_to_mesh", "sample_surface", "trait_errors"]
+
+F64 = npt.NDArray[np.float64]
+
+
+def sample_surface(v: F64, f: npt.NDArray[np.int64], n: int, seed: int = 0) -> F64:
+    """``n`` points uniformly distributed over the surface (area-weighted)."""
+    rng = np.random.default_rng(seed)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    k = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w0, w1, w2 = 1 - s, s * (1 - r2), s * r2
+    return w0[:, None] * tri[k, 0] + w1[:, None] * tri[k, 1] + w2[:, None] * tri[k, 2]
+
+
+def point_to_mesh(points: F64, v: F64, f: npt.NDArray[np.int64]) -> F64:
+    """Unsigned distance of each point to the surface of the mesh (open3d, exact)."""
+    import open3d as o3d
+
+    origin = v.min(axis=0)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor((v - origin).astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    return rc.compute_distance(o3d.core.Tensor((points - origin).astype(np.float32))).numpy().astype(np.float64)
+
+
+def chamfer_fscore(pred: F64, truth: F64, threshold: float, d_pt: F64 | None = None,
+                   d_tp: F64 | None = None) -> dict[str, float]:
+    """Symmetric Chamfer distance (mean of both directions' mean nearest distance), and
+    precision, recall, F-score of points within ``threshold`` metres.
+
+    ``d_pt`` / ``d_tp`` may be given (point-to-surface distances) instead of point-to-point."""
+    from scipy.spatial import cKDTree
+
+    if d_pt is None:
+        d_pt = cKDTree(truth).query(pred, workers=-1)[0]
+    if d_tp is None:
+        d_tp = cKDTree(pred).query(truth, workers=-1)[0]
+    prec = float((d_pt <= threshold).mean())
+    rec = float((d_tp <= threshold).mean())
+    f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
+    return {"chamfer_m": float(0.5 * (d_pt.mean() + d_tp.mean())), "accuracy_m": float(d_pt.mean()),
+            "completeness_m": float(d_tp.mean()), "precision": prec, "recall": rec, "fscore": f,
+            "threshold_m": threshold}
+
+
+def trait_errors(pred: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+    """Absolute and relative error of each trait present in both."""
+    out: dict[str, float] = {}
+    for k, tv in truth.items():
+        pv = pred.get(k)
+        if isinstance(tv, (int, float)) and isinstance(pv, (int, float)) and not isinstance(tv, bool):
+            out[f"{k}_error"] = float(pv - tv)
+            if tv:
+                out[f"{k}_rel_error"] = float((pv - tv) / tv)
+    return out
+
+
+def _load(path: Any) -> tuple[F64, npt.NDArray[np.int64]]:
+    from pathlib import Path
+
+    import trimesh
+
+    from phenocli.errors import InputError
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "mesh.obj"
+    if not p.is_file():
+        raise InputError("no such mesh", p)
+    try:
+        m = trimesh.load(p, force="mesh", process=False)
+    except Exception as exc:
+        raise InputError(f"cannot read mesh: {exc}", p) from exc
+    if len(m.faces) == 0:
+        raise InputError("the mesh has no faces", p)
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
+def evaluate_mesh_files(mesh: Any, truth: Any, plant: int | None, threshold: float, n_points: int,
+                        seed: int = 0) -> dict[str, Any]:
+    """Metrics of a mesh (file or mesh folder) against a truth mesh or a synthetic farm's plant."""
+    from pathlib import Path
+
+    from phenocli.errors import InputError
+    from phenocli.io.meshfolder import read_traits
+    from phenocli.io.truth import read_truth
+    from phenocli.meshing.traits import plant_traits
+
+    v, f = _load(mesh)
+    t = Path(truth)
+    ground: float | None = None
+    out: dict[str, Any] = {"mesh": str(mesh)}
+    if t.suffix.lower() in {".ply", ".obj", ".glb", ".stl"}:
+        tv, tf = _load(t)
+        out["truth"] = str(t)
+    else:
+        tr = read_truth(t)
+        plants = tr.plants.by_id()
+        if plant is None:
+            c = v[:, :2].mean(axis=0)
+            plant = min(plants, key=lambda k: float(np.hypot(*(np.asarray(plants[k].center[:2]) - c))))
+        if plant not in plants:
+            raise InputError(f"no plant {plant} in the truth (ids {min(plants)}..{max(plants)})", t)
+        tv, tf = _load(tr.mesh_path(plant))
+        ground = plants[plant].center[2]
+        out["truth"] = str(tr.mesh_path(plant))
+        out["plant"] = plant
+    pred_pts = sample_surface(v, f, n_points, seed)
+    truth_pts = sample_surface(tv, tf, n_points, seed + 1)
+    # surface samples of each mesh against the other mesh's surface: no sampling noise in the target
+    out.update(chamfer_fscore(pred_pts, truth_pts, threshold, point_to_mesh(pred_pts, tv, tf),
+                              point_to_mesh(truth_pts, v, f)))
+    truth_traits = plant_traits(tv, tf, ground)
+    mdir = Path(mesh) if Path(mesh).is_dir() else Path(mesh).parent
+    pred_traits = read_traits(mdir) if (mdir / "traits.json").is_file() else plant_traits(v, f, ground)
+    out["chamfer_rel_height"] = out["chamfer_m"] / max(truth_traits["height_m"], 1e-9)
+    out["traits"] = {k: pred_traits.get(k) for k in truth_traits}
+    out["truth_traits"] = truth_traits
+    out["trait_errors"] = trait_errors(pred_traits, truth_traits)
+    return out

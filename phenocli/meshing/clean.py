@@ -1,0 +1,70 @@
+"""Floater removal and decimation of an extracted mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["decimate", "keep_large_components", "keep_visible", "remove_unreferenced"]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+
+def remove_unreferenced(v: F64, f: I64) -> tuple[F64, I64]:
+    used = np.unique(f)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02) -> tuple[F64, I64]:
+    """Drop connected components with less than ``min_fraction`` of the largest one's area."""
+    import trimesh
+
+    if len(f) == 0:
+        return v, f
+    labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(f), node_count=len(f))
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    comp_area = np.bincount(labels, area)
+    keep = comp_area[labels] >= min_fraction * comp_area.max()
+    return remove_unreferenced(v, f[keep])
+
+
+def keep_visible(v: F64, f: I64, camera_centers: F64, max_cameras: int = 24) -> tuple[F64, I64]:
+    """Drop faces that no camera sees (line of sight from a camera centre to the face centre).
+
+    Floaters inside the plant or under the ground, which no training view constrained, go."""
+    import open3d as o3d
+
+    if len(f) == 0 or len(camera_centers) == 0:
+        return v, f
+    cams = camera_centers[np.linspace(0, len(camera_centers) - 1, min(max_cameras, len(camera_centers))).astype(int)]
+    origin = v.mean(axis=0)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor((v - origin).astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    cent = v[f].mean(axis=1) - origin
+    seen = np.zeros(len(f), bool)
+    for c in cams - origin:
+        d = cent - c
+        dist = np.linalg.norm(d, axis=1)
+        rays = np.hstack([np.broadcast_to(c, d.shape), d / dist[:, None]]).astype(np.float32)
+        hit = rc.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+        seen |= hit == np.arange(len(f))
+    return remove_unreferenced(v, f[seen])
+
+
+def decimate(v: F64, f: I64, max_faces: int) -> tuple[F64, I64]:
+    """Quadric decimation (open3d) down to ``max_faces``."""
+    if len(f) <= max_faces:
+        return v, f
+    import open3d as o3d
+
+    origin = v.mean(axis=0)
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v - origin),
+                                  o3d.utility.Vector3iVector(f.astype(np.int32)))
+    m = m.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
+    m.remove_degenerate_triangles()
+    m.remove_unreferenced_vertices()
+    return np.asarray(m.vertices) + origin, np.asarray(m.triangles, dtype=np.int64)

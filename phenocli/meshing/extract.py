@@ -1,0 +1,80 @@
+"""Density on a grid over the region of interest, in chunks, then marching cubes (scikit-image)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import RunError
+from phenocli.meshing.field import RadianceField
+
+__all__ = ["DensityGrid", "auto_threshold", "marching_cubes", "sample_grid"]
+
+
+@dataclass
+class DensityGrid:
+    sigma: npt.NDArray[np.float32]  # (nx, ny, nz)
+    lo: npt.NDArray[np.float64]
+    hi: npt.NDArray[np.float64]
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def spacing(self) -> npt.NDArray[np.float64]:
+        return (self.hi - self.lo) / (np.array(self.sigma.shape) - 1)
+
+
+def sample_grid(f: RadianceField, lo: npt.ArrayLike, hi: npt.ArrayLike, resolution: int,
+                chunk: int = 1 << 18) -> DensityGrid:
+    """σ at the nodes of a grid with ``resolution`` nodes along the longest side of the box."""
+    lo_, hi_ = np.asarray(lo, float), np.asarray(hi, float)
+    ext = hi_ - lo_
+    if np.any(ext <= 0):
+        raise RunError(f"empty region of interest {lo_.tolist()}..{hi_.tolist()}")
+    step = ext.max() / (resolution - 1)
+    n = np.maximum(np.round(ext / step).astype(int) + 1, 2)
+    hi_ = lo_ + (n - 1) * step
+    t0 = time.perf_counter()
+    axes = [lo_[a] + step * np.arange(n[a]) for a in range(3)]
+    out = np.empty(int(np.prod(n)), np.float32)
+    # one z-column slab at a time keeps memory bounded
+    yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), axis=-1).reshape(-1, 2)
+    per_x = len(yz)
+    xs_per_chunk = max(1, chunk // per_x)
+    for i0 in range(0, n[0], xs_per_chunk):
+        xs = axes[0][i0:i0 + xs_per_chunk]
+        pts = np.empty((len(xs) * per_x, 3))
+        pts[:, 0] = np.repeat(xs, per_x)
+        pts[:, 1:] = np.tile(yz, (len(xs), 1))
+        out[i0 * per_x:(i0 + len(xs)) * per_x] = f.density(pts)
+    grid = DensityGrid(out.reshape(n), lo_, hi_)
+    grid.timings["grid_query"] = time.perf_counter() - t0
+    return grid
+
+
+def auto_threshold(grid: DensityGrid) -> float:
+    """σ threshold between empty space and matter: Otsu's split of log σ over occupied-ish nodes.
+
+    NeRF densities span orders of magnitude, so the split is taken in log space."""
+    s = grid.sigma[grid.sigma > 1e-3]
+    if s.size < 100:
+        raise RunError("the region holds no surface (density is empty everywhere)")
+    from skimage.filters import threshold_otsu
+
+    return float(np.exp(threshold_otsu(np.log(s))))
+
+
+def marching_cubes(grid: DensityGrid, level: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Vertices (n, 3) in world coordinates and faces (m, 3), oriented outward."""
+    from skimage.measure import marching_cubes as mc
+
+    t0 = time.perf_counter()
+    if not (grid.sigma.min() < level < grid.sigma.max()):
+        raise RunError(f"the density threshold {level:g} gives no surface "
+                       f"(density in the region spans {grid.sigma.min():.3g}..{grid.sigma.max():.3g})")
+    v, f, _n, _ = mc(grid.sigma, level=level, spacing=tuple(grid.spacing), allow_degenerate=False)
+    grid.timings["marching_cubes"] = time.perf_counter() - t0
+    # skimage orients faces towards increasing values (inside); flip to point outward
+    return v + grid.lo, f[:, ::-1].astype(np.int64)
