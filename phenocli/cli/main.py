@@ -50,6 +50,9 @@ def _register() -> None:
         mod3.register(app, eval_app)
     from phenocli.cli import traverse_cmd  # issue 4: traversability and planning
     traverse_cmd.register(app, eval_app)
+    from phenocli.cli import eval_pose_cmd, extract_frames_cmd, pose_cmd  # issue 5: frames and poses
+    for mod5 in (extract_frames_cmd, pose_cmd, eval_pose_cmd):
+        mod5.register(app, eval_app)
     from phenocli.cli import eval_mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
     for mod7 in (eval_mesh_cmd, scene_cmd):
         mod7.register(app, eval_app)

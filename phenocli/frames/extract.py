@@ -379,8 +379,8 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
                               stats={k2: v for k2, v in info_cut.items() if k2 not in ("start_ns", "stop_ns")})
                 write_frames(tmp / _dir_name(cut.instance) / "frames.json", fs)
         rep.seconds_writing = time.perf_counter() - t_w
-        for c in rep.cuts.values():
-            c.pop("_rel", None)
+        for cut_info in rep.cuts.values():
+            cut_info.pop("_rel", None)
     return rep
 
 

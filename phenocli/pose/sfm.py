@@ -135,7 +135,7 @@ def run_sfm(image_dir: Path, names: list[str], work: Path, intrinsics: Intrinsic
     poses: dict[str, F64] = {}
     for img in rec.images.values():
         if img.has_pose:
-            poses[str(img.name)] = np.linalg.inv(_T(img.cam_from_world()))
+            poses[str(img.name)] = np.asarray(np.linalg.inv(_T(img.cam_from_world())), dtype=np.float64)
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()], dtype=np.uint8).reshape(-1, 3)
     return SfmResult(poses, k, model, pts, cols, float(rec.compute_mean_reprojection_error()), secs)

@@ -160,6 +160,9 @@ class CameraRenderer:
                 col = np.broadcast_to(c0, (int(sel.sum()), 3)).copy()
             fine = value_noise(p[sel], 90.0, seed=7)
             col *= (1 - contrast / 2) + contrast * (0.6 * n1 + 0.4 * fine)[:, None]
+            if m == "leaf":  # leaf clusters with dark gaps between them: texture SfM can match
+                cells = value_noise(p[sel], 38.0, seed=11)
+                col *= (0.45 + 0.55 * np.clip((cells - 0.35) * 4.0, 0, 1))[:, None]
             base[sel] = col
         base *= self.tint[gh]
         lam = np.clip(nh @ self.sun, 0, 1)
