@@ -1,0 +1,194 @@
+"""Local trajectory generation (paper III-B-2): RRT through viewpoints, CHOMP, B-spline, speed.
+
+- ``viewpoints`` / ``rrt_connect``: the sampling path between two nodes of one instance runs
+  through preset sample positions (moved into free space, dropped when none is free), joined by
+  RRT where the straight line is blocked.
+- ``chomp``: functional-gradient descent on α_s f_s + α_c f_c + α_o f_o (equations (2)-(8)):
+  f_s the squared velocity (gradient -Φ''), f_c the obstacle cost c weighted by speed (gradient
+  ||Φ'|| [(I - Φ̂'Φ̂'ᵀ) ∇c - c κ]), f_o the distance to the desired view positions Φ_d (gradient
+  Φ - Φ_d); the nodes of the global path (the end states of each piece) stay fixed.
+- ``bspline``: a cubic smoothing B-spline of the result, resampled uniformly in arc length.
+- ``speed_profile``: v_sample while sampling, v_transit otherwise, v ≤ sqrt(a_lat κ⁻¹), and
+  forward/backward passes that keep |a| ≤ a_max, starting and stopping at rest.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.planning.occupancy import PlanningGrid, RobotParams
+
+__all__ = ["bspline", "chomp", "curvature", "resample", "rrt_connect", "speed_profile", "viewpoints"]
+
+F64 = npt.NDArray[np.float64]
+
+
+def viewpoints(pg: PlanningGrid, a: F64, b: F64, spacing: float, lateral: F64,
+               away: float, reach: float = 0.4) -> F64:
+    """Preset sample positions every ``spacing`` from a to b (ends included), each moved along
+    ``lateral`` into free space (first away from the plant); those never free are dropped."""
+    n = max(2, math.ceil(float(np.linalg.norm(b - a)) / spacing) + 1)
+    f = np.linspace(0.0, 1.0, n)
+    pts = a + f[:, None] * (b - a)
+    steps = np.arange(0.0, reach + 1e-9, pg.res / 2)
+    offs = np.concatenate([[0.0], np.ravel(np.column_stack([steps[1:], -steps[1:] / 2]))])
+    cand = pts[:, None, :] + (away * offs)[None, :, None] * lateral[None, None, :]
+    ok = pg.is_free(cand.reshape(-1, 2)).reshape(n, len(offs))
+    keep = ok.any(axis=1)
+    keep[0] = keep[-1] = True  # the nodes themselves were placed in free space already
+    first = ok.argmax(axis=1)
+    out = cand[np.arange(n), first]
+    out[0], out[-1] = a, b
+    return np.asarray(out[keep])
+
+
+def rrt_connect(pg: PlanningGrid, a: F64, b: F64, rng: np.random.Generator, step: float = 0.3,
+                iters: int = 3000, goal_bias: float = 0.2, pad: float = 1.5) -> F64 | None:
+    """An RRT from a to b in the box around them grown by ``pad``; the straight line when free."""
+    if pg.segments_free(a, b)[0]:
+        return np.vstack([a, b])
+    lo = np.minimum(a, b) - pad
+    hi = np.maximum(a, b) + pad
+    nodes = [a]
+    parent = [-1]
+    arr = np.empty((iters + 1, 2))
+    arr[0] = a
+    for _ in range(iters):
+        q = b if rng.random() < goal_bias else rng.uniform(lo, hi)
+        d = np.linalg.norm(arr[:len(nodes)] - q, axis=1)
+        j = int(np.argmin(d))
+        near = arr[j]
+        dist = float(d[j])
+        new = q if dist <= step else near + (q - near) * (step / dist)
+        if not pg.segments_free(near, new)[0]:
+            continue
+        nodes.append(new)
+        parent.append(j)
+        arr[len(nodes) - 1] = new
+        if float(np.linalg.norm(new - b)) <= step and pg.segments_free(new, b)[0]:
+            out = [b, new]
+            k = j
+            while k >= 0:
+                out.append(nodes[k])
+                k = parent[k]
+            return pg.shortcut(np.array(out[::-1]))
+    return None
+
+
+def resample(poly: F64, ds: float, keep: npt.NDArray[np.bool_] | None = None) -> tuple[F64, npt.NDArray[np.intp]]:
+    """Points every ~ds along a polyline; every vertex flagged in ``keep`` is kept exactly.
+    Returns the points and, for each, the index of the polyline segment it lies on."""
+    poly = np.asarray(poly, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    n = np.maximum(1, np.ceil(seg / ds).astype(int))
+    idx = np.repeat(np.arange(len(seg)), n)
+    start = np.repeat(np.cumsum(n) - n, n)
+    f = (np.arange(int(n.sum())) - start) / np.repeat(n, n)
+    pts = poly[idx] + f[:, None] * (poly[idx + 1] - poly[idx])
+    pts = np.vstack([pts, poly[-1:]])
+    idx = np.concatenate([idx, [len(seg) - 1]])
+    good = np.ones(len(pts), bool)
+    good[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
+    return pts[good], idx[good]
+
+
+def _obstacle_cost(d: F64, eps: float) -> tuple[F64, F64]:
+    """CHOMP's c(d) and dc/dd for the clearance d beyond the robot's radius."""
+    c = np.where(d < 0, -d + eps / 2, np.where(d < eps, (d - eps) ** 2 / (2 * eps), 0.0))
+    dc = np.where(d < 0, -1.0, np.where(d < eps, (d - eps) / eps, 0.0))
+    return c, dc
+
+
+def chomp(pg: PlanningGrid, Q: F64, fixed: npt.NDArray[np.bool_], desired: F64 | None = None,
+          w_desired: F64 | None = None, alpha_s: float = 1.0, alpha_c: float = 2.0, alpha_o: float = 0.5,
+          eps: float = 0.3, lr: float = 0.2, iters: int = 200) -> F64:
+    """Optimise the points Q (n, 2), spaced about evenly, with ``fixed`` points held.
+
+    desired : (n, 2) Φ_d, the view positions; w_desired (n,) where the f_o term applies.
+    """
+    Q = np.asarray(Q, dtype=np.float64).copy()
+    n = len(Q)
+    if n < 3:
+        return Q
+    free = ~np.asarray(fixed, dtype=bool)
+    free[0] = free[-1] = False
+    r = pg.robot.radius
+    wd = np.zeros(n) if w_desired is None else np.asarray(w_desired, dtype=np.float64)
+    Pd = Q.copy() if desired is None else np.asarray(desired, dtype=np.float64)
+    for _ in range(iters):
+        d1 = np.gradient(Q, axis=0)  # Φ' per sample
+        d2 = np.zeros_like(Q)
+        d2[1:-1] = Q[2:] - 2 * Q[1:-1] + Q[:-2]  # Φ''
+        speed = np.linalg.norm(d1, axis=1) + 1e-9
+        t_hat = d1 / speed[:, None]
+        g_s = -d2  # (5): -Φ''
+        dist = pg.distance(Q) - r
+        c, dc = _obstacle_cost(dist, eps)
+        grad_c = dc[:, None] * pg.distance_gradient(Q)  # ∇c = c'(d) ∇d
+        proj = grad_c - (grad_c * t_hat).sum(axis=1, keepdims=True) * t_hat  # (I - Φ̂'Φ̂'ᵀ) ∇c
+        kappa = d2 - (d2 * t_hat).sum(axis=1, keepdims=True) * t_hat
+        kappa /= (speed**2)[:, None]  # (8): curvature vector
+        g_c = speed[:, None] * (proj - c[:, None] * kappa)  # (6)
+        g_o = wd[:, None] * (Q - Pd)  # (7)
+        g = alpha_s * g_s + alpha_c * g_c + alpha_o * g_o
+        step = np.clip(lr * g, -0.05, 0.05)  # at most 5 cm a step: stable near obstacles
+        Q[free] -= step[free]
+    return Q
+
+
+def bspline(Q: F64, ds: float, smooth: float = 0.002, fixed: F64 | None = None) -> F64:
+    """A cubic smoothing B-spline through Q (n, 2), evaluated every ~ds in arc length."""
+    from scipy.interpolate import splev, splprep
+
+    Q = np.asarray(Q, dtype=np.float64)
+    if len(Q) < 4:
+        return resample(Q, ds)[0]
+    seg = np.linalg.norm(np.diff(Q, axis=0), axis=1)
+    u = np.concatenate([[0.0], np.cumsum(seg)])
+    w = np.ones(len(Q))
+    w[0] = w[-1] = 100.0  # the end states stay where they are
+    tck, _ = splprep([Q[:, 0], Q[:, 1]], u=u, w=w, s=smooth * len(Q), k=3)
+    dense = np.linspace(0.0, u[-1], max(8, int(u[-1] / (ds / 4)) + 1))
+    x, y = splev(dense, tck)
+    return resample(np.column_stack([x, y]), ds)[0]
+
+
+def curvature(P: F64) -> F64:
+    """(n,) unsigned curvature of a polyline (1/m) from the circle through each point triple."""
+    P = np.asarray(P, dtype=np.float64)
+    k = np.zeros(len(P))
+    if len(P) < 3:
+        return k
+    a, b, c = P[:-2], P[1:-1], P[2:]
+    ab = np.linalg.norm(b - a, axis=1)
+    bc = np.linalg.norm(c - b, axis=1)
+    ca = np.linalg.norm(a - c, axis=1)
+    cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k[1:-1] = np.where(ab * bc * ca > 1e-12, 2 * np.abs(cross) / (ab * bc * ca), 0.0)
+    return k
+
+
+def speed_profile(P: F64, v_max: F64, robot: RobotParams) -> tuple[F64, F64]:
+    """Speeds (n,) along the points P and their times (n,) in seconds.
+
+    v_max : (n,) the mode's limit at each point (v_sample or v_transit)
+    """
+    s = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    k = curvature(P)
+    with np.errstate(divide="ignore"):
+        v_lat = np.where(k > 1e-6, np.sqrt(robot.a_lat / np.maximum(k, 1e-6)), np.inf)
+    v = np.minimum(v_max, v_lat)
+    v[0] = v[-1] = 0.0
+    # a window: the slower of two neighbouring limits holds on the segment between them
+    v[1:] = np.minimum(v[1:], np.minimum(v_max[:-1], v_max[1:]))
+    for i in range(1, len(v)):  # accelerate
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * robot.a_max * s[i - 1]))
+    for i in range(len(v) - 2, -1, -1):  # brake
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * robot.a_max * s[i]))
+    vm = (v[1:] + v[:-1]) / 2
+    dt = np.where(vm > 1e-9, s / np.maximum(vm, 1e-9), 0.0)
+    return v, np.concatenate([[0.0], np.cumsum(dt)])

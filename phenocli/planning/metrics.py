@@ -1,0 +1,110 @@
+"""Measures of a trajectory: aisles, turn-rounds inside them, clearance, curvature, coverage."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.io.graph import GraphMap
+
+__all__ = ["aisle_of", "coverage", "trajectory_stats", "turn_rounds"]
+
+F64 = npt.NDArray[np.float64]
+
+
+def aisle_of(gm: GraphMap, xy: F64) -> npt.NDArray[np.int64]:
+    """(n,) index of the aisle each point is in (-1: headland or outside the rows).
+
+    Aisles are the strips between neighbouring row lines and one half spacing beyond the outer
+    rows, along the span of the rows' corner nodes.
+    """
+    theta = float(gm.meta.get("direction", 0.0))
+    u = np.array([math.cos(theta), math.sin(theta)])
+    nrm = np.array([-u[1], u[0]])
+    offs = np.array(sorted(float(r["offset"]) for r in gm.rows))
+    G = gm.graph
+    cxy = np.array([d["xy"] for _, d in G.nodes(data=True) if d["kind"] == "corner"]).reshape(-1, 2)
+    if len(offs) == 0 or len(cxy) == 0:
+        return np.full(len(xy), -1, dtype=np.int64)
+    t_lo, t_hi = float((cxy @ u).min()), float((cxy @ u).max())
+    half = float(np.median(np.diff(offs))) / 2 if len(offs) > 1 else 1.0
+    edges = np.concatenate([[offs[0] - half], offs, [offs[-1] + half]])
+    t = xy @ u
+    lat = xy @ nrm
+    a = np.searchsorted(edges, lat) - 1
+    inside = (t >= t_lo) & (t <= t_hi) & (a >= 0) & (a < len(edges) - 1)
+    return np.where(inside, a, -1).astype(np.int64)
+
+
+def turn_rounds(gm: GraphMap, xy: F64, min_run: float = 0.3) -> int:
+    """Heading reversals along the rows while staying inside one aisle.
+
+    The motion along the row direction is split into runs of one sign (runs shorter than
+    ``min_run`` metres are noise); each change of sign within one continuous stay in an aisle
+    is a turn-round.
+    """
+    if len(xy) < 3:
+        return 0
+    theta = float(gm.meta.get("direction", 0.0))
+    u = np.array([math.cos(theta), math.sin(theta)])
+    aisle = aisle_of(gm, xy)
+    along = xy @ u
+    cut = np.flatnonzero(np.diff(aisle) != 0) + 1
+    count = 0
+    for run_a, run_p in zip(np.split(aisle, cut), np.split(along, cut), strict=True):
+        if run_a[0] < 0 or len(run_p) < 2:
+            continue
+        sign, hi, lo = 0, run_p[0], run_p[0]
+        for x in run_p:  # hysteresis: a reversal must run back at least min_run metres
+            hi, lo = max(hi, x), min(lo, x)
+            if sign >= 0 and hi - x > min_run:
+                count += sign == 1
+                sign, hi, lo = -1, x, x
+            elif sign <= 0 and x - lo > min_run:
+                count += sign == -1
+                sign, hi, lo = 1, x, x
+    return int(count)
+
+
+def coverage(gm: GraphMap, targets: list[int], xy: F64, instance: npt.NDArray[np.int64],
+             tol: float = 0.35) -> dict[int, int]:
+    """For each target, how many of its four corners the sampling part of the trajectory passes
+    within ``tol`` of (any direction)."""
+    G = gm.graph
+    out: dict[int, int] = {}
+    for t in targets:
+        pts = xy[instance == t]
+        corners: dict[tuple[str, int], list[float]] = {}
+        for _, d in G.nodes(data=True):
+            if d["kind"] == "corner" and int(d["instance"]) == t:
+                corners[(str(d.get("side")), int(d.get("corner", 0)))] = d["xy"]
+        c = np.array(list(corners.values()), dtype=np.float64).reshape(-1, 2)
+        if len(pts) == 0 or len(c) == 0:
+            out[t] = 0
+            continue
+        dmin = np.linalg.norm(pts[None, :, :] - c[:, None, :], axis=2).min(axis=1)
+        out[t] = int((dmin <= tol).sum())
+    return out
+
+
+def trajectory_stats(xy: F64, v: F64, t_s: F64, mode: npt.NDArray[np.str_], clearance: F64,
+                     kappa: F64, robot: Any) -> dict[str, Any]:
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    acc = np.diff(v) / np.maximum(np.diff(t_s), 1e-9) if len(v) > 1 else np.zeros(0)
+    samp = mode == "sample"
+    return {
+        "length_m": round(float(seg.sum()), 3),
+        "duration_s": round(float(t_s[-1]) if len(t_s) else 0.0, 3),
+        "sampling_length_m": round(float(seg[samp[1:] & samp[:-1]].sum()), 3),
+        "min_clearance_m": round(float(clearance.min()), 4) if len(clearance) else None,
+        "required_clearance_m": round(robot.radius, 4),
+        "max_curvature": round(float(kappa.max()), 4) if len(kappa) else 0.0,
+        "curvature_limit": round(1.0 / robot.min_turn_radius, 4),
+        "curvature_violations": int((kappa > 1.0 / robot.min_turn_radius + 1e-6).sum()),
+        "max_speed_sample": round(float(v[samp].max()), 4) if samp.any() else 0.0,
+        "max_speed_transit": round(float(v[~samp].max()), 4) if (~samp).any() else 0.0,
+        "max_abs_accel": round(float(np.abs(acc).max()), 4) if len(acc) else 0.0,
+    }

@@ -1,0 +1,328 @@
+"""The motion planner (paper III-B): global path on the graph map, then the local trajectory.
+
+``plan_route`` checks the inputs, runs Algorithms 1-2 (``global_path``), builds the initial path
+(A* between nodes of different instances, RRT through preset viewpoints between nodes of one
+instance), optimises it (CHOMP), interpolates it (B-spline), gives it a speed profile and
+measures it. ``plan_baseline`` visits the same targets greedily with plain A* on the grid.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import InputError, RunError
+from phenocli.io.graph import GraphMap
+from phenocli.io.grid import TraverseGrid
+from phenocli.log import get_logger
+from phenocli.planning import local
+from phenocli.planning.global_path import FeasibleGraph, build_feasible_graph, plan_global
+from phenocli.planning.metrics import coverage, trajectory_stats, turn_rounds
+from phenocli.planning.occupancy import PlanningGrid, RobotParams
+
+__all__ = ["PlanParams", "Route", "check_inputs", "plan_baseline", "plan_route"]
+
+F64 = npt.NDArray[np.float64]
+log = get_logger("plan")
+
+
+@dataclass
+class PlanParams:
+    robot: RobotParams = field(default_factory=RobotParams)
+    ds: float = 0.05
+    """Spacing of the output trajectory (m)."""
+    viewpoint_spacing: float = 0.25
+    snap: float = 0.5
+    """How far a node may be moved sideways into free space (m)."""
+    chomp_iters: int = 150
+    alpha_s: float = 1.0
+    alpha_c: float = 2.0
+    alpha_o: float = 0.5
+    risk_weight: float = 2.0
+    """A* edge cost: length x (1 + risk_weight x Υ)."""
+    seed: int = 0
+
+
+@dataclass
+class Route:
+    """A planned route: the global node path and the timed trajectory."""
+
+    targets: list[int]
+    global_path: list[str]
+    t_s: F64
+    xy: F64
+    yaw: F64
+    v: F64
+    mode: npt.NDArray[np.str_]
+    instance: npt.NDArray[np.int64]
+    viewpoints: F64
+    stats: dict[str, Any]
+    skipped: dict[int, str] = field(default_factory=dict)
+
+
+def check_inputs(gm: GraphMap, grid: TraverseGrid) -> list[str]:
+    """Refuse a graph and a grid of different maps; return warnings for a partial overlap."""
+    warnings: list[str] = []
+    if gm.frame != grid.frame:
+        raise InputError(f"the graph is in frame {gm.frame!r} and the grid in {grid.frame!r}: "
+                         "they are not of the same map")
+    xy = np.array([d["xy"] for _, d in gm.graph.nodes(data=True)], dtype=np.float64).reshape(-1, 2)
+    if len(xy) == 0:
+        raise InputError("the graph has no nodes")
+    ins = grid.inside(xy)
+    iy, ix = grid.cell_of(xy[ins])
+    known = np.zeros(len(xy), bool)
+    known[np.flatnonzero(ins)] = grid.known[iy, ix]
+    if known.mean() < 0.5:
+        raise InputError(f"only {known.sum()} of {len(xy)} graph nodes lie on observed cells of the grid "
+                         f"(grid x {grid.origin[0]:.1f}..{grid.origin[0] + grid.shape[1] * grid.resolution:.1f}, "
+                         f"y {grid.origin[1]:.1f}..{grid.origin[1] + grid.shape[0] * grid.resolution:.1f}; "
+                         f"graph x {xy[:, 0].min():.1f}..{xy[:, 0].max():.1f}, "
+                         f"y {xy[:, 1].min():.1f}..{xy[:, 1].max():.1f}): are they from the same map?")
+    if not known.all():
+        warnings.append(f"{(~known).sum()} of {len(xy)} graph nodes lie outside the grid's observed cells")
+    return warnings
+
+
+def _instances_of(gm: GraphMap) -> list[int]:
+    return sorted({int(d["instance"]) for _, d in gm.graph.nodes(data=True) if d["kind"] == "corner"})
+
+
+def _start_node(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid,
+                start: tuple[float, float, float] | None) -> tuple[int, F64 | None]:
+    """The node Γ starts at, and the A* lead-in from the start pose when one was given."""
+    if start is None:
+        first = gm.rows[0]["ends"][0] if gm.rows else fg.ids[0]
+        k = fg.index[first]
+        if not fg.feasible_node[k]:
+            ok = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
+            if not ok:
+                raise RunError("no access node of the graph is in free space for this robot")
+            k = ok[0]
+        return k, None
+    p = np.array(start[:2], dtype=np.float64)
+    if not pg.inside(p[None])[0]:
+        raise InputError(f"--start {p[0]:.2f},{p[1]:.2f} lies outside the grid")
+    if not pg.is_free(p[None])[0]:
+        d = float(pg.distance(p[None])[0])
+        raise InputError(f"--start {p[0]:.2f},{p[1]:.2f} is inside an obstacle or closer than "
+                         f"{pg.robot.radius:.2f} m to one (clearance {max(d, 0):.2f} m)")
+    cand = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
+    cand.sort(key=lambda j: float(np.linalg.norm(fg.xy[j] - p)))
+    for j in cand[:4]:
+        lead = pg.astar(p, fg.xy[j])
+        if lead is not None:
+            return j, lead
+    raise InputError(f"--start {p[0]:.2f},{p[1]:.2f}: no free path to an access node of the graph")
+
+
+def _lateral(gm: GraphMap) -> F64:
+    th = float(gm.meta.get("direction", 0.0))
+    return np.array([-math.sin(th), math.cos(th)])
+
+
+def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
+               start: tuple[float, float, float] | None = None, params: PlanParams | None = None,
+               pg: PlanningGrid | None = None) -> Route:
+    """Plan the route through ``targets`` (instance ids; None: every instance)."""
+    p = params or PlanParams()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    warnings = check_inputs(gm, grid)
+    known_ids = _instances_of(gm)
+    if targets is None:
+        targets = known_ids
+    bad = sorted(set(targets) - set(known_ids))
+    if bad:
+        raise InputError(f"targets {', '.join(map(str, bad))} are not instances of the graph "
+                         f"(it has {len(known_ids)}: {known_ids[0]}..{known_ids[-1]})" if known_ids
+                         else "the graph has no instances")
+    targets = list(dict.fromkeys(targets))
+    if not targets:
+        raise InputError("no targets")
+    pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
+    timings["grid_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    fg = build_feasible_graph(gm, pg, p.snap)
+    timings["feasibility_s"] = time.perf_counter() - t1
+    s_node, lead = _start_node(gm, fg, pg, start)
+    t2 = time.perf_counter()
+    gp = plan_global(gm, fg, targets, s_node)
+    timings["global_s"] = time.perf_counter() - t2
+    for t, why in gp.skipped.items():
+        log.warning(f"target {t} skipped: {why}")
+    if not gp.covered:
+        raise RunError("no target can be covered: " + "; ".join(f"{t}: {w}" for t, w in gp.skipped.items()))
+
+    # -- initial path: A* between instances, RRT through viewpoints within one --------------------
+    t3 = time.perf_counter()
+    rng = np.random.default_rng(p.seed)
+    lat = _lateral(gm)
+    pieces: list[F64] = []
+    piece_mode: list[str] = []
+    piece_inst: list[int] = []
+    desired: list[F64] = []
+    vps: list[F64] = []
+    if lead is not None:
+        pieces.append(lead)
+        piece_mode.append("transit")
+        piece_inst.append(-1)
+        desired.append(lead)
+    for a, b in zip(gp.path[:-1], gp.path[1:], strict=True):
+        pa, pb = fg.xy[a], fg.xy[b]
+        ka, kb = fg.corner_key[a], fg.corner_key[b]
+        if ka is not None and kb is not None and ka[0] == kb[0] and ka[1] == kb[1]:
+            away = 1.0 if ka[1] == "left" else -1.0
+            vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
+            vps.append(vp)
+            parts = [vp[:1]]
+            for q0, q1 in zip(vp[:-1], vp[1:], strict=True):
+                seg = local.rrt_connect(pg, q0, q1, rng)
+                if seg is None:
+                    raise RunError(f"RRT found no path between viewpoints of instance {ka[0]}")
+                parts.append(seg[1:])
+            poly = np.vstack(parts)
+            pieces.append(poly)
+            piece_mode.append("sample")
+            piece_inst.append(ka[0])
+            desired.append(poly)
+        else:
+            poly = fg.edges.get((a, b))
+            if poly is None:
+                poly = pg.astar(pa, pb)
+                if poly is None:
+                    raise RunError(f"A* found no path from {fg.ids[a]} to {fg.ids[b]}")
+            pieces.append(poly)
+            piece_mode.append("transit")
+            piece_inst.append(-1)
+            desired.append(poly)
+    timings["initial_s"] = time.perf_counter() - t3
+
+    # -- one array: resampled pieces, nodes fixed --------------------------------------------------
+    t4 = time.perf_counter()
+    step = 0.1
+    Qs, modes, insts, fixed, wdes = [], [], [], [], []
+    for k, poly in enumerate(pieces):
+        q, _ = local.resample(poly, step)
+        if k > 0:
+            q = q[1:]
+        Qs.append(q)
+        modes.append(np.full(len(q), piece_mode[k]))
+        insts.append(np.full(len(q), piece_inst[k]))
+        f = np.zeros(len(q), bool)
+        f[-1] = True  # the node at each piece's end: an end state, fixed
+        fixed.append(f)
+        wdes.append(np.full(len(q), 1.0 if piece_mode[k] == "sample" else 0.0))
+    Q = np.vstack(Qs)
+    mode_q = np.concatenate(modes)
+    inst_q = np.concatenate(insts)
+    fix = np.concatenate(fixed)
+    fix[0] = True
+    Qopt = local.chomp(pg, Q, fix, desired=Q.copy(), w_desired=np.concatenate(wdes), alpha_s=p.alpha_s,
+                       alpha_c=p.alpha_c, alpha_o=p.alpha_o, iters=p.chomp_iters)
+    timings["chomp_s"] = time.perf_counter() - t4
+    t5 = time.perf_counter()
+    P = local.bspline(Qopt, p.ds)
+    # modes and instances of the interpolated points: those of the nearest optimised point
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(Qopt).query(P)
+    mode_p = mode_q[j]
+    inst_p = inst_q[j]
+    v_max = np.where(mode_p == "sample", p.robot.v_sample, p.robot.v_transit)
+    v, t_s = local.speed_profile(P, v_max, p.robot)
+    d = np.gradient(P, axis=0)
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    kappa = local.curvature(P)
+    timings["bspline_speed_s"] = time.perf_counter() - t5
+    t6 = time.perf_counter()
+    from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
+
+    clearance = ObstacleIndex(obstacle_polygons(grid)).distance(P)
+    cov = coverage(gm, gp.covered, P, inst_p)
+    stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
+    stats.update({
+        "planner": "graph",
+        "targets": len(targets), "covered": len(gp.covered), "skipped": len(gp.skipped),
+        "fully_covered_by_trajectory": int(sum(1 for t in gp.covered if cov.get(t, 0) >= 4)),
+        "turn_rounds_in_aisles": turn_rounds(gm, P),
+        "rows_order": gp.order,
+        "nodes_moved_into_free_space": int((fg.snapped > 1e-9).sum() - (~np.isfinite(fg.snapped)).sum()),
+        "nodes_in_obstacles": int((~fg.feasible_node).sum()),
+        "edges_rejected": fg.rejected,
+        "warnings": warnings,
+    })
+    timings["measure_s"] = time.perf_counter() - t6
+    timings["total_s"] = time.perf_counter() - t0
+    stats["timings"] = {k: round(v_, 4) for k, v_ in timings.items()}
+    return Route(targets=targets, global_path=[fg.ids[k] for k in gp.path], t_s=t_s, xy=P, yaw=yaw, v=v,
+                 mode=mode_p, instance=inst_p, viewpoints=np.vstack(vps) if vps else np.zeros((0, 2)),
+                 stats=stats, skipped=gp.skipped)
+
+
+def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
+                  start: tuple[float, float, float] | None = None, params: PlanParams | None = None,
+                  pg: PlanningGrid | None = None) -> Route:
+    """The comparison planner: plain A* on the grid, no graph. From the start it goes to the
+    nearest (straight-line) unvisited corner of any target, A* each time, until all are seen."""
+    p = params or PlanParams()
+    t0 = time.perf_counter()
+    pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
+    fg = build_feasible_graph(gm, pg, p.snap)  # the same free view positions as the planner
+    s_node, lead = _start_node(gm, fg, pg, start)
+    pos = fg.xy[s_node] if start is None else np.array(start[:2], dtype=np.float64)
+    todo: dict[tuple[int, str, int], F64] = {}
+    for k, key in enumerate(fg.corner_key):
+        if key is not None and key[0] in targets and fg.feasible_node[k]:
+            todo.setdefault(key, fg.xy[k])
+    parts = [pos[None]]
+    inst_parts = [np.array([-1])]
+    mode_parts = [np.array(["transit"])]
+    prev: tuple[int, str, int] | None = None
+    unreachable = 0
+    while todo:
+        keys = list(todo)
+        c = np.array([todo[k] for k in keys])
+        order = np.argsort(np.linalg.norm(c - pos, axis=1))
+        for j in order:
+            path = pg.astar(pos, c[j])
+            if path is not None:
+                key = keys[int(j)]
+                q, _ = local.resample(path, 0.1)
+                parts.append(q[1:])
+                same_side = prev is not None and prev[:2] == key[:2]
+                inst_parts.append(np.full(len(q) - 1, key[0] if same_side else -1))
+                mode_parts.append(np.full(len(q) - 1, "sample" if same_side else "transit"))
+                prev = key
+                pos = c[j]
+                del todo[key]
+                break
+            unreachable += 1
+            del todo[keys[int(j)]]
+            break
+    P0 = np.vstack(parts)
+    P, _ = local.resample(P0, p.ds)
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(P0).query(P)
+    inst_p = np.concatenate(inst_parts)[j]
+    mode_p = np.concatenate(mode_parts)[j]
+    v_max = np.where(mode_p == "sample", p.robot.v_sample, p.robot.v_transit)
+    v, t_s = local.speed_profile(P, v_max, p.robot)
+    d = np.gradient(P, axis=0)
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    kappa = local.curvature(P)
+    from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
+
+    clearance = ObstacleIndex(obstacle_polygons(grid)).distance(P)
+    stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
+    stats.update({"planner": "astar-greedy", "targets": len(targets), "unreachable_corners": unreachable,
+                  "turn_rounds_in_aisles": turn_rounds(gm, P),
+                  "timings": {"total_s": round(time.perf_counter() - t0, 4)}})
+    return Route(targets=targets, global_path=[], t_s=t_s, xy=P, yaw=yaw, v=v, mode=mode_p, instance=inst_p,
+                 viewpoints=np.zeros((0, 2)), stats=stats)
