@@ -48,8 +48,9 @@ def _register() -> None:
     from phenocli.cli import detect_cmd, eval_detect_cmd, graph_cmd  # issue 3: perception
     for mod3 in (detect_cmd, eval_detect_cmd, graph_cmd):
         mod3.register(app, eval_app)
-    from phenocli.cli import traverse_cmd  # issue 4: traversability and planning
-    traverse_cmd.register(app, eval_app)
+    from phenocli.cli import plan_cmd, traverse_cmd  # issue 4: traversability and planning
+    for mod4 in (traverse_cmd, plan_cmd):
+        mod4.register(app, eval_app)
     from phenocli.cli import eval_pose_cmd, extract_frames_cmd, pose_cmd  # issue 5: frames and poses
     for mod5 in (extract_frames_cmd, pose_cmd, eval_pose_cmd):
         mod5.register(app, eval_app)

@@ -217,7 +217,7 @@ def plan_global(gm: GraphMap, fg: FeasibleGraph, targets: list[int], start: int)
         new: list[int] = []
         while v:
             cur = (path + new)[-1]
-            chain, t_i = find_nearest_and_feasible(cur, v)
+            chain, _t_i = find_nearest_and_feasible(cur, v)
             if chain is None:
                 break
             for k in chain[1:]:

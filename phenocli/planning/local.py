@@ -37,7 +37,7 @@ def viewpoints(pg: PlanningGrid, a: F64, b: F64, spacing: float, lateral: F64,
     offs = np.concatenate([[0.0], np.ravel(np.column_stack([steps[1:], -steps[1:] / 2]))])
     cand = pts[:, None, :] + (away * offs)[None, :, None] * lateral[None, None, :]
     ok = pg.is_free(cand.reshape(-1, 2)).reshape(n, len(offs))
-    keep = ok.any(axis=1)
+    keep = np.asarray(ok.any(axis=1), dtype=bool)
     keep[0] = keep[-1] = True  # the nodes themselves were placed in free space already
     first = ok.argmax(axis=1)
     out = cand[np.arange(n), first]
@@ -92,7 +92,41 @@ def resample(poly: F64, ds: float, keep: npt.NDArray[np.bool_] | None = None) ->
     idx = np.concatenate([idx, [len(seg) - 1]])
     good = np.ones(len(pts), bool)
     good[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
-    return pts[good], idx[good]
+    pts, idx = pts[good], idx[good]
+    if len(pts) > 2 and float(np.linalg.norm(pts[-1] - pts[-2])) < ds / 2:
+        pts = np.delete(pts, -2, axis=0)  # no sliver at the end: it would fake a sharp turn
+        idx = np.delete(idx, -2)
+    return pts, idx
+
+
+def uniform(poly: F64, ds: float) -> F64:
+    """Points exactly every ds in arc length along a polyline (ends kept)."""
+    poly = np.asarray(poly, dtype=np.float64)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+    if s[-1] <= ds:
+        return poly[[0, -1]]
+    st = np.linspace(0.0, s[-1], max(2, round(s[-1] / ds) + 1))
+    return np.column_stack([np.interp(st, s, poly[:, 0]), np.interp(st, s, poly[:, 1])])
+
+
+def remove_cusps(Q: F64, max_turn: float = math.radians(150), passes: int = 50) -> tuple[F64, npt.NDArray[np.intp]]:
+    """Drop the points where the polyline doubles back (a turn sharper than ``max_turn``), so
+    that pieces meeting head-on (a corner behind the previous one) do not make a reversal.
+    Returns the points and the indices kept."""
+    keep = np.arange(len(Q))
+    for _ in range(passes):
+        P = Q[keep]
+        if len(P) < 3:
+            break
+        a = P[1:-1] - P[:-2]
+        b = P[2:] - P[1:-1]
+        cosang = (a * b).sum(axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)
+        sharp = np.flatnonzero(cosang < math.cos(max_turn)) + 1
+        if len(sharp) == 0:
+            break
+        sharp = sharp[np.r_[True, np.diff(sharp) > 1]]  # not two neighbours in one pass
+        keep = np.delete(keep, sharp)
+    return Q[keep], keep
 
 
 def _obstacle_cost(d: F64, eps: float) -> tuple[F64, F64]:
@@ -153,7 +187,7 @@ def bspline(Q: F64, ds: float, smooth: float = 0.002, fixed: F64 | None = None) 
     tck, _ = splprep([Q[:, 0], Q[:, 1]], u=u, w=w, s=smooth * len(Q), k=3)
     dense = np.linspace(0.0, u[-1], max(8, int(u[-1] / (ds / 4)) + 1))
     x, y = splev(dense, tck)
-    return resample(np.column_stack([x, y]), ds)[0]
+    return uniform(np.column_stack([x, y]), ds)
 
 
 def curvature(P: F64) -> F64:

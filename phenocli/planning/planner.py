@@ -8,6 +8,7 @@ measures it. ``plan_baseline`` visits the same targets greedily with plain A* on
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -173,7 +174,7 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         piece_mode.append("transit")
         piece_inst.append(-1)
         desired.append(lead)
-    for a, b in zip(gp.path[:-1], gp.path[1:], strict=True):
+    for a, b in itertools.pairwise(gp.path):
         pa, pb = fg.xy[a], fg.xy[b]
         ka, kb = fg.corner_key[a], fg.corner_key[b]
         if ka is not None and kb is not None and ka[0] == kb[0] and ka[1] == kb[1]:
@@ -181,7 +182,7 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
             vps.append(vp)
             parts = [vp[:1]]
-            for q0, q1 in zip(vp[:-1], vp[1:], strict=True):
+            for q0, q1 in itertools.pairwise(vp):
                 seg = local.rrt_connect(pg, q0, q1, rng)
                 if seg is None:
                     raise RunError(f"RRT found no path between viewpoints of instance {ka[0]}")
@@ -192,11 +193,12 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             piece_inst.append(ka[0])
             desired.append(poly)
         else:
-            poly = fg.edges.get((a, b))
-            if poly is None:
-                poly = pg.astar(pa, pb)
-                if poly is None:
+            found = fg.edges.get((a, b))
+            if found is None:
+                found = pg.astar(pa, pb)
+                if found is None:
                     raise RunError(f"A* found no path from {fg.ids[a]} to {fg.ids[b]}")
+            poly = found
             pieces.append(poly)
             piece_mode.append("transit")
             piece_inst.append(-1)
@@ -214,15 +216,14 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         Qs.append(q)
         modes.append(np.full(len(q), piece_mode[k]))
         insts.append(np.full(len(q), piece_inst[k]))
-        f = np.zeros(len(q), bool)
-        f[-1] = True  # the node at each piece's end: an end state, fixed
-        fixed.append(f)
+        fixed.append(np.zeros(len(q), bool))
         wdes.append(np.full(len(q), 1.0 if piece_mode[k] == "sample" else 0.0))
     Q = np.vstack(Qs)
     mode_q = np.concatenate(modes)
     inst_q = np.concatenate(insts)
+    # the end states (start and goal) are fixed; view positions pull through f_o (Φ_d)
     fix = np.concatenate(fixed)
-    fix[0] = True
+    fix[0] = fix[-1] = True
     Qopt = local.chomp(pg, Q, fix, desired=Q.copy(), w_desired=np.concatenate(wdes), alpha_s=p.alpha_s,
                        alpha_c=p.alpha_c, alpha_o=p.alpha_o, iters=p.chomp_iters)
     timings["chomp_s"] = time.perf_counter() - t4
@@ -274,7 +275,7 @@ def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
     t0 = time.perf_counter()
     pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
     fg = build_feasible_graph(gm, pg, p.snap)  # the same free view positions as the planner
-    s_node, lead = _start_node(gm, fg, pg, start)
+    s_node, _ = _start_node(gm, fg, pg, start)  # checks the start pose like the planner does
     pos = fg.xy[s_node] if start is None else np.array(start[:2], dtype=np.float64)
     todo: dict[tuple[int, str, int], F64] = {}
     for k, key in enumerate(fg.corner_key):

@@ -113,6 +113,18 @@ class BagWriter:
                 translation=T["geometry_msgs/msg/Vector3"](x=p[0], y=p[1], z=p[2]),
                 rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
 
+    def path_msg(self, stamp_ns: int, frame: str, xy: npt.ArrayLike, yaw: npt.ArrayLike,
+                 stamps_ns: npt.ArrayLike | None = None) -> Any:
+        """nav_msgs/Path of planar poses: xy (n, 2), yaw (n,) radians, optional per-pose stamps."""
+        T = self.types
+        xy, yaw = np.asarray(xy, float).reshape(-1, 2), np.asarray(yaw, float).reshape(-1)
+        st = np.full(len(xy), stamp_ns, dtype=np.int64) if stamps_ns is None else np.asarray(stamps_ns)
+        poses = [T["geometry_msgs/msg/PoseStamped"](
+            header=self.header(int(st[k]), frame, k),
+            pose=self.pose_msg((0.0, 0.0, np.sin(yaw[k] / 2), np.cos(yaw[k] / 2)), (xy[k, 0], xy[k, 1], 0.0)))
+            for k in range(len(xy))]
+        return T["nav_msgs/msg/Path"](header=self.header(stamp_ns, frame), poses=poses)
+
     def tf_message(self, transforms: list[Any]) -> Any:
         return self.types["tf2_msgs/msg/TFMessage"](transforms=transforms)
 
