@@ -149,7 +149,7 @@ def chomp(pg: PlanningGrid, Q: F64, fixed: npt.NDArray[np.bool_], desired: F64 |
         return Q
     free = ~np.asarray(fixed, dtype=bool)
     free[0] = free[-1] = False
-    r = pg.robot.radius
+    r = pg.robot.radius + pg.res / 2
     wd = np.zeros(n) if w_desired is None else np.asarray(w_desired, dtype=np.float64)
     Pd = Q.copy() if desired is None else np.asarray(desired, dtype=np.float64)
     for _ in range(iters):
@@ -165,7 +165,7 @@ def chomp(pg: PlanningGrid, Q: F64, fixed: npt.NDArray[np.bool_], desired: F64 |
         proj = grad_c - (grad_c * t_hat).sum(axis=1, keepdims=True) * t_hat  # (I - Φ̂'Φ̂'ᵀ) ∇c
         kappa = d2 - (d2 * t_hat).sum(axis=1, keepdims=True) * t_hat
         kappa /= (speed**2)[:, None]  # (8): curvature vector
-        g_c = speed[:, None] * (proj - c[:, None] * kappa)  # (6)
+        g_c = speed[:, None] * (proj - c[:, None] * kappa)  # (6), ||Φ'|| per sample
         g_o = wd[:, None] * (Q - Pd)  # (7)
         g = alpha_s * g_s + alpha_c * g_c + alpha_o * g_o
         step = np.clip(lr * g, -0.05, 0.05)  # at most 5 cm a step: stable near obstacles

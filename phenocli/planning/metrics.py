@@ -69,19 +69,13 @@ def turn_rounds(gm: GraphMap, xy: F64, min_run: float = 0.3) -> int:
     return int(count)
 
 
-def coverage(gm: GraphMap, targets: list[int], xy: F64, instance: npt.NDArray[np.int64],
+def coverage(corners: dict[int, F64], xy: F64, sampling: npt.NDArray[np.bool_],
              tol: float = 0.35) -> dict[int, int]:
-    """For each target, how many of its four corners the sampling part of the trajectory passes
-    within ``tol`` of (any direction)."""
-    G = gm.graph
+    """For each target (id -> (4, 2) view positions of its corners), how many of them the
+    sampling part of the trajectory passes within ``tol`` of."""
+    pts = xy[sampling]
     out: dict[int, int] = {}
-    for t in targets:
-        pts = xy[instance == t]
-        corners: dict[tuple[str, int], list[float]] = {}
-        for _, d in G.nodes(data=True):
-            if d["kind"] == "corner" and int(d["instance"]) == t:
-                corners[(str(d.get("side")), int(d.get("corner", 0)))] = d["xy"]
-        c = np.array(list(corners.values()), dtype=np.float64).reshape(-1, 2)
+    for t, c in corners.items():
         if len(pts) == 0 or len(c) == 0:
             out[t] = 0
             continue

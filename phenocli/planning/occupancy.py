@@ -57,8 +57,11 @@ class PlanningGrid:
         # distance (m) from each cell centre to the nearest obstacle cell's edge
         edt = distance_transform_edt(~self.obstacle) if self.obstacle.any() else np.full(grid.shape, 1e6)
         self.dist = np.asarray(edt, dtype=np.float64) * self.res - self.res / 2
-        self.dist[self.obstacle] = -self.res / 2
-        self.free = self.dist >= robot.radius
+        if self.obstacle.any():  # signed: inside an obstacle, minus the distance to its edge
+            inner = np.asarray(distance_transform_edt(self.obstacle), dtype=np.float64) * self.res
+            self.dist[self.obstacle] = -(inner[self.obstacle] - self.res / 2)
+        # a little beyond the radius: the distance field is cell-centred, the polygons exact
+        self.free = self.dist >= robot.radius + self.res / 4
         self.cost = np.where(self.free, grid.cost, np.inf).astype(np.float64)
         self.risk_weight = risk_weight
         gy, gx = np.gradient(self.dist, self.res)

@@ -174,10 +174,21 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         piece_mode.append("transit")
         piece_inst.append(-1)
         desired.append(lead)
+    # a piece samples while the robot passes a target: between its two corners on one side
+    is_target = set(gp.covered)
+    open_t: list[int] = []
     for a, b in itertools.pairwise(gp.path):
         pa, pb = fg.xy[a], fg.xy[b]
-        ka, kb = fg.corner_key[a], fg.corner_key[b]
-        if ka is not None and kb is not None and ka[0] == kb[0] and ka[1] == kb[1]:
+        ka = fg.corner_key[a]
+        if ka is not None and ka[0] in is_target:
+            if ka[0] in open_t:
+                open_t.remove(ka[0])
+            else:
+                open_t.append(ka[0])
+        if fg.kind[a] == "access":
+            open_t.clear()
+        kb = fg.corner_key[b]
+        if open_t and ka is not None and kb is not None:
             away = 1.0 if ka[1] == "left" else -1.0
             vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
             vps.append(vp)
@@ -185,12 +196,12 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             for q0, q1 in itertools.pairwise(vp):
                 seg = local.rrt_connect(pg, q0, q1, rng)
                 if seg is None:
-                    raise RunError(f"RRT found no path between viewpoints of instance {ka[0]}")
+                    raise RunError(f"RRT found no path between viewpoints of instance {open_t[0]}")
                 parts.append(seg[1:])
             poly = np.vstack(parts)
             pieces.append(poly)
             piece_mode.append("sample")
-            piece_inst.append(ka[0])
+            piece_inst.append(open_t[0])
             desired.append(poly)
         else:
             found = fg.edges.get((a, b))
@@ -245,7 +256,11 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
     from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
 
     clearance = ObstacleIndex(obstacle_polygons(grid)).distance(P)
-    cov = coverage(gm, gp.covered, P, inst_p)
+    view: dict[int, dict[tuple[str, int], F64]] = {}
+    for k, key in enumerate(fg.corner_key):
+        if key is not None and key[0] in is_target:
+            view.setdefault(key[0], {})[key[1:]] = fg.xy[k]  # type: ignore[index]
+    cov = coverage({t: np.array(list(c.values())) for t, c in view.items()}, P, mode_p == "sample")
     stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
     stats.update({
         "planner": "graph",

@@ -1,0 +1,158 @@
+"""Planning: Algorithms 1-2 on a synthetic farm, trajectory properties, baseline, artefact, CLI, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phenocli.errors import InputError
+from phenocli.io.graph import write_graph
+from phenocli.io.grid import TraverseGrid, write_grid
+from phenocli.io.instances import Instance, InstanceSet
+from phenocli.io.plan import read_plan
+from phenocli.perception.graph import build_graph
+from phenocli.planning import PlanParams, plan_baseline, plan_route
+from phenocli.planning.local import chomp, curvature, speed_profile
+from phenocli.planning.occupancy import PlanningGrid, RobotParams
+from tests.conftest import run_pheno
+
+
+def farm(rows: int = 3, per_row: int = 5, spacing: float = 2.0, row_gap: float = 3.0, size: float = 0.8,
+         missing: tuple[int, ...] = ()) -> tuple[InstanceSet, TraverseGrid]:
+    """Plants on a grid (rows along x) and a grid whose only obstacles are the plants' boxes."""
+    inst = []
+    k = 0
+    for r in range(rows):
+        for s in range(per_row):
+            if k not in missing:
+                inst.append(Instance(k, (s * spacing, r * row_gap, 0.0), (size, size, 1.5), 0.0, 1.5))
+            k += 1
+    res = 0.1
+    x0, y0 = -6.0, -5.0
+    nx = int((per_row * spacing + 10) / res)
+    ny = int((rows * row_gap + 8) / res)
+    iy, ix = np.mgrid[0:ny, 0:nx]
+    cx, cy = x0 + (ix + 0.5) * res, y0 + (iy + 0.5) * res
+    theta = np.zeros((ny, nx), np.float32)
+    for i in inst:
+        theta[(np.abs(cx - i.center[0]) <= size / 2) & (np.abs(cy - i.center[1]) <= size / 2)] = 1.0
+    z = np.zeros((ny, nx), np.float32)
+    grid = TraverseGrid(cost=theta.copy(), collision=theta, slope=z, step=z.copy(), known=np.ones((ny, nx), bool),
+                        origin=(x0, y0), resolution=res, params={"obstacle": 1.0})
+    return InstanceSet(inst), grid
+
+
+@pytest.fixture(scope="module")
+def small() -> tuple:
+    inst, grid = farm()
+    gm = build_graph(inst, clearance=0.45)
+    return inst, grid, gm
+
+
+def test_plan_covers_every_target_safely(small: tuple) -> None:
+    inst, grid, gm = small
+    robot = RobotParams()
+    r = plan_route(gm, grid, None, params=PlanParams(robot=robot))
+    st = r.stats
+    assert st["covered"] == len(inst.instances) and not r.skipped
+    assert st["fully_covered_by_trajectory"] == len(inst.instances)
+    assert st["min_clearance_m"] >= robot.radius - 0.02
+    assert st["turn_rounds_in_aisles"] == 0
+    assert st["max_speed_sample"] <= robot.v_sample + 1e-9 and st["max_speed_transit"] <= robot.v_transit + 1e-9
+    assert st["max_abs_accel"] <= robot.a_max + 1e-6
+    assert (r.mode == "sample").any() and (np.diff(r.t_s) >= 0).all()
+    # the global path never turns round between two corner nodes
+    G = gm.graph
+    for a, b in zip(r.global_path[:-1], r.global_path[1:], strict=True):
+        na, nb = G.nodes[a], G.nodes[b]
+        if na["kind"] == nb["kind"] == "corner":
+            d = abs(math.remainder(na["heading"] - nb["heading"], 2 * math.pi))
+            assert d <= math.pi / 3 + 1e-9
+
+
+def test_baseline_turns_round_where_the_graph_does_not(small: tuple) -> None:
+    _, grid, gm = small
+    r = plan_route(gm, grid, None)
+    b = plan_baseline(gm, grid, r.targets)
+    assert r.stats["turn_rounds_in_aisles"] == 0
+    assert b.stats["turn_rounds_in_aisles"] > 0
+
+
+def test_unreachable_plant_is_skipped_and_the_rest_planned() -> None:
+    inst, grid = farm()
+    gm = build_graph(inst, clearance=0.45)
+    # a wall on the outer side of plant 14 (row 2, last): that side cannot be driven
+    c = grid.centers(*np.mgrid[0:grid.shape[0], 0:grid.shape[1]].reshape(2, -1)).reshape(*grid.shape, 2)
+    wall = (c[..., 0] > 6.5) & (c[..., 0] < 9.6) & (c[..., 1] > 6.5) & (c[..., 1] < 7.5)
+    grid.cost[wall] = 1.0
+    r = plan_route(gm, grid, [0, 7, 14])
+    assert 14 in r.skipped and 0 not in r.skipped and 7 not in r.skipped
+    assert r.stats["covered"] == 2 and r.stats["fully_covered_by_trajectory"] == 2
+
+
+def test_bad_targets_and_start(small: tuple) -> None:
+    _, grid, gm = small
+    with pytest.raises(InputError, match="not instances of the graph"):
+        plan_route(gm, grid, [0, 99])
+    with pytest.raises(InputError, match="inside an obstacle"):
+        plan_route(gm, grid, [0], start=(0.0, 0.0, 0.0))  # plant 0 stands there
+
+
+def test_grid_of_another_map_is_refused(small: tuple) -> None:
+    _, grid, gm = small
+    far = TraverseGrid(grid.cost, grid.collision, grid.slope, grid.step, grid.known,
+                       origin=(500.0, 500.0), resolution=grid.resolution, params=grid.params)
+    with pytest.raises(InputError, match="same map"):
+        plan_route(gm, far, None)
+
+
+def test_chomp_smooths_and_keeps_ends() -> None:
+    _, grid = farm(rows=1, per_row=1)
+    pg = PlanningGrid(grid, RobotParams())
+    rng = np.random.default_rng(0)
+    Q = np.column_stack([np.linspace(-4, 4, 81), 2.0 + rng.normal(0, 0.05, 81)])
+    fixed = np.zeros(81, bool)
+    out = chomp(pg, Q, fixed, iters=300)
+    assert np.allclose(out[[0, -1]], Q[[0, -1]])
+    assert np.abs(np.diff(out[:, 1], 2)).mean() < 0.3 * np.abs(np.diff(Q[:, 1], 2)).mean()
+    # a line grazing the plant's margin is pushed away from it (never closer)
+    Q2 = np.column_stack([np.linspace(-3, 3, 61), np.full(61, 0.7)])
+    out2 = chomp(pg, Q2, fixed[:61], iters=300)
+    assert pg.distance(out2).min() > pg.distance(Q2).min() + 0.05
+
+
+def test_speed_profile_limits() -> None:
+    P = np.column_stack([np.linspace(0, 20, 401), np.zeros(401)])
+    vmax = np.where((P[:, 0] > 8) & (P[:, 0] < 12), 0.2, 1.0)
+    robot = RobotParams()
+    v, t = speed_profile(P, vmax, robot)
+    assert v[0] == v[-1] == 0.0 and (v <= vmax + 1e-9).all()
+    acc = np.diff(v) / np.diff(t)
+    assert np.abs(acc).max() <= robot.a_max + 1e-6
+    circle = np.column_stack([np.cos(np.linspace(0, 3, 300)), np.sin(np.linspace(0, 3, 300))])
+    assert np.allclose(curvature(circle)[1:-1], 1.0, atol=1e-3)
+
+
+def test_cli_plan_writes_artefacts(small: tuple, tmp_path: Path) -> None:
+    _, grid, gm = small
+    write_graph(tmp_path / "graph.json", gm)
+    write_grid(tmp_path / "t.npz", grid)
+    out = tmp_path / "plan.json"
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--random", "4",
+                  "-o", out, "--baseline", "--bag", tmp_path / "plan.bag", "-q")
+    assert r.returncode == 0, r.stderr
+    p = read_plan(out)
+    assert len(p.targets) == 4 and len(p.x) == len(p.t_ns) == len(p.mode)
+    assert set(p.mode) <= {"transit", "sample"}
+    assert (tmp_path / "plan.csv").read_text().startswith("t_ns,x,y,yaw,v,mode,instance")
+    assert (tmp_path / "plan.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "plan.baseline.json").read_text())["stats"]["planner"] == "astar-greedy"
+    assert (tmp_path / "plan.bag").stat().st_size > 1000
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "1,99", "-o", out)
+    assert r.returncode == 2 and "99" in r.stderr and r.stderr.startswith("error:")
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "graph.json", "--all", "-o", out)
+    assert r.returncode == 2 and "error:" in r.stderr
