@@ -160,9 +160,12 @@ def umeyama(src: F64, dst: F64, with_scale: bool = True) -> tuple[float, F64, F6
 
 def refine_with_known_poses(image_dir: Path, names: list[str], T_world_cam: dict[str, F64], work: Path,
                             intrinsics: Intrinsics, fisheye: bool = False, matching: str = "auto",
-                            threads: int = -1) -> SfmResult:
+                            threads: int = -1, max_change_deg: float = 0.5, max_change_m: float = 0.03,
+                            min_points: int = 30) -> SfmResult:
     """Triangulate points from known camera poses, then bundle-adjust poses and points (intrinsics
-    fixed); the result is brought back to the input frame by a similarity on the camera centres."""
+    fixed); the result is brought back to the input frame by a similarity on the camera centres.
+    A frame whose adjusted pose moves by more than ``max_change_deg`` / ``max_change_m``, or that
+    sees fewer than ``min_points`` points, keeps its input pose."""
     pc = _pycolmap()
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
@@ -203,10 +206,23 @@ def refine_with_known_poses(image_dir: Path, names: list[str], T_world_cam: dict
     S = np.eye(4)
     S[:3, :3], S[:3, 3] = R, t
     out = {}
+    kept = 0
+    n_obs = {str(img.name): int(img.num_points3D) for img in rec.images.values()}
     for n, T in poses.items():
         M = T.copy()
         M[:3, 3] *= s
-        out[n] = S @ M
+        M = S @ M
+        # refinement corrects small odometry errors; a frame that moved far or saw few points keeps
+        # its odometry pose (weakly constrained frames drift in an unconstrained adjustment)
+        dR = M[:3, :3].T @ T_world_cam[n][:3, :3]
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        dt = float(np.linalg.norm(M[:3, 3] - T_world_cam[n][:3, 3]))
+        if ang <= max_change_deg and dt <= max_change_m and n_obs.get(n, 0) >= min_points:
+            out[n] = M
+        else:
+            out[n] = T_world_cam[n]
+            kept += 1
+    secs["frames_kept_at_odometry"] = float(kept)
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     pts = s * pts @ R.T + t
     cols = np.array([p.color for p in rec.points3D.values()], dtype=np.uint8).reshape(-1, 3)
