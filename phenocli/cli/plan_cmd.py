@@ -57,7 +57,7 @@ def plan_command(
     accel: Annotated[float, typer.Option(help="Acceleration and braking limit (m/s²).")] = 0.5,
     lateral_accel: Annotated[float, typer.Option(help="Lateral acceleration limit (m/s²).")] = 0.5,
     viewpoint_spacing: Annotated[float, typer.Option(help="Spacing of the preset viewpoints (m).")] = 0.25,
-    chomp_iters: Annotated[int, typer.Option(help="CHOMP iterations.")] = 150,
+    chomp_iters: Annotated[int, typer.Option(help="CHOMP iterations.")] = 100,
     baseline: Annotated[bool, typer.Option(help="Also plan the greedy A* baseline (no graph) and "
                                            "write it as <stem>.baseline.json.")] = False,
     bag: Annotated[Optional[Path], typer.Option(help="Also write a ROS1 bag with a nav_msgs/Path on /plan.")] = None,

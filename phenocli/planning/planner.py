@@ -40,7 +40,7 @@ class PlanParams:
     viewpoint_spacing: float = 0.25
     snap: float = 0.5
     """How far a node may be moved sideways into free space (m)."""
-    chomp_iters: int = 150
+    chomp_iters: int = 100
     alpha_s: float = 1.0
     alpha_c: float = 2.0
     alpha_o: float = 0.5
@@ -195,6 +195,8 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             parts = [vp[:1]]
             for q0, q1 in itertools.pairwise(vp):
                 seg = local.rrt_connect(pg, q0, q1, rng)
+                if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
+                    seg = pg.astar(q0, q1, pad=1.0)
                 if seg is None:
                     raise RunError(f"RRT found no path between viewpoints of instance {open_t[0]}")
                 parts.append(seg[1:])
