@@ -142,6 +142,15 @@ def _groups(labels: I64) -> tuple[I64, I64, I64]:
     return order, starts, ends
 
 
+def _quantile_span(val: F64, lab: I64, starts: I64, counts: I64, q: float = 0.05) -> F64:
+    """Per group (runs of ``lab``, already sorted by label): the (1-q) minus q quantile of val."""
+    o = np.lexsort((val, lab))
+    sv = val[o]
+    lo = sv[starts + np.floor(q * (counts - 1)).astype(np.int64)]
+    hi = sv[starts + np.ceil((1 - q) * (counts - 1)).astype(np.int64)]
+    return np.asarray(hi - lo)
+
+
 def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: float,
            base: float = 0.05, slice_h: float = 0.05, trim: float = 5.0) -> F64:
     """(k, 2) stem positions, none closer than ``min_spacing``.
@@ -305,14 +314,18 @@ def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
     gz = terrain.height(center)
     height = top - gz
     size_u, size_v = umax - umin, vmax - vmin
-    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height)
-            & (np.minimum(size_u, size_v) >= p.min_crown))
+    # how thin an object is: its 5-95 % extent, which range noise hardly widens (a post's
+    # full extent grows by a few noise sigmas, its core does not)
+    lab_sorted = pl[order]
+    core = np.minimum(_quantile_span(u, lab_sorted, starts, counts),
+                      _quantile_span(v, lab_sorted, starts, counts))
+    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height) & (core >= p.min_crown))
     stats["regions"] = len(ids)
     stats["dropped"] = {
         "few_points": int((counts < p.min_points).sum()),
         "low": int(((counts >= p.min_points) & (hmax < p.min_plant_height)).sum()),
         "thin": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
-                     & (np.minimum(size_u, size_v) < p.min_crown)).sum()),
+                     & (core < p.min_crown)).sum()),
     }
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, 0.85)

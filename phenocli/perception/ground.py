@@ -93,7 +93,7 @@ def csf_ground(xyz: F64, params: CSFParams | None = None) -> npt.NDArray[np.bool
 
     xyz : (n, 3) float64, local frame (metres, z up, near the origin)
     Returns (n,) bool, True for ground. When the cloud has more than ``params.max_points``
-    points, CSF runs on the lowest point of each cell of side cloth_resolution / 4 and the
+    points, CSF runs on the lowest point of each cell of side cloth_resolution / 2 and the
     returned mask covers those points only through ``Terrain.classify`` (see ``detect``).
     """
     p = params or CSFParams()
@@ -201,12 +201,12 @@ def ground_and_terrain(xyz: F64, params: CSFParams | None = None,
     """CSF ground mask (n,) and the terrain model from it, local frame.
 
     Clouds larger than ``params.max_points`` give CSF the lowest point of each fine column
-    (side cloth_resolution / 4: the cloth only ever touches those), then every point within
+    (side cloth_resolution / 2: the cloth only ever touches those), then every point within
     ``class_threshold`` of the terrain model is ground.
     """
     p = params or CSFParams()
     if len(xyz) > p.max_points:
-        sub = _lowest_per_cell(xyz, p.cloth_resolution / 4)
+        sub = _lowest_per_cell(xyz, p.cloth_resolution / 2)
         g_sub = csf_ground(xyz[sub], p)
         terrain = terrain_from_ground(xyz[sub], g_sub, res, quantile=0.5)
         ground = np.abs(terrain.above(xyz)) <= p.class_threshold
