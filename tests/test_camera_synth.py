@@ -64,7 +64,8 @@ def test_phenotyping_bag_of_the_sample(orchard: Path) -> None:
         for _t, _r, msg in iter_messages(reader, ["/tf_static"], bag):
             edges = {(t.header.frame_id, t.child_frame_id): t.transform.rotation for t in msg.transforms}
         q = edges[("camera_link", "camera_optical_frame")]
-        assert np.allclose([q.x, q.y, q.z, q.w], [-0.5, 0.5, -0.5, 0.5])  # REP-103 optical rotation
+        qv = np.array([q.x, q.y, q.z, q.w])
+        assert np.allclose(qv * np.sign(qv[3]), [-0.5, 0.5, -0.5, 0.5])  # REP-103 optical rotation (q ~ -q)
         assert ("base_link", "camera_link") in edges
 
 

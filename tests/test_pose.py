@@ -132,7 +132,7 @@ def test_real_bags(shared_data: Path, tmp_path: Path) -> None:
         buf, _src = load_tf(reader, info)
     span = buf.timed(buf.timed_children()[0])[1].span_ns
     stamps = np.linspace(span[0], span[1], 5).astype(np.int64)
-    cp = camera_poses(buf, "oakd_rgb_camera_optical_frame", stamps, "odometry")
+    cp = camera_poses(buf, "oakd_rgb_camera_optical_frame", stamps, "odometry", map_frame="odom")
     T_base = buf.lookup(cp.map_frame, "base_link", stamps)
     assert cp.alias is None and cp.valid.all()
     assert np.all(np.einsum("ni,ni->n", cp.T_map_cam[:, :3, 2], T_base[:, :3, 0]) > 0.95)  # looks forward

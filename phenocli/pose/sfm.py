@@ -218,7 +218,7 @@ def refine_with_known_poses(image_dir: Path, names: list[str], T_world_cam: dict
         ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
         dt = float(np.linalg.norm(M[:3, 3] - T_world_cam[n][:3, 3]))
         if ang <= max_change_deg and dt <= max_change_m and n_obs.get(n, 0) >= min_points:
-            out[n] = M
+            out[n] = np.asarray(M, dtype=np.float64)
         else:
             out[n] = T_world_cam[n]
             kept += 1
