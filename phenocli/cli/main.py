@@ -57,6 +57,8 @@ def _register() -> None:
     from phenocli.cli import eval_mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
     for mod7 in (eval_mesh_cmd, scene_cmd):
         mod7.register(app, eval_app)
+    from phenocli.cli import train_nerf_cmd  # issue 6: NeRF
+    train_nerf_cmd.register(app, eval_app)
 
 
 _register()

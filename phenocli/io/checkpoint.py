@@ -1,0 +1,54 @@
+"""The NeRF checkpoint: model, optimiser, occupancy grid, random state and step, in one file.
+
+A ``torch.save`` dictionary tagged ``"schema": "phenocli.nerf-checkpoint/1"``, written atomically
+(an interrupted save leaves the previous checkpoint intact) and read with ``weights_only=True``
+(plain tensors and containers; no pickled code runs on load).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from phenocli.errors import InputError, SchemaError
+from phenocli.io.atomic import atomic_path
+
+__all__ = ["CHECKPOINT_SCHEMA", "read_checkpoint", "write_checkpoint"]
+
+KIND = "nerf-checkpoint"
+VERSIONS = (1,)
+CHECKPOINT_SCHEMA = f"phenocli.{KIND}/1"
+
+
+def write_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Save ``payload`` (tensors, numbers, strings, lists, dicts) with the schema tag, atomically."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save({"schema": CHECKPOINT_SCHEMA, **payload}, tmp)
+
+
+def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
+    """Load a checkpoint; refuse a missing file, another kind of file or an unknown version."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("no such checkpoint", p)
+    try:
+        data = torch.load(p, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError) as exc:
+        raise InputError(f"not a readable checkpoint ({type(exc).__name__}: {str(exc)[:120]})", p) from exc
+    tag = data.get("schema") if isinstance(data, dict) else None
+    if not isinstance(tag, str) or not tag.startswith(f"phenocli.{KIND}/"):
+        raise SchemaError(f"schema is {tag!r}, expected phenocli.{KIND}/N", p)
+    try:
+        version = int(tag.split("/", 1)[1])
+    except ValueError as exc:
+        raise SchemaError(f"schema {tag!r} has no integer version", p) from exc
+    if version not in VERSIONS:
+        raise SchemaError(f"unknown schema version {tag!r} (this phenocli reads {CHECKPOINT_SCHEMA})", p)
+    return data

@@ -1,0 +1,139 @@
+"""A trained NeRF as a library object: render views, query density and colour at world points.
+
+This is what ``pheno mesh`` uses::
+
+    nerf = load_nerf("nerf/plant_0003")
+    lo, hi = nerf.bound                       # world box of the field (nerf.bounds: (2, 3))
+    sigma = nerf.density(points)              # (n,) per metre
+    rgb = nerf.color(points, view_dirs)       # (n, 3) in [0, 1]
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor
+
+from phenocli.errors import InputError
+from phenocli.nerf.data import SceneBox, View, view_rays
+from phenocli.nerf.field import Background, FieldConfig, NerfField
+from phenocli.nerf.occupancy import OccupancyGrid
+from phenocli.nerf.render import RenderOptions, render_rays
+
+__all__ = ["CHECKPOINT_NAME", "NerfModel", "load_nerf"]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+class NerfModel:
+    """Field, background, occupancy grid and scene box together, on one device."""
+
+    def __init__(self, cfg: FieldConfig, box: SceneBox, render: RenderOptions, grid_res: int = 64,
+                 device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.cfg, self.box, self.render_options = cfg, box, render
+        self.field = NerfField(cfg).to(self.device)
+        self.background = Background(cfg.background).to(self.device)
+        # a cell counts as occupied above 0.01 opacity over one marching step (Instant-NGP)
+        self.grid = OccupancyGrid(grid_res, threshold=-float(np.log(0.99)) / render.dt).to(self.device)
+
+    # -- state ---------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"field": self.field.state_dict(), "background": self.background.state_dict(),
+                "grid": self.grid.state_dict()}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.field.load_state_dict(d["field"])
+        self.background.load_state_dict(d["background"])
+        self.grid.load_state_dict(d["grid"])
+
+    def parameters(self) -> list[torch.nn.Parameter]:
+        return [*self.field.parameters(), *self.background.parameters()]
+
+    # -- queries (world frame) -----------------------------------------------------------------
+    @property
+    def bound(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """World-frame corners ``(lo, hi)`` of the scene box (metres)."""
+        return self.box.lo.copy(), self.box.hi.copy()
+
+    @property
+    def bounds(self) -> npt.NDArray[np.float64]:
+        """(2, 3): ``bound`` as one array (what ``phenocli.meshing.field.RadianceField`` asks for)."""
+        return np.stack(self.bound)
+
+    def _points(self, points: npt.ArrayLike | Tensor) -> Tensor:
+        x = torch.as_tensor(points, dtype=torch.float32).to(self.device)
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise InputError(f"points must be (n, 3), got {tuple(x.shape)}")
+        return self.box.to_unit(x)
+
+    @torch.no_grad()
+    def density(self, points: npt.ArrayLike | Tensor, chunk: int = 2**18) -> npt.NDArray[np.float32]:
+        """σ ``(n,)`` per metre at world points ``(n, 3)``; 0 outside the box."""
+        x = self._points(points)
+        inside = ((x >= 0) & (x <= 1)).all(1)
+        out = torch.zeros(len(x), device=self.device)
+        xi = x[inside]
+        vals = [self.field.density(xi[i:i + chunk])[0] for i in range(0, len(xi), chunk)]
+        if vals:
+            out[inside] = torch.cat(vals) / self.box.side
+        return out.cpu().numpy()
+
+    @torch.no_grad()
+    def color(self, points: npt.ArrayLike | Tensor, dirs: npt.ArrayLike | Tensor,
+              chunk: int = 2**18) -> npt.NDArray[np.float32]:
+        """RGB ``(n, 3)`` in [0, 1] at world points ``(n, 3)`` seen along directions ``(n, 3)``
+        (from the camera towards the point; normalised here)."""
+        x = self._points(points).clamp(0, 1)
+        d = torch.as_tensor(dirs, dtype=torch.float32).to(self.device)
+        if d.shape != x.shape:
+            raise InputError(f"dirs must be (n, 3) like points, got {tuple(d.shape)}")
+        d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        out = [self.field.color(self.field.density(x[i:i + chunk])[1], d[i:i + chunk])
+               for i in range(0, len(x), chunk)]
+        return (torch.cat(out) if out else x.new_zeros(0, 3)).cpu().numpy()
+
+    @torch.no_grad()
+    def render_view(self, view: View, chunk: int = 2**14, bg: float | None = None) -> dict[str, npt.NDArray]:
+        """Render a view's camera: ``rgb`` (h, w, 3), ``acc`` and ``depth`` (h, w; metres)."""
+        o, d = view_rays(view, self.box)
+        o, d = o.to(self.device), d.to(self.device)
+        rgb, acc, depth = [], [], []
+        for i in range(0, len(o), chunk):
+            bgc = None if bg is None else torch.full((len(o[i:i + chunk]), 3), bg, device=self.device)
+            out = render_rays(self.field, self.background, self.grid, o[i:i + chunk], d[i:i + chunk],
+                              self.render_options, bg=bgc)
+            rgb.append(out.rgb)
+            acc.append(out.acc)
+            depth.append(out.depth)
+        h, w = view.K.h, view.K.w
+        return {"rgb": torch.cat(rgb).clamp(0, 1).reshape(h, w, 3).cpu().numpy(),
+                "acc": torch.cat(acc).reshape(h, w).cpu().numpy(),
+                "depth": (torch.cat(depth) * self.box.side).reshape(h, w).cpu().numpy()}
+
+
+def model_from_checkpoint(ck: dict[str, Any], device: str | torch.device = "cpu") -> NerfModel:
+    box = SceneBox(np.asarray(ck["box"]["min"], np.float64), float(ck["box"]["side"]))
+    s = ck["settings"]
+    opts = RenderOptions(n_steps=int(s["march_steps"]), early_stop=float(s["early_stop"]))
+    model = NerfModel(FieldConfig.from_dict(ck["field_config"]), box, opts, int(s["grid_res"]), device)
+    model.load_state_dict(ck["model"])
+    return model
+
+
+def load_nerf(folder: str | Path, device: str = "cpu") -> NerfModel:
+    """Load the NeRF that ``pheno train-nerf`` wrote into ``folder`` (or a checkpoint file)."""
+    from phenocli.io.checkpoint import read_checkpoint
+
+    p = Path(folder)
+    path = p / CHECKPOINT_NAME if p.is_dir() else p
+    if p.is_dir() and not path.is_file():
+        raise InputError(f"no {CHECKPOINT_NAME} here: not a NeRF folder written by pheno train-nerf", p)
+    ck = read_checkpoint(path, map_location=device)
+    model = model_from_checkpoint(ck, device)
+    model.field.eval()
+    return model

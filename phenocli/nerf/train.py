@@ -1,0 +1,425 @@
+"""Training a NeRF on posed images: L = L_color + λ_occ L_occ, Adam with Instant-NGP's settings.
+
+Output folder (``write_outputs``): ``checkpoint.pt``, ``config.json`` (resolved settings),
+``metrics.json`` (held-out PSNR/SSIM, steps, seconds, device, throughput), ``renders/`` (each
+held-out view rendered, and beside its truth). While training, checkpoints go to
+``checkpoint.partial.pt`` so that a run stopped half-way never touches the previous output;
+``resume`` continues from it (or from a finished ``checkpoint.pt``) exactly: same parameters,
+optimiser moments, occupancy grid, random stream and step.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from phenocli.errors import InputError, RunError
+from phenocli.log import get_logger
+from phenocli.nerf.data import RayBank, SceneBox, View, load_views, scene_box, split
+from phenocli.nerf.field import FieldConfig
+from phenocli.nerf.metrics import psnr, ssim
+from phenocli.nerf.model import CHECKPOINT_NAME, NerfModel, model_from_checkpoint
+from phenocli.nerf.render import RenderOptions, render_rays
+
+__all__ = ["PARTIAL_NAME", "PRESETS", "NerfSettings", "StepInfo", "TrainResult", "Trainer", "resolve_device",
+           "train_nerf"]
+
+log = get_logger(__name__)
+PARTIAL_NAME = "checkpoint.partial.pt"
+METRICS_SCHEMA = "phenocli.nerf-metrics/1"
+CONFIG_SCHEMA = "phenocli.nerf-config/1"
+
+
+@dataclass
+class NerfSettings:
+    """Every setting of a training run (a preset fills those left as None)."""
+
+    preset: str = "auto"
+    """quick (CPU demo, ~1 min), cpu (small tables for CPUs), ngp (Instant-NGP's sizes, for CUDA);
+    auto: ngp on CUDA, cpu otherwise."""
+    steps: int | None = None
+    """Training steps (one batch of rays each); with minutes, whichever comes first."""
+    minutes: float | None = None
+    """Training time limit in minutes (evaluation not counted)."""
+    batch_rays: int | None = None
+    """Rays per step."""
+    lr: float = 1e-2
+    """Adam learning rate (Instant-NGP: 1e-2, betas 0.9/0.99, eps 1e-15)."""
+    lr_decay_steps: int | None = None
+    """The learning rate falls tenfold over this many steps (exponentially; not below lr/30)."""
+    weight_decay: float = 1e-6
+    """L2 on the MLP weights (not on the hash table), as Instant-NGP."""
+    occ_weight: float = 0.01
+    """λ_occ of the FreeNeRF occlusion term; 0 turns it off."""
+    occ_k: int = 32
+    """K: the occlusion term penalises the density of the first K marching steps of each ray."""
+    march_steps: int | None = None
+    """Marching steps across the scene box's diagonal."""
+    early_stop: float = 1e-4
+    """Stop marching a ray once its transmittance is below this (0: off)."""
+    grid_res: int | None = None
+    """Occupancy grid cells per axis."""
+    grid_every: int = 16
+    """Update the occupancy grid every so many steps."""
+    grid_warmup: int = 256
+    """Warm-up: every cell is updated and none culled during the first so many steps; then the grid
+    skips empty cells and updates a random subset of cells each time."""
+    holdout: int = 8
+    """Every holdout-th frame is held out for evaluation (0: none)."""
+    downscale: float = 1.0
+    """Divide the image size by this."""
+    bound_scale: float = 1.0
+    """Scene box: half-side = this x median camera distance to the look-at point (or x the box)."""
+    box: tuple[float, float, float, float, float, float] | None = None
+    """Scene box from the plant's box instead of the poses: xmin,ymin,zmin,xmax,ymax,zmax (world)."""
+    background: str = "auto"
+    """learned, white, black or random; auto: random for RGBA images, learned otherwise."""
+    checkpoint_every: int = 500
+    """Write the resume checkpoint every so many steps."""
+    seed: int = 0
+    device: str = "auto"
+    """cpu, cuda or auto."""
+    threads: int = 0
+    """CPU threads for torch (0: the cores not busy with other work)."""
+    model: FieldConfig = field(default_factory=FieldConfig)
+    """Model sizes (a preset fills them unless set)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["box"] = None if self.box is None else list(self.box)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NerfSettings:
+        names = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in d.items() if k in names and k != "model"}
+        if kw.get("box") is not None:
+            kw["box"] = tuple(kw["box"])
+        return cls(model=FieldConfig.from_dict(d.get("model", {})), **kw)
+
+
+# Preset values fill the settings left unset (None) and the model sizes the user did not give.
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": {"steps": 300, "batch_rays": 1024, "march_steps": 256, "grid_res": 32, "lr_decay_steps": 300,
+              "model": {"n_levels": 8, "n_features": 2, "log2_table": 15, "max_res": 256, "hidden": 32,
+                        "color_hidden": 32, "color_layers": 1}},
+    "cpu": {"steps": 3000, "batch_rays": 2048, "march_steps": 384, "grid_res": 64, "lr_decay_steps": 3000,
+            "model": {"n_levels": 12, "n_features": 2, "log2_table": 16, "max_res": 1024, "hidden": 64,
+                      "color_hidden": 64, "color_layers": 2}},
+    "ngp": {"steps": 20000, "batch_rays": 8192, "march_steps": 1024, "grid_res": 128, "lr_decay_steps": 20000,
+            "model": {}},
+}
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        raise InputError(f"--device must be cpu, cuda or auto, got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda asked for but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def resolve(settings: NerfSettings, device: torch.device, user_model: set[str] | None = None) -> NerfSettings:
+    """Fill the unset settings from the preset; ``user_model`` names model fields given by the user."""
+    s = NerfSettings.from_dict(settings.to_dict())
+    preset = s.preset if s.preset != "auto" else ("ngp" if device.type == "cuda" else "cpu")
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {s.preset!r} (one of auto, {', '.join(PRESETS)})")
+    s.preset = preset
+    p = PRESETS[preset]
+    for k, v in p.items():
+        if k != "model" and getattr(s, k) is None:
+            if k == "steps" and s.minutes is not None:
+                continue  # --minutes alone: train for the time given
+            setattr(s, k, v)
+    given = user_model or set()
+    for k, v in p["model"].items():
+        if k not in given:
+            setattr(s.model, k, v)
+    if s.lr_decay_steps is None:
+        s.lr_decay_steps = s.steps or 3000
+    if s.steps is None and s.minutes is None:
+        raise InputError("give --steps or --minutes")
+    for name in ("batch_rays", "march_steps", "grid_res", "lr_decay_steps", "checkpoint_every", "grid_every"):
+        if int(getattr(s, name)) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be at least 1")
+    if s.occ_weight < 0 or s.occ_k < 0:
+        raise InputError("--occ-weight and --occ-k must not be negative")
+    return s
+
+
+def default_threads() -> int:
+    """Cores not already busy (1-minute load average): torch's threads spin-wait badly when
+    they share a core with other work, so a loaded 2-core machine is faster with one thread."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    free = cores - os.getloadavg()[0]
+    return max(1, min(cores, round(free)))
+
+
+@dataclass
+class StepInfo:
+    step: int
+    total: int | None
+    loss: float
+    psnr: float
+    train_seconds: float
+    samples_per_ray: float
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    metrics: dict[str, Any]
+    model: NerfModel
+
+
+class Trainer:
+    """One training run: data, model, optimiser and the loop (resumable)."""
+
+    def __init__(self, transforms: str | Path, out: str | Path, settings: NerfSettings,
+                 user_model: set[str] | None = None, resume: bool = False) -> None:
+        self.transforms = Path(transforms)
+        self.out = Path(out)
+        self.device = resolve_device(settings.device)
+        ck = None
+        if resume:
+            ck = self._resume_checkpoint()
+            stored = NerfSettings.from_dict(ck["settings"])
+            # a resumed run keeps its model and schedule; only the stopping rule may change
+            stored.steps, stored.minutes = settings.steps, settings.minutes
+            stored.device, stored.threads = settings.device, settings.threads
+            if stored.steps is None and stored.minutes is None:
+                stored.steps = int(ck["settings"]["steps"] or 0) or None
+                stored.minutes = ck["settings"]["minutes"]
+            settings = stored
+        if ck is not None:  # the stored model sizes stand
+            user_model = {f.name for f in fields(FieldConfig)}
+        self.settings = s = resolve(settings, self.device, user_model)
+        torch.set_num_threads(s.threads if s.threads > 0 else default_threads())
+        views = load_views(self.transforms, s.downscale)
+        train_idx, test_idx = split(len(views), s.holdout)
+        if not train_idx:
+            raise InputError("no frames left to train on", self.transforms)
+        self.train_views = [views[i] for i in train_idx]
+        self.test_views = [views[i] for i in test_idx]
+        if ck is not None:
+            self.box = SceneBox(np.asarray(ck["box"]["min"], np.float64), float(ck["box"]["side"]))
+        else:
+            self.box = scene_box(np.stack([v.c2w for v in views]), s.bound_scale, s.box)
+        alpha = any(v.image.shape[2] == 4 for v in views)
+        s.model.background = s.background if s.background != "auto" else ("random" if alpha else "learned")
+        opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k)
+        self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)
+        self.bank = RayBank(self.train_views, self.box, self.device)
+        mlp_params = [p for n, p in self.model.field.named_parameters() if not n.startswith("encoding.")]
+        mlp_params += list(self.model.background.parameters())
+        self.opt = torch.optim.Adam(
+            [{"params": [self.model.field.encoding.embeddings], "weight_decay": 0.0},
+             {"params": mlp_params, "weight_decay": s.weight_decay}],
+            lr=s.lr, betas=(0.9, 0.99), eps=1e-15)
+        self.gen = torch.Generator(device=self.device)
+        self.gen.manual_seed(s.seed)
+        self.step, self.train_seconds = 0, 0.0
+        self.samples, self.candidates, self.after_grid, self.rays = 0, 0, 0, 0
+        if ck is not None:
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["optimizer"])
+            self.gen.set_state(ck["rng"].cpu() if self.device.type == "cpu" else ck["rng"])
+            self.step, self.train_seconds = int(ck["step"]), float(ck["train_seconds"])
+            st = ck.get("stats", {})
+            self.samples, self.candidates = int(st.get("samples", 0)), int(st.get("candidates", 0))
+            self.after_grid, self.rays = int(st.get("after_grid", 0)), int(st.get("rays", 0))
+            log.info(f"resumed {self.out} at step {self.step} ({self.train_seconds:.0f} s trained)")
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def _resume_checkpoint(self) -> dict[str, Any]:
+        from phenocli.io.checkpoint import read_checkpoint
+
+        for name in (PARTIAL_NAME, CHECKPOINT_NAME):
+            if (self.out / name).is_file():
+                return read_checkpoint(self.out / name, map_location=self.device)
+        raise InputError(f"--resume: no {PARTIAL_NAME} or {CHECKPOINT_NAME} to resume from", self.out)
+
+    def checkpoint_payload(self) -> dict[str, Any]:
+        return {"step": self.step, "train_seconds": self.train_seconds, "settings": self.settings.to_dict(),
+                "field_config": self.settings.model.to_dict(), "box": self.box.to_dict(),
+                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "rng": self.gen.get_state(),
+                "stats": {"samples": self.samples, "candidates": self.candidates, "after_grid": self.after_grid,
+                          "rays": self.rays},
+                "frames": {"train": [v.name for v in self.train_views], "test": [v.name for v in self.test_views]}}
+
+    def save(self, name: str = PARTIAL_NAME) -> Path:
+        from phenocli.io.checkpoint import write_checkpoint
+
+        path = self.out / name
+        write_checkpoint(path, self.checkpoint_payload())
+        return path
+
+    # -- the loop ------------------------------------------------------------------------------
+    def lr_at(self, step: int) -> float:
+        s = self.settings
+        return s.lr * max(1.0 / 30.0, 0.1 ** (step / float(s.lr_decay_steps or 1)))
+
+    def done(self) -> bool:
+        s = self.settings
+        return ((s.steps is not None and self.step >= s.steps)
+                or (s.minutes is not None and self.train_seconds >= 60.0 * s.minutes))
+
+    def train_step(self) -> tuple[float, float, int]:
+        """One step; returns (loss, batch PSNR, samples evaluated)."""
+        s, m = self.settings, self.model
+        if self.step > 0 and self.step % s.grid_every == 0:
+            warm = self.step < s.grid_warmup
+            m.grid.update(lambda x: m.field.density(x)[0], self.gen, all_cells=warm, cull=not warm)
+        o, d, target = self.bank.sample(int(s.batch_rays or 1024), self.gen)
+        jitter = torch.rand(o.shape[0], generator=self.gen, device=self.device)
+        bg = None
+        if target.shape[1] == 4:  # RGBA: composite the truth over the background the model renders
+            a = target[:, 3:]
+            if m.background.kind == "random":
+                bg = torch.rand(o.shape[0], 3, generator=self.gen, device=self.device)
+            else:
+                bg = m.background(d).detach()
+            target = target[:, :3] * a + bg * (1 - a)
+        out = render_rays(m.field, m.background, m.grid, o, d, m.render_options, jitter=jitter, bg=bg)
+        mse = torch.mean((out.rgb - target) ** 2)
+        loss = mse + s.occ_weight * out.occ if s.occ_weight > 0 else mse
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr_at(self.step)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.step += 1
+        self.samples += out.n_samples
+        self.candidates += out.n_candidates
+        self.after_grid += out.n_after_grid
+        self.rays += o.shape[0]
+        mse_v = float(mse.detach())
+        return float(loss.detach()), -10 * math.log10(max(mse_v, 1e-10)), out.n_samples
+
+    def run(self, callback: Callable[[StepInfo, Trainer], None] | None = None) -> None:
+        """Train until ``steps`` or ``minutes``; checkpoint every ``checkpoint_every`` steps.
+
+        ``callback`` runs after each step; its time is not counted as training time.
+        """
+        s = self.settings
+        self.model.field.train()
+        while not self.done():
+            t0 = time.perf_counter()
+            loss, p, _ = self.train_step()
+            if not math.isfinite(loss):
+                raise RunError(f"training diverged at step {self.step} (loss {loss}); try a lower --lr")
+            if self.step % s.checkpoint_every == 0:
+                self.save()
+            self.train_seconds += time.perf_counter() - t0
+            if callback is not None:
+                callback(StepInfo(self.step, s.steps, loss, p, self.train_seconds,
+                                  self.samples / max(self.rays, 1)), self)
+
+    # -- evaluation and outputs ----------------------------------------------------------------
+    def evaluate(self, views: list[View] | None = None, keep_images: bool = False) -> dict[str, Any]:
+        """PSNR and SSIM of the held-out views (RGBA truths are composited over white)."""
+        views = self.test_views if views is None else views
+        self.model.field.eval()
+        per, images = [], []
+        for v in views:
+            alpha = v.image.shape[2] == 4
+            r = self.model.render_view(v, bg=1.0 if alpha or self.model.background.kind == "random" else None)
+            truth = v.image[:, :, :3] * v.image[:, :, 3:] + (1 - v.image[:, :, 3:]) if alpha else v.image
+            per.append({"frame": v.name, "psnr": psnr(r["rgb"], truth), "ssim": ssim(r["rgb"], truth)})
+            if keep_images:
+                images.append((r["rgb"], truth))
+        self.model.field.train()
+        out: dict[str, Any] = {"psnr_test": float(np.mean([q["psnr"] for q in per])) if per else None,
+                               "ssim_test": float(np.mean([q["ssim"] for q in per])) if per else None,
+                               "per_frame": per}
+        if keep_images:
+            out["images"] = images
+        return out
+
+    def throughput(self) -> dict[str, Any]:
+        rays = max(self.rays, 1)
+        return {"samples_per_second": self.samples / max(self.train_seconds, 1e-9),
+                "rays_per_second": self.rays / max(self.train_seconds, 1e-9),
+                "samples_per_ray": self.samples / rays,
+                "candidates_per_ray": self.candidates / rays,
+                "after_grid_per_ray": self.after_grid / rays,
+                "grid_occupied": self.model.grid.fraction()}
+
+    def write_outputs(self) -> dict[str, Any]:
+        """Final checkpoint, evaluation, renders, config.json and metrics.json (each atomic)."""
+        from phenocli.io.atomic import atomic_dir, write_json
+
+        t0 = time.perf_counter()
+        ev = self.evaluate(keep_images=True)
+        eval_seconds = time.perf_counter() - t0
+        self.save(CHECKPOINT_NAME)
+        with atomic_dir(self.out / "renders") as tmp:
+            for (rgb, truth), v in zip(ev.pop("images"), self.test_views, strict=True):
+                stem = Path(v.name).stem
+                _write_png(tmp / f"{stem}.png", rgb)
+                _write_png(tmp / f"{stem}_vs_truth.png", np.concatenate([truth, rgb], 1))
+        s = self.settings
+        config = {"schema": CONFIG_SCHEMA, "transforms": str(self.transforms), "settings": s.to_dict(),
+                  "box": self.box.to_dict(), "device": str(self.device), "threads": torch.get_num_threads(),
+                  "n_train": len(self.train_views), "n_test": len(self.test_views),
+                  "image_size": [self.train_views[0].K.w, self.train_views[0].K.h]}
+        write_json(self.out / "config.json", config)
+        metrics = {"schema": METRICS_SCHEMA, "psnr_test": ev["psnr_test"], "ssim_test": ev["ssim_test"],
+                   "steps": self.step, "train_seconds": self.train_seconds, "eval_seconds": eval_seconds,
+                   "device": str(self.device), "threads": torch.get_num_threads(),
+                   "test_frames": [v.name for v in self.test_views],
+                   "train_frames": len(self.train_views), "per_frame": ev["per_frame"], **self.throughput()}
+        write_json(self.out / "metrics.json", _finite(metrics))
+        (self.out / PARTIAL_NAME).unlink(missing_ok=True)
+        return metrics
+
+
+def _finite(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _finite(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_finite(v) for v in d]
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    return d
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    from phenocli.io.atomic import atomic_path
+
+    img = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)[:, :, ::-1]
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise RunError("cannot write the image", path)
+
+
+def train_nerf(transforms: str | Path, out: str | Path, settings: NerfSettings, resume: bool = False,
+               user_model: set[str] | None = None,
+               callback: Callable[[StepInfo, Trainer], None] | None = None) -> TrainResult:
+    """Train a NeRF on ``transforms`` into the folder ``out``; returns the metrics and the model."""
+    tr = Trainer(transforms, out, settings, user_model=user_model, resume=resume)
+    tr.out.mkdir(parents=True, exist_ok=True)
+    tr.run(callback)
+    metrics = tr.write_outputs()
+    return TrainResult(tr.out, metrics, tr.model)
+
+
+def load_trainer_model(ck: dict[str, Any], device: str = "cpu") -> NerfModel:
+    return model_from_checkpoint(ck, device)

@@ -1,0 +1,321 @@
+"""``pheno train-nerf`` and phenocli.nerf: the hash encoding against a direct reference, occupancy
+skipping against dense marching, training on a tiny synthetic scene, exact resume, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from phenocli.errors import InputError
+from tests.conftest import run_pheno
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A coloured sphere on a block under sky: 20 views at 32x32, rendered with open3d."""
+    from phenocli.nerf.testscene import sphere_dataset
+
+    return sphere_dataset(tmp_path_factory.mktemp("sphere"), n_views=20, size=32)
+
+
+def _settings(**kw):  # type: ignore[no-untyped-def]
+    from phenocli.nerf import NerfSettings
+
+    base = {"preset": "quick", "steps": 40, "threads": 1, "bound_scale": 0.45, "batch_rays": 512,
+            "checkpoint_every": 1000, "grid_every": 8, "grid_warmup": 16}
+    base.update(kw)
+    return NerfSettings(**base)
+
+
+# -- hash encoding ---------------------------------------------------------------------------------
+
+def _reference_encoding(enc, x: torch.Tensor) -> torch.Tensor:  # type: ignore[no-untyped-def]
+    """The hash encoding written out directly: per level and corner, Python-integer hashing with
+    the full primes, trilinear weights, a gather from the level's table."""
+    out = []
+    pts = x.detach().double().numpy()
+    T = 2**enc.log2_table
+    table = enc.embeddings
+    for lv, r in enumerate(enc.resolutions):
+        off = int(enc.offsets[lv])
+        size = enc.sizes[lv]
+        bits = max(1, math.ceil(math.log2(r + 1)))
+        dense = 3 * bits <= enc.log2_table
+        acc = torch.zeros(len(pts), enc.n_features, dtype=table.dtype)
+        for c in range(8):
+            oi, oj, ok = (c >> 2) & 1, (c >> 1) & 1, c & 1
+            rows, wts = [], []
+            for p in pts:
+                q = p * r
+                base = [min(max(math.floor(v), 0), r - 1) for v in q]
+                f = [v - b for v, b in zip(q, base, strict=True)]
+                ix, iy, iz = base[0] + oi, base[1] + oj, base[2] + ok
+                if dense:
+                    h = ix + iy * 2**bits + iz * 2 ** (2 * bits)
+                else:
+                    h = ((ix * 1) ^ (iy * 2654435761) ^ (iz * 805459861)) % T
+                assert h < size
+                rows.append(off + h)
+                wts.append((f[0] if oi else 1 - f[0]) * (f[1] if oj else 1 - f[1]) * (f[2] if ok else 1 - f[2]))
+            acc = acc + table[torch.tensor(rows)] * torch.tensor(wts, dtype=table.dtype)[:, None]
+        out.append(acc)
+    return torch.cat(out, 1)
+
+
+@pytest.mark.parametrize("cfg", [
+    {"n_levels": 6, "n_features": 2, "log2_table": 12, "base_res": 4, "max_res": 300},  # dense + hashed, int32
+    {"n_levels": 4, "n_features": 3, "log2_table": 19, "base_res": 16, "max_res": 4096},  # int64 path
+])
+def test_hash_encoding_matches_reference(cfg: dict[str, int]) -> None:
+    from phenocli.nerf.encoding import HashEncoding
+
+    torch.manual_seed(0)
+    enc = HashEncoding(**cfg)
+    assert any(enc.dense) or cfg["log2_table"] == 19
+    with torch.no_grad():
+        enc.embeddings.uniform_(-1, 1)
+    x = torch.rand(200, 3)
+    x[:5] = torch.tensor([[0, 0, 0], [1, 1, 1], [1, 0, 0.5], [0.999999, 1e-7, 0.5], [0.5, 0.5, 0.5]])
+    w = torch.randn(200, enc.out_dim, dtype=torch.float64)
+    got = enc(x)
+    (got.double() * w).sum().backward()
+    g_fast = enc.embeddings.grad.clone()
+    enc.embeddings.grad = None
+    ref = _reference_encoding(enc, x)
+    (ref.double() * w).sum().backward()
+    # float32 positions times resolutions up to 4096: fractions good to ~1e-4
+    assert float((got - ref).abs().max()) < 5e-4
+    assert float((g_fast - enc.embeddings.grad).abs().max()) < 5e-4
+    assert float((got - ref).abs().mean()) < 2e-5
+    assert g_fast.abs().sum() > 0
+
+
+def test_hash_encoding_input_gradient() -> None:
+    from phenocli.nerf.encoding import HashEncoding
+
+    torch.manual_seed(1)
+    enc = HashEncoding(4, 2, 10, 4, 64).double()
+    with torch.no_grad():
+        enc.embeddings.uniform_(-1, 1)
+    x = (torch.rand(20, 3, dtype=torch.float64) * 0.9 + 0.05).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: enc(p), (x,), eps=1e-7, atol=1e-4)
+
+
+def test_sh_encoding_is_orthonormal() -> None:
+    from phenocli.nerf.encoding import SHEncoding
+
+    d = torch.randn(200000, 3, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    Y = SHEncoding(4)(d)
+    gram = (Y.T @ Y) * (4 * math.pi / len(d))
+    assert torch.allclose(gram, torch.eye(16, dtype=torch.float64), atol=0.03)
+
+
+# -- rendering ------------------------------------------------------------------------------------
+
+def _trained_quick(sphere: Path, tmp_path: Path, device: str, steps: int = 40):  # type: ignore[no-untyped-def]
+    from phenocli.nerf.train import Trainer
+
+    tr = Trainer(sphere, tmp_path / "nerf", _settings(steps=steps, device=device))
+    tr.run()
+    return tr
+
+
+def test_occupancy_grid_skipping_gives_the_dense_image(sphere: Path, tmp_path: Path, device: str) -> None:
+    from phenocli.nerf.data import view_rays
+    from phenocli.nerf.render import RenderOptions, render_rays
+
+    tr = _trained_quick(sphere, tmp_path, device)
+    m = tr.model
+    assert m.grid.fraction() < 0.6  # the grid did learn empty space
+    o, d = view_rays(tr.test_views[0], tr.box)
+    o, d = o.to(device), d.to(device)
+    with torch.no_grad():
+        opts = RenderOptions(n_steps=m.render_options.n_steps, early_stop=0.0)
+        dense = render_rays(m.field, m.background, None, o, d, opts)
+        fast = render_rays(m.field, m.background, m.grid, o, d, m.render_options)  # grid + early stop
+    assert fast.n_samples < 0.7 * dense.n_samples
+    # skipped cells hold (nearly) no density: the images agree to well under a grey level
+    assert float((fast.rgb - dense.rgb).abs().max()) < 0.02
+    assert float((fast.rgb - dense.rgb).abs().mean()) < 2e-3
+
+
+def test_intersect_unit_cube() -> None:
+    from phenocli.nerf.render import intersect_unit_cube
+
+    o = torch.tensor([[-1.0, 0.5, 0.5], [0.5, 0.5, 0.5], [-1.0, 2.0, 0.5]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    t0, t1 = intersect_unit_cube(o, d)
+    assert torch.allclose(t0[:2], torch.tensor([1.0, 0.0])) and torch.allclose(t1[:2], torch.tensor([2.0, 0.5]))
+    assert t1[2] <= t0[2]  # a miss
+
+
+# -- training ---------------------------------------------------------------------------------------
+
+def test_training_raises_psnr(sphere: Path, tmp_path: Path, device: str) -> None:
+    from phenocli.nerf.train import Trainer
+
+    tr = Trainer(sphere, tmp_path / "nerf", _settings(steps=60, device=device))
+    start = tr.evaluate()["psnr_test"]
+    tr.run()
+    end = tr.evaluate()["psnr_test"]
+    assert end > start + 6, (start, end)
+    assert end > 20, end
+
+
+def test_resume_continues_exactly(sphere: Path, tmp_path: Path) -> None:
+    from phenocli.nerf.train import PARTIAL_NAME, Trainer
+
+    s = _settings(steps=24, checkpoint_every=8)
+    a = Trainer(sphere, tmp_path / "a", s)
+    losses_a: list[float] = []
+    a.run(lambda info, _: losses_a.append(info.loss))
+
+    class StopError(Exception):
+        pass
+
+    def interrupt(info, _):  # type: ignore[no-untyped-def]
+        losses_b.append(info.loss)
+        if info.step == 13:  # killed between checkpoints: the steps since step 8 are lost
+            raise StopError
+
+    losses_b: list[float] = []
+    b = Trainer(sphere, tmp_path / "b", s)
+    with pytest.raises(StopError):
+        b.run(interrupt)
+    assert (tmp_path / "b" / PARTIAL_NAME).is_file()
+    c = Trainer(sphere, tmp_path / "b", s, resume=True)
+    assert c.step == 8
+    losses_c: list[float] = []
+    c.run(lambda info, _: losses_c.append(info.loss))
+    assert losses_c == losses_a[8:]
+    for (n, p), q in zip(a.model.field.named_parameters(), c.model.field.parameters(), strict=True):
+        assert torch.equal(p, q), n
+    assert torch.equal(a.model.grid.density, c.model.grid.density)
+
+
+def test_occlusion_term_penalises_near_density(sphere: Path, tmp_path: Path) -> None:
+    from phenocli.nerf.data import RayBank
+    from phenocli.nerf.render import render_rays
+
+    tr = _trained_quick(sphere, tmp_path, "cpu", steps=8)
+    m = tr.model
+    m.render_options.occ_k = 10
+    bank = RayBank(tr.train_views[:1], tr.box, torch.device("cpu"))
+    o, d, _ = bank.sample(64, torch.Generator().manual_seed(0))
+    out = render_rays(m.field, m.background, None, o, d, m.render_options)
+    assert out.occ > 0
+    out.occ.backward()
+    assert m.field.encoding.embeddings.grad.abs().sum() > 0
+
+
+# -- the command line ---------------------------------------------------------------------------------
+
+def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
+    out = tmp_path / "nerf"
+    proc = run_pheno("train-nerf", sphere, "-o", out, "--preset", "quick", "--steps", "30", "--bound-scale",
+                     "0.45", "--threads", "1", "-q")
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["schema"] == "phenocli.nerf-metrics/1"
+    assert metrics["steps"] == 30 and metrics["device"] == "cpu"
+    assert metrics["test_frames"] == ["images/frame_0000.png", "images/frame_0008.png", "images/frame_0016.png"]
+    assert metrics["psnr_test"] > 12 and 0 < metrics["ssim_test"] <= 1
+    config = json.loads((out / "config.json").read_text())
+    assert config["settings"]["model"]["n_levels"] == 8
+    assert sorted(p.name for p in (out / "renders").iterdir())[:2] == ["frame_0000.png", "frame_0000_vs_truth.png"]
+    assert not (out / "checkpoint.partial.pt").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+    from phenocli.nerf import load_nerf
+
+    nerf = load_nerf(out)
+    lo, hi = nerf.bound
+    pts = np.random.default_rng(0).uniform(lo, hi, (1000, 3))
+    sigma = nerf.density(pts, chunk=256)
+    assert sigma.shape == (1000,) and np.isfinite(sigma).all() and (sigma >= 0).all()
+    rgb = nerf.color(pts, np.tile([0, 0, -1.0], (1000, 1)))
+    assert rgb.shape == (1000, 3) and (rgb >= 0).all() and (rgb <= 1).all()
+    # the sphere (radius 0.45 at z 0.25) is dense, the corners of the box are empty
+    centre = nerf.density(np.array([[0.0, 0.0, 0.25]]))
+    corner = nerf.density(np.array([lo + 0.02]))
+    assert centre[0] > 10 * max(corner[0], 1e-3)
+
+
+def _assert_input_error(proc, *needles: str) -> None:  # type: ignore[no-untyped-def]
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def _write(path: Path, data: dict) -> Path:  # type: ignore[type-arg]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_bad_inputs(sphere: Path, tmp_path: Path) -> None:
+    good = json.loads(sphere.read_text())
+    root = sphere.parent
+    cases = {
+        "no_frames": ({**good, "frames": []}, "no usable frames"),
+        "no_images": ({**good, "frames": [{**f, "file_path": "missing/" + f["file_path"]} for f in good["frames"]]},
+                      "images missing"),
+        "nan_pose": ({**good, "frames": [{**good["frames"][0], "transform_matrix": [[float("nan")] * 4] * 4},
+                                         *good["frames"][1:]]},
+                     "transform_matrix"),
+        "fisheye624": ({**good, "camera_model": "FISHEYE624"}, "camera_model"),
+    }
+    for name, (data, needle) in cases.items():
+        path = root / f"{name}.json"
+        path.write_text(json.dumps(data).replace("NaN", "NaN"))
+        out = tmp_path / name
+        proc = run_pheno("train-nerf", path, "-o", out, "--steps", "2", "--preset", "quick")
+        _assert_input_error(proc, needle, name)
+        assert not out.exists() or not any(out.iterdir())
+    _assert_input_error(run_pheno("train-nerf", tmp_path / "nope.json", "-o", tmp_path / "x"), "no such file")
+    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "y", "--device", "tpu"), "--device")
+    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "z", "--resume", "--steps", "3"), "resume")
+
+
+def test_library_refuses_bad_input(sphere: Path, tmp_path: Path) -> None:
+    from phenocli.nerf import load_nerf
+    from phenocli.nerf.data import load_views
+
+    with pytest.raises(InputError, match="downscale"):
+        load_views(sphere, downscale=0.5)
+    with pytest.raises(InputError, match="checkpoint"):
+        load_nerf(tmp_path)
+    (tmp_path / "checkpoint.pt").write_text("not a checkpoint")
+    with pytest.raises(InputError):
+        load_nerf(tmp_path)
+
+
+def test_downscale_and_distortion(tmp_path: Path) -> None:
+    """Undistorted pixel rays land where the distortion model says; --downscale keeps the rays."""
+    import cv2
+
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.nerf.data import camera_dirs
+
+    K = Intrinsics(80.0, 82.0, 40.0, 30.0, 80, 60, k1=-0.2, k2=0.05, p1=0.001, p2=-0.002)
+    dirs = camera_dirs(K)
+    xy = np.stack([dirs[:, 0] / -dirs[:, 2], -dirs[:, 1] / -dirs[:, 2]], -1)
+    proj, _ = cv2.projectPoints(np.concatenate([xy, np.ones((len(xy), 1))], 1), np.zeros(3), np.zeros(3), K.K(),
+                                np.array([K.k1, K.k2, K.p1, K.p2]))
+    u, v = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
+    assert np.abs(proj[:, 0, :] - np.stack([u.ravel(), v.ravel()], -1)).max() < 1e-3
