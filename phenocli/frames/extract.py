@@ -109,7 +109,9 @@ def decode_image(msg: Any, msgtype: str) -> npt.NDArray[Any]:
 
 
 def _to_gray8(img: npt.NDArray[Any], scale: float) -> npt.NDArray[np.uint8]:
-    g = img if img.ndim == 2 else img.mean(axis=2)
+    import cv2
+
+    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     if img.dtype != np.uint8:
         g = np.clip(g.astype(np.float64) * scale, 0, 255)
     return np.asarray(g, dtype=np.uint8)
