@@ -114,9 +114,9 @@ def _image_bag(path: Path, fmt: str) -> None:
         bw.write("/mono", "sensor_msgs/msg/Image", bw.image(t, "cam", red[..., 0], "mono8"), t)
         m16 = red[..., 0].astype(np.uint16) * 256
         bw.write("/mono16", "sensor_msgs/msg/Image", bw.image(t, "cam", m16, "mono16"), t)
-        ok, png = cv2.imencode(".png", red[..., ::-1])
+        _, png = cv2.imencode(".png", red[..., ::-1])
         bw.write("/png", "sensor_msgs/msg/CompressedImage", bw.compressed_image(t, "cam", png.tobytes(), "png"), t)
-        ok, jpg = cv2.imencode(".jpg", red[..., ::-1])
+        _, jpg = cv2.imencode(".jpg", red[..., ::-1])
         bw.write("/jpg", "sensor_msgs/msg/CompressedImage", bw.compressed_image(t, "cam", jpg.tobytes()), t)
 
 
