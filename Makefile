@@ -15,6 +15,7 @@ SCENES := orchard greenhouse
 STAMP  := $(VENV)/.installed
 
 .PHONY: help setup sample-data demo test lint bench clean
+.SECONDARY:  # keep the chain's intermediate files
 
 help: ## Show the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
@@ -43,12 +44,27 @@ sample-data: setup ## Regenerate sample_data/ (deterministic) with the recipes' 
 	done
 	du -sh $(SAMPLE)/*/
 
-demo: setup ## Run the chain on the sample data into work/
-	@mkdir -p $(WORK)
-	for s in $(SCENES); do \
-	  $(PHENO) map $(SAMPLE)/$$s/survey.bag -o $(WORK)/$$s/map.ply --preview $(WORK)/$$s/map.png; \
-	done
-	@echo "demo outputs in $(WORK)/"
+demo: setup $(foreach s,$(SCENES),$(WORK)/$(s)/plan.json) ## Run the chain on the sample data into work/
+	@echo "demo outputs in $(WORK)/ (maps, instances, graphs, grids, plans and their PNGs)"
+
+# The chain, one rule per step, so `make demo` redoes only what changed.
+$(WORK)/%/map.ply: $(SAMPLE)/%/survey.bag | $(STAMP)
+	$(PHENO) map $< -o $@ --preview $(WORK)/$*/map.png -q
+
+$(WORK)/%/instances.json: $(WORK)/%/map.ply
+	$(PHENO) detect $< -o $@ --preview $(WORK)/$*/instances.png -q
+	$(PHENO) eval detect $@ --truth $(SAMPLE)/$* -o $(WORK)/$*/detect_eval.json -q
+
+$(WORK)/%/graph.json: $(WORK)/%/instances.json
+	$(PHENO) graph $< -o $@ --preview $(WORK)/$*/graph.png -q
+
+$(WORK)/%/traverse.npz: $(WORK)/%/map.ply
+	$(PHENO) traverse $< -o $@ --obstacles $(WORK)/$*/obstacles.geojson --preview $(WORK)/$*/traverse.png -q
+
+# robot settings per site live in recipes/<scene>-robot.toml when the defaults do not fit
+$(WORK)/%/plan.json: $(WORK)/%/graph.json $(WORK)/%/traverse.npz
+	$(PHENO) plan $< --traverse $(word 2,$^) --all -o $@ --baseline --bag $(WORK)/$*/plan.bag \
+	  $(if $(wildcard recipes/$*-robot.toml),--config recipes/$*-robot.toml) -q
 
 test: setup ## Run the tests
 	$(BIN)/pytest -q
@@ -59,6 +75,10 @@ lint: setup ## ruff and mypy
 
 bench: setup ## Benchmarks (print tables; medians)
 	$(BIN)/python bench/bench_map.py
+	$(BIN)/python bench/bench_detect.py
+	$(BIN)/python bench/bench_traverse.py
+	$(BIN)/python bench/bench_plan.py
+	$(BIN)/python bench/bench_mesh.py
 
 clean: ## Remove work/ (not the venv)
 	rm -rf $(WORK)
