@@ -44,8 +44,11 @@ sample-data: setup ## Regenerate sample_data/ (deterministic) with the recipes' 
 	done
 	du -sh $(SAMPLE)/*/
 
-demo: setup $(foreach s,$(SCENES),$(WORK)/$(s)/plan.json) ## Run the chain on the sample data into work/
-	@echo "demo outputs in $(WORK)/ (maps, instances, graphs, grids, plans and their PNGs)"
+demo: setup $(foreach s,$(SCENES),$(WORK)/$(s)/plan.json $(WORK)/$(s)/poses.done) ## Run the chain on the sample data into work/
+	@echo "demo outputs in $(WORK)/ (maps, instances, graphs, grids, plans, posed frames and their PNGs)"
+
+# site settings (robot size, camera radius, ...) live in recipes/<scene>.toml when the defaults do not fit
+site = $(if $(wildcard recipes/$*.toml),--config recipes/$*.toml)
 
 # The chain, one rule per step, so `make demo` redoes only what changed.
 $(WORK)/%/map.ply: $(SAMPLE)/%/survey.bag | $(STAMP)
@@ -61,10 +64,15 @@ $(WORK)/%/graph.json: $(WORK)/%/instances.json
 $(WORK)/%/traverse.npz: $(WORK)/%/map.ply
 	$(PHENO) traverse $< -o $@ --obstacles $(WORK)/$*/obstacles.geojson --preview $(WORK)/$*/traverse.png -q
 
-# robot settings per site live in recipes/<scene>-robot.toml when the defaults do not fit
 $(WORK)/%/plan.json: $(WORK)/%/graph.json $(WORK)/%/traverse.npz
-	$(PHENO) plan $< --traverse $(word 2,$^) --all -o $@ --baseline --bag $(WORK)/$*/plan.bag \
-	  $(if $(wildcard recipes/$*-robot.toml),--config recipes/$*-robot.toml) -q
+	$(PHENO) plan $< --traverse $(word 2,$^) --all -o $@ --baseline --bag $(WORK)/$*/plan.bag $(site) -q
+
+# frames of each detected plant from the phenotyping bag, and their camera poses from odometry
+$(WORK)/%/poses.done: $(SAMPLE)/%/phenotyping.bag $(WORK)/%/instances.json
+	rm -rf $(WORK)/$*/plants
+	$(PHENO) extract-frames $< -o $(WORK)/$*/plants --instances $(word 2,$^) --max-frames 60 $(site) -q
+	for p in $(WORK)/$*/plants/plant_*; do $(PHENO) pose $$p -q; done
+	touch $@
 
 test: setup ## Run the tests
 	$(BIN)/pytest -q
