@@ -67,3 +67,18 @@ def write_settings(output: Path, ctx: typer.Context, extra: dict[str, Any] | Non
         data.update(extra)
     write_json(target, json.loads(json.dumps(data, default=str)))
     return target
+
+
+def parse_box(text: str | None, option: str) -> tuple[float, float, float, float, float, float] | None:
+    """``xmin,ymin,zmin,xmax,ymax,zmax`` of an option such as --crop or --roi, checked."""
+    if text is None:
+        return None
+    from phenocli.errors import InputError
+
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise InputError(f"{option} needs six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {text!r}") from exc
+    if len(v) != 6 or any(v[k] >= v[k + 3] for k in range(3)):
+        raise InputError(f"{option} needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {text!r}")
+    return v  # type: ignore[return-value]

@@ -7,21 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
-
-
-def _crop(text: str | None) -> tuple[float, float, float, float, float, float] | None:
-    if text is None:
-        return None
-    from phenocli.errors import InputError
-
-    try:
-        v = tuple(float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise InputError(f"--crop needs six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {text!r}") from exc
-    if len(v) != 6 or any(v[k] >= v[k + 3] for k in range(3)):
-        raise InputError(f"--crop needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {text!r}")
-    return v  # type: ignore[return-value]
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, parse_box, start, write_settings
 
 
 def map_command(
@@ -56,7 +42,7 @@ def map_command(
     log = get_logger("map")
     if output.suffix.lower() not in CLOUD_SUFFIXES:
         raise InputError(f"output must end in one of {', '.join(CLOUD_SUFFIXES)}", output)
-    box = _crop(crop)
+    box = parse_box(crop, "--crop")
     extra = {}
     if source.suffix.lower() in CLOUD_SUFFIXES and source.is_file():
         cloud = read_cloud(source, allow_nan=drop_nan)
