@@ -21,9 +21,12 @@ import numpy.typing as npt
 
 from phenocli.planning.occupancy import PlanningGrid, RobotParams
 
-__all__ = ["bspline", "chomp", "curvature", "resample", "rrt_connect", "speed_profile", "viewpoints"]
+__all__ = ["bspline", "chomp", "curvature", "drivable", "resample", "rrt_connect", "speed_profile",
+           "viewpoints"]
 
 F64 = npt.NDArray[np.float64]
+CLEAR_TOL = 0.003
+"""Kept beyond the required clearance: ``PlanningGrid.clearance`` reads at most ~2 mm long."""
 
 
 def viewpoints(pg: PlanningGrid, a: F64, b: F64, spacing: float, lateral: F64,
@@ -173,9 +176,16 @@ def chomp(pg: PlanningGrid, Q: F64, fixed: npt.NDArray[np.bool_], desired: F64 |
     return Q
 
 
-def bspline(Q: F64, ds: float, smooth: float = 0.002, fixed: F64 | None = None) -> F64:
-    """A cubic smoothing B-spline through Q (n, 2), evaluated every ~ds in arc length."""
+def bspline(Q: F64, ds: float, smooth: float = 0.002, pg: PlanningGrid | None = None,
+            r_req: float = 0.0, refits: int = 4) -> F64:
+    """A cubic smoothing B-spline through Q (n, 2), evaluated every ~ds in arc length.
+
+    With ``pg``, the spline is checked against the exact clearance: where it cuts a corner to
+    closer than ``r_req`` (narrow aisles), the weights of the nearby points of Q grow and it is
+    fitted again (at most ``refits`` times), so it follows Q more closely there and only there.
+    """
     from scipy.interpolate import splev, splprep
+    from scipy.spatial import cKDTree
 
     Q = np.asarray(Q, dtype=np.float64)
     if len(Q) < 4:
@@ -184,10 +194,107 @@ def bspline(Q: F64, ds: float, smooth: float = 0.002, fixed: F64 | None = None) 
     u = np.concatenate([[0.0], np.cumsum(seg)])
     w = np.ones(len(Q))
     w[0] = w[-1] = 100.0  # the end states stay where they are
-    tck, _ = splprep([Q[:, 0], Q[:, 1]], u=u, w=w, s=smooth * len(Q), k=3)
     dense = np.linspace(0.0, u[-1], max(8, int(u[-1] / (ds / 4)) + 1))
-    x, y = splev(dense, tck)
-    return uniform(np.column_stack([x, y]), ds)
+    tree = None
+    P = Q
+    for it in range(refits + 1):
+        tck, _ = splprep([Q[:, 0], Q[:, 1]], u=u, w=w, s=smooth * len(Q), k=3)
+        x, y = splev(dense, tck)
+        P = np.column_stack([x, y])
+        if pg is None or it == refits:
+            break
+        Pc = P[::4]  # about ds apart: what the output keeps
+        low = pg.clearance(Pc, reach=r_req + 0.05) < r_req + CLEAR_TOL
+        if not low.any():
+            break
+        tree = tree or cKDTree(Q)
+        _, j = tree.query(Pc[low])
+        hit = np.unique(np.clip(np.asarray(j)[:, None] + np.arange(-3, 4)[None, :], 0, len(Q) - 1))
+        w[hit] *= 6.0
+    return uniform(P, ds)
+
+
+def _heading(P: F64, i: int) -> float:
+    a, b = max(0, i - 1), min(len(P) - 1, i + 1)
+    d = P[b] - P[a]
+    return math.atan2(float(d[1]), float(d[0]))
+
+
+def _runs(bad: npt.NDArray[np.bool_], gap: int) -> list[tuple[int, int]]:
+    """First and last index of each run of True, runs fewer than ``gap`` apart merged."""
+    idx = np.flatnonzero(bad)
+    if len(idx) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(idx) > gap)
+    starts = np.concatenate([[idx[0]], idx[cut + 1]])
+    ends = np.concatenate([idx[cut], [idx[-1]]])
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def drivable(P: F64, pg: PlanningGrid, ds: float, r_req: float | None = None, radius: float | None = None,
+             grow: tuple[float, ...] = (0.2, 0.4, 0.7, 1.0, 1.5, 2.0, 3.0, 4.5, 6.0),
+             slack: float = 0.97, r_factor: float = 1.03) -> tuple[F64, dict[str, int]]:
+    """Make the path P (n, 2, spaced ds) drivable by a car-like robot: forward only, curvature
+    at most 1/R (R the robot's minimum turning radius) and clearance at least ``r_req``.
+
+    Each stretch that turns sharper than ``slack``/R or comes closer than ``r_req`` is replaced
+    by a Dubins path (radius ``r_factor`` R, exact arcs) between the poses of P a little before
+    and after it; the window grows until a Dubins word is free (exact clearance) and not much
+    longer than what it replaces. Returns the new points (spaced ~ds, exactly on the arcs) and
+    counts: ``repaired`` stretches, ``unrepaired`` ones.
+    """
+    from phenocli.planning.dubins import candidates, sample
+
+    r_req = pg.robot.radius if r_req is None else r_req
+    radius = pg.robot.min_turn_radius if radius is None else radius
+    P = np.asarray(P, dtype=np.float64)
+    info = {"repaired": 0, "unrepaired": 0}
+    if len(P) < 3:
+        return P, info
+    k_lim = slack / radius
+    reach = r_req + 0.05
+    bad = (curvature(P) > k_lim) | (pg.clearance(P, reach=reach) < r_req + CLEAR_TOL)
+    runs = _runs(bad, gap=max(1, round(0.3 / ds)))
+    if not runs:
+        return P, info
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    n = len(P)
+    out: list[F64] = []
+    cursor = 0
+    R = radius * r_factor
+    for a, b in runs:
+        if a < cursor:
+            a = cursor
+        if b < cursor:
+            continue
+        done = None
+        for g in grow:
+            i0 = max(cursor, int(np.searchsorted(s, s[a] - g)))
+            i1 = min(n - 1, int(np.searchsorted(s, s[b] + g)))
+            if i1 - i0 < 2:
+                continue
+            p0 = (float(P[i0, 0]), float(P[i0, 1]), _heading(P, i0))
+            p1 = (float(P[i1, 0]), float(P[i1, 1]), _heading(P, i1))
+            span = float(s[i1] - s[i0])
+            for c in candidates(p0, p1, R):
+                if c.length > 1.4 * span + 0.3:
+                    break
+                q = sample(c, ds)[:, :2]
+                if (pg.clearance(q, reach=reach) >= r_req + CLEAR_TOL).all():
+                    done = (i0, i1, q)
+                    break
+            if done is not None or (i0 == cursor and i1 == n - 1):
+                break
+        if done is None:
+            info["unrepaired"] += 1
+            continue
+        i0, i1, q = done
+        out.append(P[cursor:i0])
+        out.append(q[:-1])
+        cursor = i1
+        info["repaired"] += 1
+    out.append(P[cursor:])
+    return np.vstack([o for o in out if len(o)]), info
 
 
 def curvature(P: F64) -> F64:

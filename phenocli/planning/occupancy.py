@@ -55,7 +55,11 @@ class PlanningGrid:
         self.origin = np.asarray(grid.origin, dtype=np.float64)
         self.obstacle = grid.obstacles()
         # distance (m) from each cell centre to the nearest obstacle cell's edge
-        edt = distance_transform_edt(~self.obstacle) if self.obstacle.any() else np.full(grid.shape, 1e6)
+        if self.obstacle.any():
+            edt, nearest = distance_transform_edt(~self.obstacle, return_indices=True)
+            self._nearest = np.asarray(nearest, dtype=np.int32)  # (2, ny, nx): the nearest obstacle cell
+        else:
+            edt, self._nearest = np.full(grid.shape, 1e6), np.zeros((2, *grid.shape), np.int32)
         self.dist = np.asarray(edt, dtype=np.float64) * self.res - self.res / 2
         if self.obstacle.any():  # signed: inside an obstacle, minus the distance to its edge
             inner = np.asarray(distance_transform_edt(self.obstacle), dtype=np.float64) * self.res
@@ -98,6 +102,41 @@ class PlanningGrid:
         gx = map_coordinates(self._grad[0], [fy, fx], order=1, mode="nearest")
         gy = map_coordinates(self._grad[1], [fy, fx], order=1, mode="nearest")
         return np.column_stack([gx, gy])
+
+    def clearance(self, xy: npt.ArrayLike, reach: float = 0.6) -> F64:
+        """(n,) exact distance (m) from each point to the nearest obstacle cell, as the obstacle
+        polygons measure it (they are the union of the cells), capped at ``reach``; 0 inside
+        an obstacle or outside the grid.
+
+        The bilinear ``distance`` field is cell-centred and reads up to ~3.5 cm off near
+        obstacles; this one takes the nearest obstacle cells of the 5 x 5 cells around each
+        point (from the distance transform) and measures the distance to their squares.
+        """
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        out = np.full(len(p), float(reach))
+        if len(p) == 0 or not self.obstacle.any():
+            return out
+        ny, nx = self.obstacle.shape
+        fx = (p[:, 0] - self.origin[0]) / self.res
+        fy = (p[:, 1] - self.origin[1]) / self.res
+        ix, iy = np.floor(fx).astype(np.intp), np.floor(fy).astype(np.intp)
+        ins = self.inside(p)
+        out[~ins] = 0.0
+        sel = np.flatnonzero(ins)
+        sel = sel[self.dist[iy[sel], ix[sel]] < reach + self.res]
+        if len(sel) == 0:
+            return out
+        best = np.full(len(sel), np.inf)
+        for dy in (-2, -1, 0, 1, 2):
+            for dx in (-2, -1, 0, 1, 2):
+                cy = np.clip(iy[sel] + dy, 0, ny - 1)
+                cx = np.clip(ix[sel] + dx, 0, nx - 1)
+                oy, ox = self._nearest[0, cy, cx], self._nearest[1, cy, cx]
+                gx = np.maximum(np.maximum(ox - fx[sel], fx[sel] - (ox + 1)), 0.0)
+                gy = np.maximum(np.maximum(oy - fy[sel], fy[sel] - (oy + 1)), 0.0)
+                best = np.minimum(best, np.hypot(gx, gy))
+        out[sel] = np.minimum(best * self.res, reach)
+        return out
 
     def is_free(self, xy: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)

@@ -127,6 +127,64 @@ def _lateral(gm: GraphMap) -> F64:
     return np.array([-math.sin(th), math.cos(th)])
 
 
+def _clearance(pg: PlanningGrid, grid: TraverseGrid, P: F64, reach: float = 1.0) -> F64:
+    """(n,) clearance of the points to the obstacle polygons: exact from the grid cells (the
+    polygons are their union) up to ``reach``; the polygons only when every point is farther."""
+    c = pg.clearance(P, reach=reach)
+    if len(c) and c.min() >= reach:
+        from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
+
+        c = ObstacleIndex(obstacle_polygons(grid)).distance(P)
+    return c
+
+
+def _same_pass(gm: GraphMap, fg: FeasibleGraph, a: int, b: int) -> bool:
+    ka, kb = fg.corner_key[a], fg.corner_key[b]
+    if ka is None or kb is None or ka[1] != kb[1]:
+        return False
+    G = gm.graph
+    if G.nodes[fg.ids[a]].get("row") != G.nodes[fg.ids[b]].get("row"):
+        return False
+    return abs(math.remainder(float(fg.heading[a] - fg.heading[b]), 2 * math.pi)) < 1e-6
+
+
+def _passes(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid,
+            path: list[int]) -> tuple[dict[int, F64], dict[int, F64], list[float]]:
+    """For each run of Γ along one side of a row, the forward-only pass (``aisle.plan_pass``).
+
+    Returns the view position at each position of Γ (the node, or where its pass crosses it),
+    the polyline of the pass from position q to q + 1, and how far each view position moved.
+    """
+    from phenocli.planning.aisle import plan_pass
+
+    eff = {q: fg.xy[k] for q, k in enumerate(path)}
+    seg_poly: dict[int, F64] = {}
+    moved: list[float] = []
+    i = 0
+    while i < len(path):
+        j = i
+        while j + 1 < len(path) and _same_pass(gm, fg, path[j], path[j + 1]):
+            j += 1
+        if j > i:
+            ks = path[i:j + 1]
+            h = float(fg.heading[ks[0]])
+            d = np.array([math.cos(h), math.sin(h)])
+            ap = plan_pass(pg, fg.xy[ks], d)
+            if ap is not None:
+                tn = ap.nodes @ d
+                for q in range(i, j + 1):
+                    eff[q] = ap.nodes[q - i]
+                for q in range(i, j):
+                    ta, tb = tn[q - i], tn[q + 1 - i]
+                    inner = ap.line[(ap.t > ta + 1e-9) & (ap.t < tb - 1e-9)]
+                    seg_poly[q] = np.vstack([eff[q][None], inner, eff[q + 1][None]])
+                moved.extend(ap.moved.tolist())
+            else:
+                log.debug(f"no forward-only pass through {fg.ids[ks[0]]}..{fg.ids[ks[-1]]}: nodes joined directly")
+        i = j + 1
+    return eff, seg_poly, moved
+
+
 def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
                start: tuple[float, float, float] | None = None, params: PlanParams | None = None,
                pg: PlanningGrid | None = None) -> Route:
@@ -174,11 +232,15 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         piece_mode.append("transit")
         piece_inst.append(-1)
         desired.append(lead)
+    # the passes along one side of a row: forward-only lateral profiles through the corners
+    path = gp.path
+    eff, seg_poly, moved = _passes(gm, fg, pg, path)
     # a piece samples while the robot passes a target: between its two corners on one side
     is_target = set(gp.covered)
     open_t: list[int] = []
-    for a, b in itertools.pairwise(gp.path):
-        pa, pb = fg.xy[a], fg.xy[b]
+    for q in range(len(path) - 1):
+        a, b = path[q], path[q + 1]
+        pa, pb = eff[q], eff[q + 1]
         ka = fg.corner_key[a]
         if ka is not None and ka[0] in is_target:
             if ka[0] in open_t:
@@ -189,24 +251,33 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             open_t.clear()
         kb = fg.corner_key[b]
         if open_t and ka is not None and kb is not None:
-            away = 1.0 if ka[1] == "left" else -1.0
-            vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
-            vps.append(vp)
-            parts = [vp[:1]]
-            for q0, q1 in itertools.pairwise(vp):
-                seg = local.rrt_connect(pg, q0, q1, rng)
-                if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
-                    seg = pg.astar(q0, q1, pad=1.0)
-                if seg is None:
-                    raise RunError(f"RRT found no path between viewpoints of instance {open_t[0]}")
-                parts.append(seg[1:])
-            poly = np.vstack(parts)
+            if q in seg_poly:
+                poly = seg_poly[q]
+                vps.append(local.resample(poly, p.viewpoint_spacing)[0])
+            else:
+                away = 1.0 if ka[1] == "left" else -1.0
+                vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
+                vps.append(vp)
+                parts = [vp[:1]]
+                for q0, q1 in itertools.pairwise(vp):
+                    seg = local.rrt_connect(pg, q0, q1, rng)
+                    if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
+                        seg = pg.astar(q0, q1, pad=1.0)
+                    if seg is None:
+                        raise RunError(f"RRT found no path between viewpoints of instance {open_t[0]}")
+                    parts.append(seg[1:])
+                poly = np.vstack(parts)
             pieces.append(poly)
             piece_mode.append("sample")
             piece_inst.append(open_t[0])
             desired.append(poly)
         else:
-            found = fg.edges.get((a, b))
+            if q in seg_poly:
+                found = seg_poly[q]
+            elif np.array_equal(pa, fg.xy[a]) and np.array_equal(pb, fg.xy[b]):
+                found = fg.edges.get((a, b))
+            else:
+                found = None
             if found is None:
                 found = pg.astar(pa, pb)
                 if found is None:
@@ -241,7 +312,10 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
                        alpha_c=p.alpha_c, alpha_o=p.alpha_o, iters=p.chomp_iters)
     timings["chomp_s"] = time.perf_counter() - t4
     t5 = time.perf_counter()
-    P = local.bspline(Qopt, p.ds)
+    P = local.bspline(Qopt, p.ds, pg=pg, r_req=p.robot.radius)
+    # drivable by the car-like robot: Dubins arcs where the spline turns too sharply (the
+    # turn-rounds at access nodes, lateral steps) or cuts too close to an obstacle
+    P, fix_info = local.drivable(P, pg, p.ds)
     # modes and instances of the interpolated points: those of the nearest optimised point
     from scipy.spatial import cKDTree
 
@@ -255,13 +329,12 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
     kappa = local.curvature(P)
     timings["bspline_speed_s"] = time.perf_counter() - t5
     t6 = time.perf_counter()
-    from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
-
-    clearance = ObstacleIndex(obstacle_polygons(grid)).distance(P)
+    clearance = _clearance(pg, grid, P)
     view: dict[int, dict[tuple[str, int], F64]] = {}
-    for k, key in enumerate(fg.corner_key):
+    for q, k in enumerate(path):  # the view positions the passes went through
+        key = fg.corner_key[k]
         if key is not None and key[0] in is_target:
-            view.setdefault(key[0], {})[key[1:]] = fg.xy[k]  # type: ignore[index]
+            view.setdefault(key[0], {})[key[1:]] = eff[q]  # type: ignore[index]
     cov = coverage({t: np.array(list(c.values())) for t, c in view.items()}, P, mode_p == "sample")
     stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
     stats.update({
@@ -272,6 +345,9 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         "rows_order": gp.order,
         "nodes_moved_into_free_space": int((fg.snapped > 1e-9).sum() - (~np.isfinite(fg.snapped)).sum()),
         "nodes_in_obstacles": int((~fg.feasible_node).sum()),
+        "view_positions_moved_max_m": round(max(moved, default=0.0), 3),
+        "view_positions_moved_over_10cm": int(sum(m > 0.1 for m in moved)),
+        "dubins_repairs": fix_info["repaired"], "dubins_unrepaired": fix_info["unrepaired"],
         "edges_rejected": fg.rejected,
         "warnings": warnings,
     })
@@ -335,9 +411,7 @@ def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
     d = np.gradient(P, axis=0)
     yaw = np.arctan2(d[:, 1], d[:, 0])
     kappa = local.curvature(P)
-    from phenocli.traverse.polygons import ObstacleIndex, obstacle_polygons
-
-    clearance = ObstacleIndex(obstacle_polygons(grid)).distance(P)
+    clearance = _clearance(pg, grid, P)
     stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
     stats.update({"planner": "astar-greedy", "targets": len(targets), "unreachable_corners": unreachable,
                   "turn_rounds_in_aisles": turn_rounds(gm, P),
