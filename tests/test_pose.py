@@ -76,6 +76,34 @@ def test_sfm_fallback_without_odometry(plant: Path, orchard: Path, tmp_path: Pat
     assert m["ate_relative"] <= 0.01, (m["ate_m"], m["path_extent_m"])
 
 
+def test_sfm_fallback_greenhouse(greenhouse: Path, tmp_path: Path) -> None:
+    """The greenhouse plant seen close up (crowns fill the frame, plain floor, posts in front):
+    the SfM fallback still registers the whole sequence (about 25 s on two cores)."""
+    bag = greenhouse / "phenotyping.bag"
+    if not bag.exists():
+        pytest.skip("the sample has no phenotyping bag (regenerate with make sample-data)")
+    plants = tmp_path / "plants"
+    run_pheno("extract-frames", bag, "-o", plants, "--instances", greenhouse / "truth" / "truth.json",
+              "--max-frames", "60", "--radius", "1.5", "-q", check=True)
+    pid = read_truth(greenhouse).meta["phenotyping"]["plants"][0]
+    plant = plants / f"plant_{pid:04d}"
+    out = tmp_path / "transforms.json"
+    r = run_pheno("pose", plant, "--method", "colmap", "--no-align", "-o", out, "-q")
+    assert r.returncode == 0, r.stderr
+    n_in = len(json.loads((plant / "frames.json").read_text())["frames"])
+    assert len(json.loads(out.read_text())["frames"]) >= 0.95 * n_in
+    m = _eval(out, greenhouse, tmp_path)
+    assert m["ate_relative"] <= 0.01, (m["ate_m"], m["path_extent_m"])
+
+
+def test_sift_threshold_follows_image_size() -> None:
+    from phenocli.pose.sfm import SIFT_PEAK_THRESHOLD_1MP, sift_peak_threshold
+
+    assert sift_peak_threshold(1920, 1080) == pytest.approx(SIFT_PEAK_THRESHOLD_1MP)
+    assert sift_peak_threshold(320, 240) == pytest.approx(SIFT_PEAK_THRESHOLD_1MP / 3)
+    assert SIFT_PEAK_THRESHOLD_1MP / 3 < sift_peak_threshold(640, 480) < SIFT_PEAK_THRESHOLD_1MP
+
+
 def test_sfm_aligned_to_odometry_and_refine(plant: Path, orchard: Path, tmp_path: Path) -> None:
     small = tmp_path / "p"
     shutil.copytree(plant, small)

@@ -18,7 +18,7 @@ from phenocli.errors import DependencyError, RunError
 from phenocli.io.transforms import Intrinsics
 from phenocli.log import get_logger
 
-__all__ = ["SfmResult", "refine_with_known_poses", "run_sfm", "umeyama"]
+__all__ = ["SfmResult", "refine_with_known_poses", "run_sfm", "sift_peak_threshold", "umeyama"]
 
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
@@ -56,6 +56,32 @@ def _camera_args(k: Intrinsics | None, fisheye: bool) -> tuple[str, str]:
     return "PINHOLE", ",".join(str(v) for v in (k.fl_x, k.fl_y, k.cx, k.cy))
 
 
+SIFT_PEAK_THRESHOLD_1MP = 0.02 / 3
+"""COLMAP's default SIFT peak (contrast) threshold, made for photos of a megapixel and more."""
+
+
+def sift_peak_threshold(width: int, height: int) -> float:
+    """The SIFT contrast threshold for images of ``width`` x ``height``: COLMAP's default from a
+    megapixel up, lowered in proportion to the image's linear size below (down to a third of it),
+    so small frames (a 320x240 robot camera gives a few hundred features at the default) still
+    give about a thousand features, enough to bridge the weakly textured stretches of a sequence.
+    ``max_num_features`` caps the count on large images either way."""
+    lin = ((width * height) / 1.0e6) ** 0.5
+    return SIFT_PEAK_THRESHOLD_1MP * float(np.clip(lin, 1.0 / 3.0, 1.0))
+
+
+def _image_size(image_dir: Path, names: list[str], k: Intrinsics | None) -> tuple[int, int]:
+    if k is not None and k.w > 0 and k.h > 0:
+        return int(k.w), int(k.h)
+    import cv2
+
+    for n in names[:1]:
+        img = cv2.imread(str(image_dir / n), cv2.IMREAD_GRAYSCALE)
+        if img is not None:
+            return int(img.shape[1]), int(img.shape[0])
+    return 1000, 1000
+
+
 def _features(pc: Any, db: Path, image_dir: Path, names: list[str], k: Intrinsics | None, fisheye: bool,
               matching: str, threads: int) -> None:
     reader = pc.ImageReaderOptions()
@@ -64,6 +90,7 @@ def _features(pc: Any, db: Path, image_dir: Path, names: list[str], k: Intrinsic
     ext.num_threads = threads
     ext.use_gpu = False
     ext.sift.max_num_features = 4096
+    ext.sift.peak_threshold = sift_peak_threshold(*_image_size(image_dir, names, k))
     pc.extract_features(db, image_dir, image_names=names, camera_mode=pc.CameraMode.SINGLE,
                         reader_options=reader, extraction_options=ext, device=pc.Device.cpu)
     mopt = pc.FeatureMatchingOptions()
