@@ -156,3 +156,67 @@ def test_cli_plan_writes_artefacts(small: tuple, tmp_path: Path) -> None:
     assert r.returncode == 2 and "99" in r.stderr and r.stderr.startswith("error:")
     r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "graph.json", "--all", "-o", out)
     assert r.returncode == 2 and "error:" in r.stderr
+
+
+# -- the sample scenes: drivable by the car-like robot (issue 4's "Show") ------------------------
+
+ROBOTS = {"orchard": RobotParams(),
+          "greenhouse": RobotParams(width=0.3, length=0.5, margin=0.06, min_turn_radius=0.4)}
+
+
+def _scene(map_ply: Path, out: Path) -> tuple:
+    from phenocli.io.graph import read_graph
+    from phenocli.io.grid import read_grid
+
+    run_pheno("detect", map_ply, "-o", out / "instances.json", "-q", check=True)
+    run_pheno("graph", out / "instances.json", "-o", out / "graph.json", "--clearance", "0.3", "-q", check=True)
+    run_pheno("traverse", map_ply, "-o", out / "traverse.npz", "-q", check=True)
+    return read_graph(out / "graph.json"), read_grid(out / "traverse.npz")
+
+
+@pytest.fixture(scope="module")
+def orchard_scene(orchard_map: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple:
+    return _scene(orchard_map, tmp_path_factory.mktemp("orchard-plan"))
+
+
+@pytest.fixture(scope="module")
+def greenhouse_scene(greenhouse_map: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple:
+    return _scene(greenhouse_map, tmp_path_factory.mktemp("greenhouse-plan"))
+
+
+def _check_drivable(gm: object, grid: TraverseGrid, robot: RobotParams, targets: list[int] | None) -> None:
+    r = plan_route(gm, grid, targets, params=PlanParams(robot=robot))  # type: ignore[arg-type]
+    st = r.stats
+    # curvature within the turning radius, measured as the benchmark does (circle through triples)
+    assert st["curvature_violations"] == 0 and curvature(r.xy).max() <= 1 / robot.min_turn_radius + 1e-6
+    assert st["turn_rounds_in_aisles"] == 0  # no heading reversal inside an aisle
+    assert st["min_clearance_m"] >= robot.radius  # exact: half width + margin
+    assert st["fully_covered_by_trajectory"] == st["covered"] == len(r.targets)
+    assert st["max_speed_sample"] <= robot.v_sample + 1e-9 and st["max_abs_accel"] <= robot.a_max + 1e-6
+    # forward only: the heading never flips between neighbouring points
+    dyaw = np.abs(np.angle(np.exp(1j * np.diff(r.yaw))))
+    assert dyaw.max() < math.pi / 2
+
+
+def test_sample_orchard_plan_is_drivable(orchard_scene: tuple) -> None:
+    gm, grid = orchard_scene
+    for targets in (None, [2, 7, 9, 11, 14]):  # 7 and 9 have a post in the aisle beside them
+        _check_drivable(gm, grid, ROBOTS["orchard"], targets)
+
+
+def test_sample_greenhouse_plan_is_drivable(greenhouse_scene: tuple) -> None:
+    gm, grid = greenhouse_scene
+    for targets in (None, [6, 9, 12, 18, 26, 32]):
+        _check_drivable(gm, grid, ROBOTS["greenhouse"], targets)
+
+
+def test_greenhouse_recipe_sets_the_small_robot(greenhouse_scene: tuple, tmp_path: Path) -> None:
+    gm, grid = greenhouse_scene
+    write_graph(tmp_path / "graph.json", gm)
+    write_grid(tmp_path / "t.npz", grid)
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "greenhouse-robot.toml"
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "6,9",
+                  "-o", tmp_path / "plan.json", "--config", recipe, "-q")
+    assert r.returncode == 0, r.stderr
+    robot = read_plan(tmp_path / "plan.json").robot
+    assert (robot["width"], robot["margin"], robot["min_turn_radius"]) == (0.3, 0.06, 0.4)

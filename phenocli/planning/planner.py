@@ -238,9 +238,9 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
     # a piece samples while the robot passes a target: between its two corners on one side
     is_target = set(gp.covered)
     open_t: list[int] = []
-    for q in range(len(path) - 1):
-        a, b = path[q], path[q + 1]
-        pa, pb = eff[q], eff[q + 1]
+    for qi in range(len(path) - 1):
+        a, b = path[qi], path[qi + 1]
+        pa, pb = eff[qi], eff[qi + 1]
         ka = fg.corner_key[a]
         if ka is not None and ka[0] in is_target:
             if ka[0] in open_t:
@@ -251,8 +251,8 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             open_t.clear()
         kb = fg.corner_key[b]
         if open_t and ka is not None and kb is not None:
-            if q in seg_poly:
-                poly = seg_poly[q]
+            if qi in seg_poly:
+                poly = seg_poly[qi]
                 vps.append(local.resample(poly, p.viewpoint_spacing)[0])
             else:
                 away = 1.0 if ka[1] == "left" else -1.0
@@ -272,8 +272,9 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
             piece_inst.append(open_t[0])
             desired.append(poly)
         else:
-            if q in seg_poly:
-                found = seg_poly[q]
+            found: F64 | None
+            if qi in seg_poly:
+                found = seg_poly[qi]
             elif np.array_equal(pa, fg.xy[a]) and np.array_equal(pb, fg.xy[b]):
                 found = fg.edges.get((a, b))
             else:
@@ -282,21 +283,26 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
                 found = pg.astar(pa, pb)
                 if found is None:
                     raise RunError(f"A* found no path from {fg.ids[a]} to {fg.ids[b]}")
-            poly = found
-            pieces.append(poly)
+            pieces.append(found)
             piece_mode.append("transit")
             piece_inst.append(-1)
-            desired.append(poly)
+            desired.append(found)
     timings["initial_s"] = time.perf_counter() - t3
 
     # -- one array: resampled pieces, nodes fixed --------------------------------------------------
     t4 = time.perf_counter()
     step = 0.1
-    Qs, modes, insts, fixed, wdes = [], [], [], [], []
+    Qs: list[F64] = []
+    modes: list[npt.NDArray[np.str_]] = []
+    insts: list[npt.NDArray[np.int64]] = []
+    fixed: list[npt.NDArray[np.bool_]] = []
+    wdes: list[F64] = []
     for k, poly in enumerate(pieces):
         q, _ = local.resample(poly, step)
         if k > 0:
             q = q[1:]
+            if piece_mode[k] == "sample":  # the node that starts a sampling piece samples too
+                modes[-1][-1], insts[-1][-1], wdes[-1][-1] = "sample", piece_inst[k], 1.0
         Qs.append(q)
         modes.append(np.full(len(q), piece_mode[k]))
         insts.append(np.full(len(q), piece_inst[k]))
@@ -331,10 +337,10 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
     t6 = time.perf_counter()
     clearance = _clearance(pg, grid, P)
     view: dict[int, dict[tuple[str, int], F64]] = {}
-    for q, k in enumerate(path):  # the view positions the passes went through
+    for qi, k in enumerate(path):  # the view positions the passes went through
         key = fg.corner_key[k]
         if key is not None and key[0] in is_target:
-            view.setdefault(key[0], {})[key[1:]] = eff[q]  # type: ignore[index]
+            view.setdefault(key[0], {})[key[1:]] = eff[qi]  # type: ignore[index]
     cov = coverage({t: np.array(list(c.values())) for t, c in view.items()}, P, mode_p == "sample")
     stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
     stats.update({
