@@ -233,30 +233,45 @@ def _runs(bad: npt.NDArray[np.bool_], gap: int) -> list[tuple[int, int]]:
 
 def drivable(P: F64, pg: PlanningGrid, ds: float, r_req: float | None = None, radius: float | None = None,
              grow: tuple[float, ...] = (0.2, 0.4, 0.7, 1.0, 1.5, 2.0, 3.0, 4.5, 6.0),
-             slack: float = 0.97, r_factor: float = 1.03) -> tuple[F64, dict[str, int]]:
+             slack: float = 0.97, r_factor: float = 1.03,
+             longer: tuple[float, ...] = (1.4, 2.0, 3.0)) -> tuple[F64, dict[str, int]]:
     """Make the path P (n, 2, spaced ds) drivable by a car-like robot: forward only, curvature
     at most 1/R (R the robot's minimum turning radius) and clearance at least ``r_req``.
 
     Each stretch that turns sharper than ``slack``/R or comes closer than ``r_req`` is replaced
     by a Dubins path (radius ``r_factor`` R, exact arcs) between the poses of P a little before
     and after it; the window grows until a Dubins word is free (exact clearance) and not much
-    longer than what it replaces. Returns the new points (spaced ~ds, exactly on the arcs) and
-    counts: ``repaired`` stretches, ``unrepaired`` ones.
+    longer than what it replaces (``longer``: one factor per round; a stretch left over is
+    tried again on the repaired path, where its window may span an earlier repair). Returns
+    the new points (spaced ~ds, exactly on the arcs) and counts: ``repaired`` stretches,
+    ``unrepaired`` ones.
     """
-    from phenocli.planning.dubins import candidates, sample
-
     r_req = pg.robot.radius if r_req is None else r_req
     radius = pg.robot.min_turn_radius if radius is None else radius
     P = np.asarray(P, dtype=np.float64)
     info = {"repaired": 0, "unrepaired": 0}
+    for f in longer:
+        P, done, left = _repair_round(P, pg, ds, r_req, radius, grow, slack, r_factor, f)
+        info["repaired"] += done
+        info["unrepaired"] = left
+        if not left:
+            break
+    return P, info
+
+
+def _repair_round(P: F64, pg: PlanningGrid, ds: float, r_req: float, radius: float, grow: tuple[float, ...],
+                  slack: float, r_factor: float, longer: float) -> tuple[F64, int, int]:
+    from phenocli.planning.dubins import candidates, sample
+
+    info = {"repaired": 0, "unrepaired": 0}
     if len(P) < 3:
-        return P, info
+        return P, 0, 0
     k_lim = slack / radius
     reach = r_req + 0.05
     bad = (curvature(P) > k_lim) | (pg.clearance(P, reach=reach) < r_req + CLEAR_TOL)
     runs = _runs(bad, gap=max(1, round(0.3 / ds)))
     if not runs:
-        return P, info
+        return P, 0, 0
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
     n = len(P)
     out: list[F64] = []
@@ -277,7 +292,7 @@ def drivable(P: F64, pg: PlanningGrid, ds: float, r_req: float | None = None, ra
             p1 = (float(P[i1, 0]), float(P[i1, 1]), _heading(P, i1))
             span = float(s[i1] - s[i0])
             for c in candidates(p0, p1, R):
-                if c.length > 1.4 * span + 0.3:
+                if c.length > longer * span + 0.3:
                     break
                 q = sample(c, ds)[:, :2]
                 if (pg.clearance(q, reach=reach) >= r_req + CLEAR_TOL).all():
@@ -294,7 +309,7 @@ def drivable(P: F64, pg: PlanningGrid, ds: float, r_req: float | None = None, ra
         cursor = i1
         info["repaired"] += 1
     out.append(P[cursor:])
-    return np.vstack([o for o in out if len(o)]), info
+    return np.vstack([o for o in out if len(o)]), info["repaired"], info["unrepaired"]
 
 
 def curvature(P: F64) -> F64:
