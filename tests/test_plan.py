@@ -214,7 +214,7 @@ def test_greenhouse_recipe_sets_the_small_robot(greenhouse_scene: tuple, tmp_pat
     gm, grid = greenhouse_scene
     write_graph(tmp_path / "graph.json", gm)
     write_grid(tmp_path / "t.npz", grid)
-    recipe = Path(__file__).resolve().parents[1] / "recipes" / "greenhouse-robot.toml"
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "greenhouse.toml"
     r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "6,9",
                   "-o", tmp_path / "plan.json", "--config", recipe, "-q")
     assert r.returncode == 0, r.stderr
