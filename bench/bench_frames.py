@@ -1,6 +1,6 @@
 """Benchmark of ``pheno extract-frames`` and of SfM in ``pheno pose``.
 
-1. Frames per second of extract-frames over the whole sample phenotyping bag (both passes,
+1. Frames per second of extract-frames over the whole sample phenotyping bag (the one pass,
    sharpness, selection, writing) against plain rosbags reading + deserialising + decoding of
    the same messages (rosbags-image): our overhead should be small.
 2. pycolmap SfM (SIFT on the CPU, sequential matching) on 60 frames of one sample plant.
@@ -57,7 +57,7 @@ def main() -> None:
         print("| what | seconds (median) | frames/s |")
         print("|---|---|---|")
         print(f"| rosbags read + deserialise + decode | {t_plain:.2f} | {n / t_plain:.0f} |")
-        print(f"| pheno extract-frames (whole bag, 2 passes, write 100) | {t_ours:.2f} | {n / t_ours:.0f} |")
+        print(f"| pheno extract-frames (whole bag, one pass, write 100) | {t_ours:.2f} | {n / t_ours:.0f} |")
         print(f"overhead: {t_ours / t_plain:.2f}x the plain read+decode "
               f"(last run: reading {rep.seconds_reading:.2f} s, decoding {rep.seconds_decoding:.2f} s, "
               f"ours {rep.seconds_ours:.2f} s, writing {rep.seconds_writing:.2f} s)")

@@ -177,3 +177,32 @@ def test_real_bags(shared_data: Path, tmp_path: Path) -> None:
         r = run_pheno("extract-frames", bag, "-o", tmp_path / "x")
         assert r.returncode == 2 and what in r.stderr, r.stderr
     assert "/tf_static" in r.stderr and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("fmt", ["rosbag1", "mcap", "sqlite3"])
+def test_odometry_read_in_place(tmp_path: Path, fmt: str) -> None:
+    """The one pass reads Odometry from the raw bytes (ROS1 and CDR) exactly as rosbags would."""
+    from phenocli.frames.extract import _odometry_raw
+    from phenocli.ros.bag import open_bag
+
+    bag = tmp_path / ("o.bag" if fmt == "rosbag1" else "o")
+    q = np.array([0.1, -0.2, 0.3, 0.9])
+    q /= np.linalg.norm(q)
+    with BagWriter(bag, fmt) as bw:  # type: ignore[arg-type]
+        for k, (parent, child) in enumerate([("map", "base_link"), ("odom", "b"), ("world_frame", "")]):
+            t = 1_000_000_000 + 123_456_789 * k
+            msg = bw.odometry(t, parent, child, q, (1.5 + k, -2.0, 0.25), lin_vel=(0.1, 0, 0), ang_vel=(0, 0, 0.2))
+            bw.write("/odom", "nav_msgs/msg/Odometry", msg, t)
+    with open_bag(bag) as (reader, _info):
+        n = 0
+        for conn, _rec, raw in reader.messages(connections=list(reader.connections)):
+            m = reader.deserialize(raw, conn.msgtype)
+            od = _odometry_raw(raw, bool(reader.is2))
+            assert od is not None
+            p, o = m.pose.pose.position, m.pose.pose.orientation
+            assert od[:3] == (m.header.frame_id, m.child_frame_id,
+                              m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+            assert od[3] == (o.x, o.y, o.z, o.w) and od[4] == (p.x, p.y, p.z)
+            n += 1
+    assert n == 3
+    assert _odometry_raw(b"\x00" * 10, False) is None

@@ -1,8 +1,11 @@
 """``pheno extract-frames``: per plant, the sharp and well-spread frames of a phenotyping bag.
 
-Two passes over the image topic: the first decodes every image of the cuts and measures its
-sharpness (variance of the Laplacian); the second deserialises only the frames kept and writes
-them (JPEG CompressedImages are copied byte for byte, other images encoded once).
+One pass over the bag in record order reads the images, the odometry (parsed from the raw bytes,
+not deserialised) and /tf, and measures each image's sharpness (variance of the Laplacian; JPEGs
+are decoded straight to grayscale, at a DCT-reduced size for large frames). Recorded JPEGs are
+kept in memory (up to a budget) and the frames kept are written byte for byte; other images, or
+JPEGs beyond the budget, are read again in a second pass over the frames kept only, and encoded
+once.
 
 Cuts: the sampling windows of a ``plan.json`` (its time 0 is the bag's first message), or for
 each instance the images whose camera is within ``radius`` of it and looking at it (poses from
@@ -18,6 +21,8 @@ and angle.
 
 from __future__ import annotations
 
+import math
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,20 +133,25 @@ def sharpness(gray: npt.NDArray[Any], max_side: int = 640) -> float:
         f = max_side / s
         g = cv2.resize(g, (max(1, round(g.shape[1] * f)), max(1, round(g.shape[0] * f))),
                        interpolation=cv2.INTER_AREA)
-    return float(cv2.Laplacian(g.astype(np.float32), cv2.CV_32F).var())
+    # uint8 input: the 3x3 Laplacian fits int16 exactly (and is faster than float)
+    src, depth = (g, cv2.CV_16S) if g.dtype == np.uint8 else (g.astype(np.float32), cv2.CV_32F)
+    lap = cv2.Laplacian(src, depth)
+    _mean, std = cv2.meanStdDev(lap)
+    return float(std[0, 0]) ** 2
 
 
 def relative_sharpness(values: F64, neighbours: int) -> F64:
     """Each value over the median of its ``neighbours`` each side (itself excluded)."""
-    n = len(values)
-    out = np.ones(n)
-    for k in range(n):
-        lo, hi = max(0, k - neighbours), min(n, k + neighbours + 1)
-        nb = np.concatenate([values[lo:k], values[k + 1:hi]])
-        if len(nb):
-            med = float(np.median(nb))
-            out[k] = values[k] / med if med > 0 else 1.0
-    return out
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    if n < 2 or neighbours < 1:
+        return np.ones(n)
+    pad = np.pad(v, neighbours, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * neighbours + 1)
+    win = np.delete(win, neighbours, axis=1)  # the value itself
+    med = np.nanmedian(win, axis=1)
+    safe = np.where(med > 0, med, 1.0)
+    return np.where(med > 0, v / safe, 1.0)
 
 
 def select_frames(sharp: F64, rel: F64, motion: F64, max_frames: int, min_rel: float) -> list[int]:
@@ -253,8 +263,6 @@ def _dir_name(instance: int) -> str:
 def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings | None = None) -> ExtractReport:
     """Write ``out/plant_<id>/images/*.jpg`` and ``frames.json`` per cut (``out/all/`` for a
     single cut with no instance). ``out`` is replaced atomically."""
-    import cv2
-
     from phenocli.io.atomic import atomic_dir
 
     s = settings or ExtractSettings()
@@ -269,58 +277,26 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
         rep.images_in_bag = info.counts[topic]
         if rep.images_in_bag == 0:
             raise InputError(f"topic {topic!r} has no images", p)
-        conns = [c for c in reader.connections if c.topic == topic]
         bag_start = int(reader.start_time)
-        # pass 1: stamps, frame id, sharpness of every image
-        stamps, records, sharp = [], [], []
-        frame_id = ""
-        scale16 = 1.0
-        t_read = time.perf_counter()
-        for k, (conn, rec, raw) in enumerate(progress(reader.messages(connections=conns), rep.images_in_bag,
-                                                      "measuring frames")):
-            msg = _deserialize(reader, raw, conn.msgtype, p)
-            t1 = time.perf_counter()
-            rep.seconds_reading += t1 - t_read
-            st = stamp_ns(msg.header) or int(rec)  # some drivers leave the stamp at zero
-            frame_id = frame_id or str(msg.header.frame_id).lstrip("/")
-            try:
-                img = decode_image(msg, conn.msgtype)
-            except InputError as exc:
-                raise InputError(f"image {k} on {topic}: {exc}", p) from exc
-            t2 = time.perf_counter()
-            rep.seconds_decoding += t2 - t1
-            if k == 0 and img.dtype != np.uint8:
-                top = float(np.percentile(img, 99.5))
-                scale16 = 255.0 / top if top > 0 else 1.0
-            sharp.append(sharpness(_to_gray8(img, scale16)))
-            stamps.append(st)
-            records.append(int(rec))
-            t_read = time.perf_counter()
-            rep.seconds_ours += t_read - t2
-        rep.images_decoded = len(stamps)
+        scan = _scan_bag(reader, info, p, topic, s, rep)
+        st_arr, sh = scan.stamps, scan.sharp
+        rep.images_decoded = len(st_arr)
         t0 = time.perf_counter()
-        st_arr = np.asarray(stamps, dtype=np.int64)
         order = np.argsort(st_arr, kind="stable")
-        sh = np.asarray(sharp)
         # poses of the camera, when the bag has them (selection spread, --instances)
         T = valid = None
-        odom_types = ("nav_msgs/msg/Odometry",)
-        has_poses = any(ty in odom_types or ty.startswith("tf2_msgs") or ty.startswith("tf/")
-                        for ty in info.topics.values())
-        if has_poses:
-            from phenocli.pose.tfposes import camera_poses, load_tf
+        if scan.pose_source:
+            from phenocli.pose.tfposes import camera_poses
 
             try:
-                buf, src = load_tf(reader, info, s.odom_topic)
-                cp = camera_poses(buf, frame_id, st_arr, src)
+                cp = camera_poses(scan.tf, scan.frame_id, st_arr, scan.pose_source)
                 T, valid = cp.T_map_cam, cp.valid
-                rep.poses = f"{src} ({cp.map_frame} -> {frame_id})"
+                rep.poses = f"{scan.pose_source} ({cp.map_frame} -> {scan.frame_id})"
             except InputError as exc:
                 if s.instances is not None:
                     raise
                 log.warning(f"{p}: no camera poses ({exc}); frames are spread in time")
         cuts = _make_cuts(s, p, bag_start, st_arr, T, valid)
-        rep.seconds_ours += time.perf_counter() - t0
         # selection per cut
         keep: dict[int, tuple[Cut, int]] = {}  # message index -> (cut, rank)
         for cut in cuts:
@@ -342,41 +318,21 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
                                   "rejected_blurred": int((rel < s.min_relative_sharpness).sum()),
                                   "kept": len(cut.indices), "start_ns": cut.start_ns, "stop_ns": cut.stop_ns,
                                   "_rel": {int(idx[j]): float(rel[j]) for j in range(len(idx))}}
+        rep.seconds_ours += time.perf_counter() - t0
         if not keep:
             raise InputError("no frame was selected (every cut is empty or blurred)", p)
-        # pass 2: write the frames kept
         t_w = time.perf_counter()
         with atomic_dir(out) as tmp:
-            for k, (conn, _rec, raw) in enumerate(reader.messages(connections=conns)):
-                if k not in keep:
-                    continue
-                cut, rank = keep[k]
-                msg = _deserialize(reader, raw, conn.msgtype, p)
-                d = tmp / _dir_name(cut.instance) / "images"
-                d.mkdir(parents=True, exist_ok=True)
-                name = f"frame_{rank:05d}.jpg"
-                data = bytes(msg.data) if conn.msgtype.endswith("CompressedImage") else b""
-                if data[:2] == b"\xff\xd8":
-                    (d / name).write_bytes(data)  # a JPEG already: copied as recorded
-                else:
-                    img = decode_image(msg, conn.msgtype)
-                    if img.dtype != np.uint8:
-                        img = np.clip(img.astype(np.float64) * scale16, 0, 255).astype(np.uint8)
-                    if img.ndim == 2:
-                        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)  # NeRF loaders expect 3 channels
-                    ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
-                    if not ok:
-                        raise InputError(f"cannot encode image {k} as JPEG", p)
-                    (d / name).write_bytes(enc.tobytes())
+            _write_kept(reader, p, topic, keep, scan, s, tmp)
             for cut in cuts:
                 if not cut.indices:
                     continue
                 info_cut: dict[str, Any] = rep.cuts[cut.name]
                 rel_of = info_cut.pop("_rel")
                 frames = [FrameRecord(f"images/frame_{r:05d}.jpg", int(st_arr[c]), float(sh[c]), cut.instance,
-                                      {"relative_sharpness": round(rel_of[c], 4), "record_ns": records[c]})
+                                      {"relative_sharpness": round(rel_of[c], 4), "record_ns": int(scan.records[c])})
                           for r, c in enumerate(cut.indices)]
-                fs = FrameSet(bag=str(p.resolve()), topic=topic, frames=frames, camera_frame=frame_id,
+                fs = FrameSet(bag=str(p.resolve()), topic=topic, frames=frames, camera_frame=scan.frame_id,
                               instance=cut.instance, window=(cut.start_ns, cut.stop_ns),
                               stats={k2: v for k2, v in info_cut.items() if k2 not in ("start_ns", "stop_ns")})
                 write_frames(tmp / _dir_name(cut.instance) / "frames.json", fs)
@@ -384,6 +340,222 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
         for cut_info in rep.cuts.values():
             cut_info.pop("_rel", None)
     return rep
+
+
+@dataclass
+class _Scan:
+    """What the one pass over the bag gathers."""
+
+    stamps: npt.NDArray[np.int64]
+    records: npt.NDArray[np.int64]
+    sharp: F64
+    frame_id: str
+    scale16: float
+    tf: Any
+    pose_source: str
+    jpeg: list[bytes] | None
+    """The recorded JPEG of every image (None when they are not all JPEG or exceed the memory
+    budget: the frames kept are then read again)."""
+
+
+JPEG_MAGIC = b"\xff\xd8\xff"
+KEEP_JPEG_BYTES = 1 << 30
+"""Recorded JPEGs are held in memory up to this many bytes, so writing needs no second pass."""
+
+
+def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, rep: ExtractReport) -> _Scan:
+    """One pass in record order over the images, odometry and /tf: stamps and sharpness of every
+    image (JPEGs decoded straight to grayscale, at a reduced size for large frames), and the
+    transform buffer (Odometry read from the raw bytes, without deserialising)."""
+    import cv2
+
+    from phenocli.ros.tf import ODOM_TYPES, TF_TYPES, TfBuffer
+
+    tf_topics = [t for t, ty in info.topics.items() if ty in TF_TYPES]
+    try:
+        odom = pick_topic(info, ODOM_TYPES, s.odom_topic, "odometry", "--odom-topic", required=False)
+    except InputError as exc:
+        if s.instances is not None:
+            raise
+        log.warning(f"{p}: no camera poses ({exc}); frames are spread in time")
+        odom, tf_topics = None, []
+    pose_topics = set(([odom] if odom else []) + tf_topics)
+    conns = [c for c in reader.connections if c.topic == topic or c.topic in pose_topics]
+    cdr = bool(getattr(reader, "is2", False))
+    buf = TfBuffer()
+    odom_child: str | None = None
+    compressed = info.topics[topic].endswith("CompressedImage")
+    stamps: list[int] = []
+    records: list[int] = []
+    sharp: list[float] = []
+    jpeg: list[bytes] | None = [] if compressed else None
+    jpeg_bytes = 0
+    frame_id = ""
+    scale16 = 1.0
+    reduce_flag: int | None = None
+    k = 0
+    t_read = time.perf_counter()
+    total = sum(int(info.counts.get(t, 0)) for t in {topic, *pose_topics})
+    for conn, rec, raw in progress(reader.messages(connections=conns), total, "measuring frames"):
+        if conn.topic != topic:
+            ty = conn.msgtype
+            if ty in ODOM_TYPES:
+                od = _odometry_raw(raw, cdr)
+                if od is None:
+                    msg = _deserialize(reader, raw, ty, p)
+                    odom_child = msg.child_frame_id.lstrip("/") or "base_link"
+                    buf.add_message(ty, msg)
+                else:
+                    parent, child, st, q, tr = od
+                    odom_child = child.lstrip("/") or "base_link"
+                    buf.add_timed(parent, odom_child, st, q, tr)
+            else:
+                msg = _deserialize(reader, raw, ty, p)
+                if conn.topic.endswith("tf_static"):
+                    buf.add_message(ty, msg, static=True)
+                else:
+                    if odom_child is not None:  # odometry is the pose source for its own edge
+                        msg.transforms = [t for t in msg.transforms if t.child_frame_id.lstrip("/") != odom_child]
+                    buf.add_message(ty, msg)
+            continue
+        msg = _deserialize(reader, raw, conn.msgtype, p)
+        t1 = time.perf_counter()
+        rep.seconds_reading += t1 - t_read
+        st = stamp_ns(msg.header) or int(rec)  # some drivers leave the stamp at zero
+        frame_id = frame_id or str(msg.header.frame_id).lstrip("/")
+        gray = None
+        if compressed:
+            data = msg.data
+            if bytes(data[:3]) == JPEG_MAGIC:
+                buf8 = np.frombuffer(data, dtype=np.uint8)
+                if reduce_flag is None:  # from the first frame's size
+                    gray = cv2.imdecode(buf8, cv2.IMREAD_GRAYSCALE)
+                    reduce_flag = _reduced_flag(gray.shape if gray is not None else (0, 0))
+                else:
+                    gray = cv2.imdecode(buf8, reduce_flag)
+                if jpeg is not None:
+                    jpeg_bytes += len(buf8)
+                    jpeg.append(buf8.tobytes())
+                    if jpeg_bytes > KEEP_JPEG_BYTES:
+                        jpeg = None
+            else:
+                jpeg = None
+        if gray is None:
+            try:
+                img = decode_image(msg, conn.msgtype)
+            except InputError as exc:
+                raise InputError(f"image {k} on {topic}: {exc}", p) from exc
+            if k == 0 and img.dtype != np.uint8:
+                top = float(np.percentile(img, 99.5))
+                scale16 = 255.0 / top if top > 0 else 1.0
+            gray = _to_gray8(img, scale16)
+        t2 = time.perf_counter()
+        rep.seconds_decoding += t2 - t1
+        sharp.append(sharpness(gray))
+        stamps.append(st)
+        records.append(int(rec))
+        k += 1
+        t_read = time.perf_counter()
+        rep.seconds_ours += t_read - t2
+    if jpeg is not None and len(jpeg) != len(stamps):
+        jpeg = None
+    source = f"odometry {odom}" if odom else ("tf" if tf_topics else "")
+    return _Scan(np.asarray(stamps, dtype=np.int64), np.asarray(records, dtype=np.int64), np.asarray(sharp),
+                 frame_id, scale16, buf, source, jpeg)
+
+
+def _reduced_flag(shape: tuple[int, ...], max_side: int = 640) -> int:
+    """The imdecode flag that decodes a JPEG to grayscale at the largest DCT reduction (1/2, 1/4,
+    1/8) that keeps the longer side at least ``max_side`` (what :func:`sharpness` measures at)."""
+    import cv2
+
+    side = max(shape[:2]) if len(shape) >= 2 else 0
+    for f, flag in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+                    (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
+        if side // f >= max_side:
+            return int(flag)
+    return int(cv2.IMREAD_GRAYSCALE)
+
+
+_ODOM = struct.Struct("<IiII")
+
+
+_OdomFields = tuple[str, str, int, tuple[float, ...], tuple[float, ...]]
+
+
+def _odometry_raw(raw: bytes | memoryview, cdr: bool) -> _OdomFields | None:
+    """(frame_id, child_frame_id, stamp_ns, quaternion xyzw, position) of a serialised
+    nav_msgs/Odometry (ROS1 or CDR), read in place; None when the bytes do not parse."""
+    try:
+        if not cdr:
+            _seq, sec, nsec, n = _ODOM.unpack_from(raw, 0)
+            o = 16
+            frame = bytes(raw[o:o + n]).decode()
+            o += n
+            (n2,) = struct.unpack_from("<I", raw, o)
+            o += 4
+            child = bytes(raw[o:o + n2]).decode()
+            o += n2
+            v = struct.unpack_from("<7d", raw, o)
+        else:
+            e = "<" if raw[1] == 1 else ">"
+            sec, nsec, n = struct.unpack_from(e + "iII", raw, 4)
+            o = 16
+            frame = bytes(raw[o:o + n]).rstrip(b"\0").decode()
+            o += n
+            o = 4 + ((o - 4 + 3) & ~3)
+            (n2,) = struct.unpack_from(e + "I", raw, o)
+            o += 4
+            child = bytes(raw[o:o + n2]).rstrip(b"\0").decode()
+            o += n2
+            o = 4 + ((o - 4 + 7) & ~7)
+            v = struct.unpack_from(e + "7d", raw, o)
+    except (struct.error, UnicodeDecodeError, IndexError):
+        return None
+    q = v[3:7]
+    qn = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    if not math.isfinite(sum(v)) or abs(qn - 1.0) > 1e-3 or nsec >= 1_000_000_000:
+        return None
+    return frame, child, int(sec) * 1_000_000_000 + int(nsec), tuple(q), tuple(v[:3])
+
+
+def _write_kept(reader: Any, p: Path, topic: str, keep: dict[int, tuple[Cut, int]], scan: _Scan,
+                s: ExtractSettings, tmp: Path) -> None:
+    """Write the frames kept: recorded JPEGs byte for byte (from memory when the scan kept them,
+    else from a second pass that deserialises only those), other images encoded once."""
+    import cv2
+
+    def target(k: int) -> Path:
+        cut, rank = keep[k]
+        d = tmp / _dir_name(cut.instance) / "images"
+        d.mkdir(parents=True, exist_ok=True)
+        return d / f"frame_{rank:05d}.jpg"
+
+    if scan.jpeg is not None:
+        for k in sorted(keep):
+            target(k).write_bytes(scan.jpeg[k])
+        return
+    conns = [c for c in reader.connections if c.topic == topic]
+    last = max(keep)
+    for k, (conn, _rec, raw) in enumerate(reader.messages(connections=conns)):
+        if k > last:
+            break
+        if k not in keep:
+            continue
+        msg = _deserialize(reader, raw, conn.msgtype, p)
+        data = bytes(msg.data) if conn.msgtype.endswith("CompressedImage") else b""
+        if data[:2] == b"\xff\xd8":
+            target(k).write_bytes(data)  # a JPEG already: copied as recorded
+            continue
+        img = decode_image(msg, conn.msgtype)
+        if img.dtype != np.uint8:
+            img = np.clip(img.astype(np.float64) * scan.scale16, 0, 255).astype(np.uint8)
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)  # NeRF loaders expect 3 channels
+        ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
+        if not ok:
+            raise InputError(f"cannot encode image {k} as JPEG", p)
+        target(k).write_bytes(enc.tobytes())
 
 
 def _deserialize(reader: Any, raw: bytes, msgtype: str, path: Path) -> Any:
