@@ -165,3 +165,26 @@ def _assert_bad_scene_input(tmp_path: Path, map_path: Path, inst_path: Path) -> 
     proc = run_pheno("scene", "--map", map_path, "--instances", inst_path, "--meshes", bad.parent,
                      "-o", tmp_path / "s2")
     assert proc.returncode == 2 and "[999]" in proc.stderr and not (tmp_path / "s2").exists()
+
+
+def test_pheno_mesh_on_a_trained_nerf(tmp_path: Path) -> None:
+    """The whole command on a tiny NeRF of a sphere: a closed-ish surface near the true sphere."""
+    from phenocli.nerf.testscene import sphere_dataset
+
+    data = sphere_dataset(tmp_path / "sphere", n_views=16, size=32)
+    nerf = tmp_path / "nerf"
+    proc = run_pheno("train-nerf", data, "-o", nerf, "--preset", "quick", "--steps", "150", "-q")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "mesh"
+    # the sphere (radius 0.45 at z 0.25) stands on a block whose top is at z -0.2
+    proc = run_pheno("mesh", nerf, "-o", out, "--roi", "-0.7,-0.7,-0.15,0.7,0.7,0.8", "--resolution", "64",
+                     "--texture-size", "256", "--ground-z", "-0.2", "-q")
+    assert proc.returncode == 0, proc.stderr
+    traits = read_traits(out)
+    assert traits["crown_diameter_m"] == pytest.approx(0.9, rel=0.15)
+    assert traits["height_m"] == pytest.approx(0.9, rel=0.15)
+    # bad input: no checkpoint, a threshold that gives nothing
+    proc = run_pheno("mesh", tmp_path / "sphere", "-o", tmp_path / "m2")
+    assert proc.returncode == 2 and "checkpoint" in proc.stderr and not (tmp_path / "m2").exists()
+    proc = run_pheno("mesh", nerf, "-o", tmp_path / "m3", "--threshold", "1e9", "--resolution", "32")
+    assert proc.returncode == 1 and "gives no surface" in proc.stderr and not (tmp_path / "m3").exists()

@@ -54,8 +54,8 @@ def _register() -> None:
     from phenocli.cli import eval_pose_cmd, extract_frames_cmd, pose_cmd  # issue 5: frames and poses
     for mod5 in (extract_frames_cmd, pose_cmd, eval_pose_cmd):
         mod5.register(app, eval_app)
-    from phenocli.cli import eval_mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
-    for mod7 in (eval_mesh_cmd, scene_cmd):
+    from phenocli.cli import eval_mesh_cmd, mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
+    for mod7 in (eval_mesh_cmd, mesh_cmd, scene_cmd):
         mod7.register(app, eval_app)
     from phenocli.cli import train_nerf_cmd  # issue 6: NeRF
     train_nerf_cmd.register(app, eval_app)

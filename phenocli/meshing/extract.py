@@ -11,7 +11,11 @@ import numpy.typing as npt
 from phenocli.errors import RunError
 from phenocli.meshing.field import RadianceField
 
-__all__ = ["DensityGrid", "auto_threshold", "marching_cubes", "sample_grid"]
+__all__ = ["SURFACE_SIGMA", "DensityGrid", "auto_threshold", "marching_cubes", "sample_grid", "surface_threshold"]
+
+# The default surface: where a 2 cm layer of matter blocks 15 % of the light, σ = -ln(0.85) / 0.02 m.
+# A physical density (per metre), so it does not depend on the grid; a leaf layer is that opaque.
+SURFACE_SIGMA = 8.1
 
 
 @dataclass
@@ -64,6 +68,14 @@ def auto_threshold(grid: DensityGrid) -> float:
     from skimage.filters import threshold_otsu
 
     return float(np.exp(threshold_otsu(np.log(s))))
+
+
+def surface_threshold(grid: DensityGrid, sigma: float = SURFACE_SIGMA) -> float:
+    """``sigma`` when the region's density reaches it, else the histogram split (a field whose
+    densities never get that high, e.g. a very soft NeRF)."""
+    if grid.sigma.max() > sigma > grid.sigma.min():
+        return sigma
+    return auto_threshold(grid)
 
 
 def marching_cubes(grid: DensityGrid, level: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:

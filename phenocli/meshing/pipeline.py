@@ -14,7 +14,7 @@ from phenocli.io.meshfolder import MeshArtefact
 from phenocli.log import get_logger
 from phenocli.meshing.bake import bake_texture, vertex_normals
 from phenocli.meshing.clean import decimate, keep_large_components, keep_visible
-from phenocli.meshing.extract import auto_threshold, marching_cubes, sample_grid
+from phenocli.meshing.extract import marching_cubes, sample_grid, surface_threshold
 from phenocli.meshing.field import RadianceField
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
@@ -29,7 +29,7 @@ class MeshSettings:
     resolution: int = 256
     """Grid nodes along the longest side of the region."""
     threshold: float | None = None
-    """σ of the surface; None chooses it from the density histogram."""
+    """σ (per metre) of the surface; None takes the physical default ``SURFACE_SIGMA``."""
     roi: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """Region (lower, upper corner) in the map frame; default the field's bounds."""
     min_component: float = 0.02
@@ -54,7 +54,7 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
     lo, hi = (np.asarray(s.roi[0], float), np.asarray(s.roi[1], float)) if s.roi else (f.bounds[0], f.bounds[1])
     grid = sample_grid(f, lo, hi, s.resolution)
     timings = dict(grid.timings)
-    level = s.threshold if s.threshold is not None else auto_threshold(grid)
+    level = s.threshold if s.threshold is not None else surface_threshold(grid)
     v, faces = marching_cubes(grid, level)
     timings.update(grid.timings)
     t0 = time.perf_counter()
@@ -84,3 +84,75 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
     origin = np.array([v[:, 0].mean(), v[:, 1].mean(), traits["ground_z"]])
     art = MeshArtefact(v2, f2, uv, tex, (np.clip(vcol2, 0, 1) * 255 + 0.5).astype(np.uint8), traits, origin)
     return MeshResult(art, level, timings)
+
+
+def _region(instances: Any, plant: int | None, roi: tuple[float, ...] | None, margin: float,
+            ground_z: float | None) -> tuple[tuple[np.ndarray, np.ndarray] | None, float | None]:
+    """The region of interest and the ground under the plant, from --roi or the plant's box."""
+    from phenocli.errors import InputError
+
+    if roi is not None:
+        v = np.asarray(roi, dtype=np.float64)
+        return (v[:3], v[3:]), ground_z
+    if instances is None:
+        return None, ground_z
+    from phenocli.io.instances import read_instances
+
+    inst = read_instances(instances)
+    by_id = inst.by_id()
+    if plant is None:
+        raise InputError("--instances needs --plant ID")
+    if plant not in by_id:
+        raise InputError(f"no instance {plant} (ids: {sorted(by_id)[:20]})", instances)
+    i = by_id[plant]
+    corners = i.corners_xy(margin=margin * max(i.size[0], i.size[1]) / 2)
+    g = float(i.center[2]) if ground_z is None else ground_z
+    # start just above the ground so the ground plane the NeRF also learnt stays out
+    lo = np.array([*corners.min(axis=0), g + 0.01])
+    hi = np.array([*corners.max(axis=0), g + i.height * (1 + margin)])
+    return (lo, hi), g
+
+
+def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float:
+    """Ground height under the region from the map's CSF ground points."""
+    from phenocli.errors import InputError
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.perception.ground import ground_and_terrain
+
+    cloud = read_cloud(map_path)
+    c = 0.5 * (roi[0][:2] + roi[1][:2])
+    pad = 2.0 + 0.5 * float(np.max(roi[1][:2] - roi[0][:2]))
+    near = np.all(np.abs(cloud.xyz[:, :2] - c) <= pad, axis=1)
+    if near.sum() < 50:
+        raise InputError("the map has too few points around the plant to find the ground", map_path)
+    local = cloud.xyz[near] - np.array([*c, 0.0])
+    _, terrain = ground_and_terrain(local, res=0.1)
+    return float(terrain.height(np.zeros((1, 2)))[0])
+
+
+def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int | None = None,
+                     roi: tuple[float, ...] | None = None, map_path: Any = None, ground_z: float | None = None,
+                     margin: float = 0.15, resolution: int = 256, threshold: float | None = None,
+                     min_component: float = 0.02, visibility: bool = True, max_faces: int = 150_000,
+                     uv: UvMethod = "lscm", texture_size: int = 2048, device: str = "auto") -> MeshResult:
+    """``pheno mesh``: load the NeRF, extract, write the mesh folder."""
+    from phenocli.io.meshfolder import write_mesh_folder
+    from phenocli.meshing.nerf_field import NerfRadianceField, camera_centers
+    from phenocli.nerf.train import resolve_device
+
+    field = NerfRadianceField(nerf, device=str(resolve_device(device)))
+    region, g = _region(instances, plant, roi, margin, ground_z)
+    if region is not None and map_path is not None and ground_z is None:
+        g = _ground_from_map(map_path, region)
+        region = (np.array([*region[0][:2], g + 0.01]), region[1])
+    if region is None:
+        log.warning("no --instances/--plant or --roi: meshing the NeRF's whole box, which may hold ground")
+    s = MeshSettings(resolution=resolution, threshold=threshold,
+                     roi=None if region is None else (tuple(region[0]), tuple(region[1])),  # type: ignore[arg-type]
+                     min_component=min_component, visibility=visibility, max_faces=max_faces, uv=uv,
+                     texture_size=texture_size, ground_z=g)
+    res = extract_mesh(field, s, camera_centers(nerf) if visibility else None)
+    res.artefact.traits["plant"] = plant
+    res.artefact.traits["nerf"] = str(nerf)
+    write_mesh_folder(out, res.artefact)
+    return res

@@ -95,30 +95,37 @@ def _lscm(v: F64, f: I64, resolution: int, padding_px: int) -> tuple[F64, I64, F
     return _pack(verts, faces, uvs, resolution, padding_px)
 
 
+def _shelves(sizes: F64, scale: float, pad: float) -> F64 | None:
+    """Lower-left corner of each chart on shelves (tallest first), or None when they overflow."""
+    order = np.argsort(-sizes[:, 1])
+    x = y = shelf_h = 0.0
+    pos = np.zeros((len(sizes), 2))
+    for k in order:
+        w, h = sizes[k] * scale
+        if x + w + pad > 1.0:
+            x, y = 0.0, y + shelf_h + pad
+            shelf_h = 0.0
+        if y + h + pad > 1.0 or w + pad > 1.0:
+            return None
+        pos[k] = (x + pad / 2, y + pad / 2)
+        x += w + pad
+        shelf_h = max(shelf_h, h)
+    return pos
+
+
 def _pack(verts: list[F64], faces: list[I64], uvs: list[F64], resolution: int,
           padding_px: int) -> tuple[F64, I64, F64]:
-    """Shelf packing of charts (uv in metres) into the unit square, tallest first."""
+    """Shelf packing of charts (uv in metres) into the unit square: the largest scale that fits,
+    found by shrinking; the padding shrinks too when many small charts would drown in it."""
     sizes = np.array([u.max(axis=0) for u in uvs]) + 1e-9
     total = float(np.sum(sizes[:, 0] * sizes[:, 1]))
-    for fill in (0.6, 0.45, 0.3, 0.2, 0.1):
-        scale = np.sqrt(fill / total)  # metres -> atlas units
-        pad = padding_px / resolution
-        order = np.argsort(-sizes[:, 1])
-        x = y = shelf_h = 0.0
-        pos = np.zeros((len(uvs), 2))
-        ok = True
-        for k in order:
-            w, h = sizes[k] * scale
-            if x + w + pad > 1.0:
-                x, y = 0.0, y + shelf_h + pad
-                shelf_h = 0.0
-            if y + h + pad > 1.0 or w + pad > 1.0:
-                ok = False
-                break
-            pos[k] = (x + pad / 2, y + pad / 2)
-            x += w + pad
-            shelf_h = max(shelf_h, h)
-        if ok:
-            out_uv = [u * scale + pos[k] for k, u in enumerate(uvs)]
-            return np.vstack(verts), np.vstack(faces), np.vstack(out_uv)
-    raise RunError("could not pack the UV charts into the texture")
+    for pad_px in sorted({padding_px, max(1, padding_px // 2), 1}, reverse=True):
+        pad = pad_px / resolution
+        scale = np.sqrt(0.8 / total)  # metres -> atlas units
+        for _ in range(60):
+            pos = _shelves(sizes, scale, pad)
+            if pos is not None:
+                out_uv = [u * scale + pos[k] for k, u in enumerate(uvs)]
+                return np.vstack(verts), np.vstack(faces), np.vstack(out_uv)
+            scale *= 0.9
+    raise RunError(f"could not pack {len(uvs)} UV charts into a {resolution} px texture")

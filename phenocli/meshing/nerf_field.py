@@ -1,0 +1,52 @@
+"""A trained NeRF folder as a :class:`~phenocli.meshing.field.RadianceField`, plus what the
+folder knows of its cameras (for the visibility clean-up)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import InputError
+
+__all__ = ["NerfRadianceField", "camera_centers"]
+
+
+class NerfRadianceField:
+    """Density and colour of the NeRF in ``folder``; points are world (map-frame) metres."""
+
+    def __init__(self, folder: str | Path, device: str = "cpu", chunk: int = 1 << 17) -> None:
+        from phenocli.nerf.model import load_nerf
+
+        self.folder = Path(folder)
+        self.model: Any = load_nerf(self.folder, device=device)
+        lo, hi = self.model.bound
+        self.bounds = np.array([lo, hi], dtype=np.float64)
+        self.chunk = chunk
+
+    def density(self, xyz: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
+        return np.asarray(self.model.density(xyz, chunk=self.chunk), dtype=np.float32)
+
+    def color(self, xyz: npt.NDArray[np.float64], view_dirs: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
+        return np.asarray(self.model.color(xyz, view_dirs, chunk=self.chunk), dtype=np.float32)
+
+
+def camera_centers(folder: str | Path) -> npt.NDArray[np.float64]:
+    """Camera centres of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
+    from phenocli.io.transforms import read_transforms
+
+    cfg = Path(folder) / "config.json"
+    if not cfg.is_file():
+        return np.zeros((0, 3))
+    try:
+        tpath = json.loads(cfg.read_text()).get("transforms")
+        if not tpath:
+            return np.zeros((0, 3))
+        t = read_transforms(tpath, require_images=False)
+    except (InputError, json.JSONDecodeError, OSError):
+        return np.zeros((0, 3))
+    return np.array([f.transform_matrix[:3, 3] for f in t.frames], dtype=np.float64).reshape(-1, 3)
+
