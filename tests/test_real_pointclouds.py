@@ -19,28 +19,51 @@ ISPRS_SAMPLES = ["samp11", "samp12", "samp21", "samp22", "samp23", "samp24", "sa
                  "samp42", "samp51", "samp52", "samp53", "samp54", "samp61", "samp71"]
 
 
-def isprs_total_error(shared: Path, sample: str, params: CSFParams) -> float:
-    """Share of points CSF classifies otherwise than the reference (ground = in -ground.pcd)."""
-    from scipy.spatial import cKDTree
-
+def isprs_truth(shared: Path, sample: str) -> tuple[np.ndarray, np.ndarray]:
+    """All points (n, 3) and the reference ground mask (n,): a point is ground when its float32
+    coordinates equal those of a point of -ground.pcd (both files hold the same float32 values;
+    Y is rounded to 0.5 m, so a nearest-neighbour match with a tolerance could pick a
+    neighbour in the same scan line)."""
     d = shared / "pointclouds" / "isprs"
     allp = read_cloud(d / f"{sample}-utm.pcd").xyz
     ref = read_cloud(d / f"{sample}-utm-ground.pcd").xyz
+    rec = np.dtype([("x", "f4"), ("y", "f4"), ("z", "f4")])
+    a = np.ascontiguousarray(allp.astype(np.float32)).view(rec).ravel()
+    r = np.ascontiguousarray(ref.astype(np.float32)).view(rec).ravel()
+    truth = np.isin(a, r)
+    # counts add up: every reference point is found (a few coordinates repeat in the files)
+    assert np.isin(r, a).all() and abs(int(truth.sum()) - len(r)) <= 0.001 * len(r) + 3
+    return allp, truth
+
+
+def isprs_total_error(shared: Path, sample: str, params: CSFParams) -> float:
+    """Total error: share of all points CSF classifies otherwise than the reference."""
+    allp, truth = isprs_truth(shared, sample)
     origin = np.floor(allp.min(axis=0))
-    dist, _ = cKDTree(ref - origin).query(allp - origin)
-    truth = dist < 1e-3
     pred = csf_ground(allp - origin, params)
     return float(np.mean(pred != truth))
 
 
+# the settings of the issue (flat preset) and the slope preset, both cloth 1 m, threshold 0.5
 ISPRS_PARAMS = CSFParams(cloth_resolution=1.0, class_threshold=0.5, rigidness=2, slope_smooth=True)
+ISPRS_SLOPE = CSFParams.for_slopes(cloth_resolution=1.0, class_threshold=0.5)
 
 
-@pytest.mark.parametrize("sample", ["samp11", "samp51", "samp61"])
-def test_csf_on_isprs(shared_data: Path, sample: str) -> None:
-    # measured 36 / 18 / 12 % here with these settings (the CSF paper reports about 4.4 % mean
-    # over the 15 samples with tuned settings); this guards against regressions only
-    assert isprs_total_error(shared_data, sample, ISPRS_PARAMS) < 0.40
+# Total error (%) over the 15 samples, measured here (/tmp/isprs5.py in the note):
+#                  11   12   21   22   23   24   31   41   42   51   52   53   54   61   71  mean
+# flat, before     36.3  6.2  7.1 12.5 10.7 24.0  4.8 41.6  3.4 18.4 43.6 37.5 12.0 12.1 13.5  18.9
+# flat preset      27.4  6.2  7.6 12.7 12.8 23.9  1.6 15.5  4.5 18.5 43.5 37.0 11.9 12.1 13.5  16.6
+# slope preset     17.8  4.4  5.8 13.8  8.6  6.4  3.9  5.0 15.5 12.2 21.7 22.3  7.6  8.2 10.2  10.9
+# per terrain      flat preset on the flat sites 3 and 4 (31, 41, 42), slope elsewhere:  10.7
+# ("before": no low-outlier step; the outlier step alone takes 31 from 4.8 to 1.6 and 41 from
+# 41.6 to 15.5: a few returns tens of metres under the ground held the cloth up.)
+# The CSF paper reports about 4.4 % mean with settings tuned per sample; we do not tune per
+# sample. The bounds below are the measured figures plus a margin.
+@pytest.mark.parametrize(("sample", "params", "bound"), [
+    ("samp31", ISPRS_PARAMS, 0.03), ("samp41", ISPRS_SLOPE, 0.07), ("samp11", ISPRS_SLOPE, 0.20),
+    ("samp61", ISPRS_SLOPE, 0.10)])
+def test_csf_on_isprs(shared_data: Path, sample: str, params: CSFParams, bound: float) -> None:
+    assert isprs_total_error(shared_data, sample, params) < bound
 
 
 def test_pine_plot(shared_data: Path) -> None:

@@ -30,7 +30,8 @@ def detect_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="instances.json to write "
                                          "(a GeoJSON copy is written beside it).")],
     preview: Annotated[Optional[Path], typer.Option(help="Top-view PNG with boxes and ids.")] = None,
-    slope: Annotated[bool, typer.Option(help="Sloped terrain: CSF rigidness 1 with slope smoothing.")] = False,
+    slope: Annotated[bool, typer.Option(help="Sloped terrain: CSF rigidness 1, slope smoothing, "
+                                                     "time step 1.0 (CSFParams.for_slopes).")] = False,
     cloth_resolution: Annotated[float, typer.Option(help="CSF cloth grid spacing (m).")] = 0.5,
     rigidness: Annotated[Optional[int], typer.Option(help="CSF rigidness 1-3 (default 3; 1 with --slope).")] = None,
     class_threshold: Annotated[float, typer.Option(help="CSF: distance to the cloth that is ground (m).")] = 0.3,
@@ -73,8 +74,9 @@ def detect_command(
                     ("resolution", resolution), ("min-spacing", min_spacing)):
         if not v > 0:
             raise InputError(f"--{name} must be positive, got {v}")
-    csf = CSFParams(cloth_resolution=cloth_resolution, class_threshold=class_threshold,
-                    iterations=csf_iterations, rigidness=1 if slope else 3, slope_smooth=slope)
+    base = CSFParams.for_slopes() if slope else CSFParams()
+    csf = CSFParams(**{**base.__dict__, "cloth_resolution": cloth_resolution,
+                       "class_threshold": class_threshold, "iterations": csf_iterations})
     if rigidness is not None:
         if rigidness not in (1, 2, 3):
             raise InputError(f"--rigidness must be 1, 2 or 3, got {rigidness}")

@@ -23,7 +23,8 @@ import numpy.typing as npt
 
 from phenocli.errors import DependencyError, InputError, RunError
 
-__all__ = ["CSFParams", "Terrain", "csf_ground", "ground_and_terrain", "terrain_from_ground"]
+__all__ = ["CSFParams", "Terrain", "csf_ground", "ground_and_terrain", "low_outliers",
+           "terrain_from_ground"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -46,13 +47,28 @@ class CSFParams:
     iterations: int = 500
     slope_smooth: bool = False
     """CSF's slope post-processing ('bSloopSmooth'): keeps steep ground points."""
+    low_outlier: float | None = 2.0
+    """Points more than this (m) below the lower quartile of their 16 nearest neighbours in
+    plan are low outliers (multipath, returns under the ground): non-ground, and kept out of
+    the simulation, where the inverted cloth would hang on them like a tent on a pole and
+    lift itself off the ground around them. None: off."""
     max_points: int = 2_000_000
     """Above this the cloth is dropped on the lowest points of a fine grid only (same
     cloth, much less work); every point is then classified against the terrain model."""
 
     @classmethod
-    def for_slopes(cls, **kw: float | int | bool) -> CSFParams:
-        p = cls(rigidness=1, slope_smooth=True)
+    def for_slopes(cls, **kw: float | int | bool | None) -> CSFParams:
+        """Steep terrain: rigidness 1, slope smoothing and a time step of 1.0.
+
+        The cloth's springs hold a free particle next to a settled one once their pull
+        (a share 0.3 / 0.51 / 0.66 of the height difference for rigidness 1 / 2 / 3) equals
+        the fall of one step (0.2 x time_step^2): roughly, the cloth stops following terrain
+        that rises by more than 0.17 m per cloth cell at time step 0.65 and rigidness 2
+        (0.67 m at rigidness 1 and time step 1.0), and CSF's own early stop ends the
+        simulation with it hanging. On the ISPRS hills this
+        is most of the ground called non-ground; a longer step lets the cloth drape further.
+        """
+        p = cls(rigidness=1, slope_smooth=True, time_step=1.0)
         for k, v in kw.items():
             setattr(p, k, v)
         return p
@@ -88,6 +104,19 @@ def _lowest_per_cell(xyz: F64, cell: float) -> npt.NDArray[np.intp]:
     return order[first]
 
 
+def low_outliers(xyz: F64, depth: float, k: int = 16) -> npt.NDArray[np.bool_]:
+    """(n,) True for points more than ``depth`` below the lower quartile of the heights of
+    their ``k`` nearest neighbours in plan (isolated low returns and small clusters of them)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(xyz) - 1)
+    if k < 4:
+        return np.zeros(len(xyz), dtype=bool)
+    _, nb = cKDTree(xyz[:, :2]).query(xyz[:, :2], k + 1, workers=-1)
+    zn = np.sort(xyz[nb[:, 1:], 2], axis=1)
+    return np.asarray(xyz[:, 2] < zn[:, k // 4] - depth)
+
+
 def csf_ground(xyz: F64, params: CSFParams | None = None) -> npt.NDArray[np.bool_]:
     """Classify ground with CSF.
 
@@ -103,6 +132,15 @@ def csf_ground(xyz: F64, params: CSFParams | None = None) -> npt.NDArray[np.bool
         raise DependencyError("ground filtering needs CSF: pip install cloth-simulation-filter") from exc
     if len(xyz) < 3:
         raise InputError("too few points for ground filtering")
+    mask = np.zeros(len(xyz), dtype=bool)
+    if p.low_outlier is not None:
+        keep = np.flatnonzero(~low_outliers(xyz, p.low_outlier))
+        if len(keep) < 3:
+            raise InputError("too few points for ground filtering")
+        if len(keep) < len(xyz):
+            sub = CSFParams(**{**p.__dict__, "low_outlier": None})
+            mask[keep] = csf_ground(xyz[keep], sub)
+            return mask
     csf = CSF.CSF()
     csf.params.cloth_resolution = float(p.cloth_resolution)
     csf.params.rigidness = int(p.rigidness)
@@ -114,7 +152,6 @@ def csf_ground(xyz: F64, params: CSFParams | None = None) -> npt.NDArray[np.bool
     ground, rest = CSF.VecInt(), CSF.VecInt()
     with _quiet_stdout():
         csf.do_filtering(ground, rest, exportCloth=False)
-    mask = np.zeros(len(xyz), dtype=bool)
     mask[np.asarray(ground, dtype=np.int64)] = True
     return mask
 
