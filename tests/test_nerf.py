@@ -133,7 +133,45 @@ def _trained_quick(sphere: Path, tmp_path: Path, device: str, steps: int = 40): 
     return tr
 
 
-def test_occupancy_grid_skipping_gives_the_dense_image(sphere: Path, tmp_path: Path, device: str) -> None:
+class _Ball(torch.nn.Module):
+    """A field with a sharp ball of density in the unit cube (empty space is exactly empty)."""
+
+    def density(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        inside = (x - torch.tensor([0.5, 0.45, 0.55], device=x.device)).norm(dim=1) < 0.2
+        return inside.float() * 80.0, x
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.density(x)[0], x.clamp(0, 1)
+
+
+def test_occupancy_grid_skipping_gives_the_dense_image(device: str) -> None:
+    from phenocli.nerf.field import Background
+    from phenocli.nerf.occupancy import OccupancyGrid
+    from phenocli.nerf.render import RenderOptions, render_rays
+
+    field, bg = _Ball(), Background("white").to(device)
+    grid = OccupancyGrid(32, threshold=0.5).to(device)
+    grid.decay = 1.0
+    gen = torch.Generator(device=device).manual_seed(0)
+    for _ in range(4):  # a few random points per cell catch the cells the ball only grazes
+        grid.update(lambda x: field.density(x)[0], gen)
+    assert 0.01 < grid.fraction() < 0.1
+    g = torch.Generator(device=device).manual_seed(1)
+    o = torch.rand(4000, 3, generator=g, device=device) * 3 - 1
+    d = torch.nn.functional.normalize(torch.tensor([0.5, 0.45, 0.55], device=device) - o
+                                      + 0.2 * torch.randn(4000, 3, generator=g, device=device), dim=1)
+    opts = RenderOptions(n_steps=256, early_stop=0.0)
+    with torch.no_grad():
+        dense = render_rays(field, bg, None, o, d, opts)
+        skip = render_rays(field, bg, grid, o, d, opts)
+        stop = render_rays(field, bg, grid, o, d, RenderOptions(n_steps=256, early_stop=1e-4))
+    assert 0.05 < float(dense.acc.mean()) < 0.95  # some rays hit the ball, some miss
+    assert skip.n_samples < 0.15 * dense.n_samples and stop.n_samples < skip.n_samples
+    assert torch.allclose(skip.rgb, dense.rgb, atol=1e-6)
+    assert float((stop.rgb - dense.rgb).abs().max()) < 2e-4  # early termination: below 1e-4 transmittance
+
+
+def test_trained_grid_skips_most_samples(sphere: Path, tmp_path: Path, device: str) -> None:
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import RenderOptions, render_rays
 
@@ -143,13 +181,10 @@ def test_occupancy_grid_skipping_gives_the_dense_image(sphere: Path, tmp_path: P
     o, d = view_rays(tr.test_views[0], tr.box)
     o, d = o.to(device), d.to(device)
     with torch.no_grad():
-        opts = RenderOptions(n_steps=m.render_options.n_steps, early_stop=0.0)
-        dense = render_rays(m.field, m.background, None, o, d, opts)
-        fast = render_rays(m.field, m.background, m.grid, o, d, m.render_options)  # grid + early stop
-    assert fast.n_samples < 0.7 * dense.n_samples
-    # skipped cells hold (nearly) no density: the images agree to well under a grey level
-    assert float((fast.rgb - dense.rgb).abs().max()) < 0.02
-    assert float((fast.rgb - dense.rgb).abs().mean()) < 2e-3
+        dense = render_rays(m.field, m.background, None, o, d, RenderOptions(n_steps=256, early_stop=0.0))
+        fast = render_rays(m.field, m.background, m.grid, o, d, m.render_options)
+    assert fast.n_samples < 0.6 * dense.n_samples
+    assert float((fast.rgb - dense.rgb).abs().mean()) < 0.05  # a young field: skipped cells are faint, not empty
 
 
 def test_intersect_unit_cube() -> None:
@@ -257,7 +292,11 @@ def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
 def _assert_input_error(proc, *needles: str) -> None:  # type: ignore[no-untyped-def]
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0], proc.stderr
+    assert all(ln.startswith(("error: ", "warning: ")) for ln in lines), proc.stderr  # skipped frames warn
+    lines = errors
     for n in needles:
         assert n in lines[0], lines[0]
 

@@ -65,7 +65,7 @@ def _read_image(path: Path) -> npt.NDArray[np.float32]:
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     img = img.astype(np.float32) / scale
     if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, 2)
+        img = np.repeat(img[:, :, None], 3, 2).astype(np.float32)
     if img.shape[2] == 4:
         return np.ascontiguousarray(img[:, :, [2, 1, 0, 3]])
     return np.ascontiguousarray(img[:, :, 2::-1])
@@ -80,10 +80,13 @@ def load_views(source: str | Path | Transforms, downscale: float = 1.0) -> list[
     import cv2
 
     tf = source if isinstance(source, Transforms) else read_transforms(source)
+    where = tf.root / "transforms.json" if isinstance(source, Transforms) else Path(source)
+    if where.is_dir():
+        where = where / "transforms.json"
     model = tf.camera_model.upper()
     if model not in CAMERA_MODELS:
         raise InputError(f"camera_model {tf.camera_model!r} is not supported (use one of {', '.join(CAMERA_MODELS)})",
-                         tf.root / "transforms.json")
+                         where)
     if not downscale >= 1.0:
         raise InputError(f"--downscale must be >= 1, got {downscale}")
     views = []
@@ -120,7 +123,7 @@ def camera_dirs(K: Intrinsics, fisheye: bool = False) -> npt.NDArray[np.float32]
     elif K.has_distortion():
         D = np.array([K.k1, K.k2, K.p1, K.p2, K.k3], np.float64)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-        xy = cv2.undistortPointsIter(pts[:, None, :], K.K(), D, None, None, crit)[:, 0, :]
+        xy = cv2.undistortPoints(pts[:, None, :], K.K(), D, None, None, None, crit)[:, 0, :]
     else:
         xy = np.stack([(pts[:, 0] - K.cx) / K.fl_x, (pts[:, 1] - K.cy) / K.fl_y], -1)
     # OpenCV camera (x right, y down, +z forward) to OpenGL (x right, y up, -z forward)

@@ -71,6 +71,12 @@ class HashEncoding(nn.Module):
     base_res, max_res : resolutions of the coarsest and the finest level.
     """
 
+    offsets: Tensor
+    masks: Tensor
+    mult: Tensor
+    res: Tensor
+    res_i: Tensor
+
     def __init__(self, n_levels: int = 16, n_features: int = 2, log2_table: int = 19,
                  base_res: int = 16, max_res: int = 2048) -> None:
         super().__init__()

@@ -26,6 +26,9 @@ class OccupancyGrid(nn.Module):
     decay : factor applied to a cell's value at each of its updates.
     """
 
+    density: Tensor
+    occupied: Tensor
+
     def __init__(self, res: int = 64, threshold: float = 1.0, decay: float = 0.95) -> None:
         super().__init__()
         self.res, self.threshold, self.decay = res, threshold, decay

@@ -129,7 +129,7 @@ def plant_colors(vertices: npt.NDArray, faces: npt.NDArray, rng: np.random.Gener
     return np.clip(np.where(stem[:, None], bark, leaf), 0, 1)
 
 
-def ground_grid(center: npt.ArrayLike, z: float, half: float = 8.0, cell: float = 0.25,
+def ground_grid(center: npt.NDArray[np.float64], z: float, half: float = 8.0, cell: float = 0.25,
                 rng: np.random.Generator | None = None) -> tuple[npt.NDArray, npt.NDArray, npt.NDArray]:
     """A square ground of ``cell`` quads around ``center`` at height ``z``, soil colours that vary
     smoothly (metres) with a little per-cell noise."""

@@ -67,13 +67,18 @@ class NerfSettings:
     """Stop marching a ray once its transmittance is below this (0: off)."""
     grid_res: int | None = None
     """Occupancy grid cells per axis."""
-    grid_every: int = 16
+    grid_every: int | None = None
     """Update the occupancy grid every so many steps."""
-    grid_warmup: int = 256
+    grid_warmup: int | None = None
     """Warm-up: every cell is updated and none culled during the first so many steps; then the grid
     skips empty cells and updates a random subset of cells each time."""
+    grid_decay: float | None = None
+    """Each update multiplies a cell's remembered density by this before taking the new maximum
+    (Instant-NGP: 0.95 over thousands of steps; CPU runs have hundreds, so they forget faster)."""
     holdout: int = 8
     """Every holdout-th frame is held out for evaluation (0: none)."""
+    train_views: int | None = None
+    """Train on only this many of the training views, evenly spaced (sparse-view runs)."""
     downscale: float = 1.0
     """Divide the image size by this."""
     bound_scale: float = 1.0
@@ -109,12 +114,15 @@ class NerfSettings:
 # Preset values fill the settings left unset (None) and the model sizes the user did not give.
 PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"steps": 300, "batch_rays": 1024, "march_steps": 256, "grid_res": 32, "lr_decay_steps": 300,
+              "grid_warmup": 16, "grid_decay": 0.7, "grid_every": 8,
               "model": {"n_levels": 8, "n_features": 2, "log2_table": 15, "max_res": 256, "hidden": 32,
                         "color_hidden": 32, "color_layers": 1}},
-    "cpu": {"steps": 3000, "batch_rays": 2048, "march_steps": 384, "grid_res": 64, "lr_decay_steps": 3000,
+    "cpu": {"steps": 3000, "batch_rays": 1024, "march_steps": 256, "grid_res": 64, "lr_decay_steps": 3000,
+            "grid_warmup": 16, "grid_decay": 0.7, "grid_every": 8,
             "model": {"n_levels": 12, "n_features": 2, "log2_table": 16, "max_res": 1024, "hidden": 64,
                       "color_hidden": 64, "color_layers": 2}},
     "ngp": {"steps": 20000, "batch_rays": 8192, "march_steps": 1024, "grid_res": 128, "lr_decay_steps": 20000,
+            "grid_warmup": 256, "grid_decay": 0.95, "grid_every": 16,
             "model": {}},
 }
 
@@ -213,6 +221,9 @@ class Trainer:
         train_idx, test_idx = split(len(views), s.holdout)
         if not train_idx:
             raise InputError("no frames left to train on", self.transforms)
+        if s.train_views is not None and 0 < s.train_views < len(train_idx):
+            pick = np.linspace(0, len(train_idx) - 1, s.train_views).round().astype(int)
+            train_idx = [train_idx[i] for i in pick]
         self.train_views = [views[i] for i in train_idx]
         self.test_views = [views[i] for i in test_idx]
         if ck is not None:
@@ -222,7 +233,9 @@ class Trainer:
         alpha = any(v.image.shape[2] == 4 for v in views)
         s.model.background = s.background if s.background != "auto" else ("random" if alpha else "learned")
         opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k)
+        torch.manual_seed(s.seed)  # the initial weights: the same seed gives the same run
         self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)
+        self.model.grid.decay = float(s.grid_decay or 0.95)
         self.bank = RayBank(self.train_views, self.box, self.device)
         mlp_params = [p for n, p in self.model.field.named_parameters() if not n.startswith("encoding.")]
         mlp_params += list(self.model.background.parameters())
@@ -232,13 +245,15 @@ class Trainer:
             lr=s.lr, betas=(0.9, 0.99), eps=1e-15)
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(s.seed)
-        self.step, self.train_seconds = 0, 0.0
+        self.step, self.train_seconds, self.train_cpu_seconds = 0, 0.0, 0.0
+        self.stop_requested = False  # a callback may set this to end the run after the current step
         self.samples, self.candidates, self.after_grid, self.rays = 0, 0, 0, 0
         if ck is not None:
             self.model.load_state_dict(ck["model"])
             self.opt.load_state_dict(ck["optimizer"])
             self.gen.set_state(ck["rng"].cpu() if self.device.type == "cpu" else ck["rng"])
             self.step, self.train_seconds = int(ck["step"]), float(ck["train_seconds"])
+            self.train_cpu_seconds = float(ck.get("train_cpu_seconds", 0.0))
             st = ck.get("stats", {})
             self.samples, self.candidates = int(st.get("samples", 0)), int(st.get("candidates", 0))
             self.after_grid, self.rays = int(st.get("after_grid", 0)), int(st.get("rays", 0))
@@ -254,7 +269,8 @@ class Trainer:
         raise InputError(f"--resume: no {PARTIAL_NAME} or {CHECKPOINT_NAME} to resume from", self.out)
 
     def checkpoint_payload(self) -> dict[str, Any]:
-        return {"step": self.step, "train_seconds": self.train_seconds, "settings": self.settings.to_dict(),
+        return {"step": self.step, "train_seconds": self.train_seconds, "train_cpu_seconds": self.train_cpu_seconds,
+                "settings": self.settings.to_dict(),
                 "field_config": self.settings.model.to_dict(), "box": self.box.to_dict(),
                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "rng": self.gen.get_state(),
@@ -282,8 +298,8 @@ class Trainer:
     def train_step(self) -> tuple[float, float, int]:
         """One step; returns (loss, batch PSNR, samples evaluated)."""
         s, m = self.settings, self.model
-        if self.step > 0 and self.step % s.grid_every == 0:
-            warm = self.step < s.grid_warmup
+        if self.step > 0 and self.step % int(s.grid_every or 16) == 0:
+            warm = self.step < int(s.grid_warmup or 0)
             m.grid.update(lambda x: m.field.density(x)[0], self.gen, all_cells=warm, cull=not warm)
         o, d, target = self.bank.sample(int(s.batch_rays or 1024), self.gen)
         jitter = torch.rand(o.shape[0], generator=self.gen, device=self.device)
@@ -318,14 +334,16 @@ class Trainer:
         """
         s = self.settings
         self.model.field.train()
-        while not self.done():
-            t0 = time.perf_counter()
+        self.stop_requested = False
+        while not self.done() and not self.stop_requested:
+            t0, c0 = time.perf_counter(), time.process_time()
             loss, p, _ = self.train_step()
             if not math.isfinite(loss):
                 raise RunError(f"training diverged at step {self.step} (loss {loss}); try a lower --lr")
             if self.step % s.checkpoint_every == 0:
                 self.save()
             self.train_seconds += time.perf_counter() - t0
+            self.train_cpu_seconds += time.process_time() - c0
             if callback is not None:
                 callback(StepInfo(self.step, s.steps, loss, p, self.train_seconds,
                                   self.samples / max(self.rays, 1)), self)
@@ -354,6 +372,7 @@ class Trainer:
     def throughput(self) -> dict[str, Any]:
         rays = max(self.rays, 1)
         return {"samples_per_second": self.samples / max(self.train_seconds, 1e-9),
+                "samples_per_cpu_second": self.samples / max(self.train_cpu_seconds, 1e-9),
                 "rays_per_second": self.rays / max(self.train_seconds, 1e-9),
                 "samples_per_ray": self.samples / rays,
                 "candidates_per_ray": self.candidates / rays,
@@ -380,7 +399,8 @@ class Trainer:
                   "image_size": [self.train_views[0].K.w, self.train_views[0].K.h]}
         write_json(self.out / "config.json", config)
         metrics = {"schema": METRICS_SCHEMA, "psnr_test": ev["psnr_test"], "ssim_test": ev["ssim_test"],
-                   "steps": self.step, "train_seconds": self.train_seconds, "eval_seconds": eval_seconds,
+                   "steps": self.step, "train_seconds": self.train_seconds,
+                   "train_cpu_seconds": self.train_cpu_seconds, "eval_seconds": eval_seconds,
                    "device": str(self.device), "threads": torch.get_num_threads(),
                    "test_frames": [v.name for v in self.test_views],
                    "train_frames": len(self.train_views), "per_frame": ev["per_frame"], **self.throughput()}

@@ -1,0 +1,196 @@
+"""Benchmark of ``pheno train-nerf`` on a plant: held-out PSNR after 2, 5 and 10 minutes, the
+FreeNeRF occlusion term on and off (all views, ~10 views), throughput and occupancy-grid savings.
+
+The plant: issue 5's sample plants (``sample_data/*/plants/plant_*/transforms.json``) when they
+exist, and always our own render of the orchard's ground-truth plant 0 (48 views at 200x200 on
+soil under sky, ``phenocli.nerf.testscene.plant_dataset``) in ``work/bench/nerf/``.
+
+``--clock cpu`` measures the budgets in CPU seconds of the process (one torch thread), which is
+what a quiet machine would give in wall time when the machine is shared; ``--clock wall`` is
+plain wall time. Evaluation time is never counted.
+
+    .venv/bin/python bench/bench_nerf.py                       # everything (long)
+    .venv/bin/python bench/bench_nerf.py --only curve --marks 2,5,10
+    .venv/bin/python bench/bench_nerf.py --only occ --occ-minutes 3
+    .venv/bin/python bench/bench_nerf.py --only speed --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def plant_data(out: Path) -> list[Path]:
+    from phenocli.nerf.testscene import plant_dataset
+
+    ours = out / "plant0" / "transforms.json"
+    if not ours.is_file():
+        plant_dataset(out / "plant0", ROOT / "sample_data" / "orchard" / "truth" / "plants" / "plant_0000.ply",
+                      n_views=48, size=200)
+    found = sorted(ROOT.glob("sample_data/*/plants/plant_*/transforms.json"))
+    return [ours, *found]
+
+
+def clock(tr: Any, kind: str) -> float:
+    return float(tr.train_cpu_seconds if kind == "cpu" else tr.train_seconds)
+
+
+def run(data: Path, out: Path, marks_s: list[float], kind: str, log_every: int = 100,
+        **settings: Any) -> list[dict[str, Any]]:
+    """Train until the last mark; evaluate the held-out views at each mark."""
+    from phenocli.nerf.train import NerfSettings, Trainer
+
+    s = NerfSettings(**{"preset": "cpu", "steps": 10**7, "threads": 1, "checkpoint_every": 10**9, **settings})
+    tr = Trainer(data, out, s)
+    pending, rows = list(marks_s), []
+
+    def cb(info: Any, t: Any) -> None:
+        c = clock(t, kind)
+        if info.step % log_every == 0:
+            print(f"    step {info.step}: batch PSNR {info.psnr:.2f}, {c:.0f} s ({kind}), "
+                  f"{info.samples_per_ray:.1f} samples/ray, grid {t.model.grid.fraction():.3f}", file=sys.stderr)
+        if pending and c >= pending[0]:
+            t0 = time.perf_counter()
+            ev = t.evaluate()
+            rows.append({"mark_s": pending.pop(0), "steps": info.step, "psnr": ev["psnr_test"],
+                         "ssim": ev["ssim_test"], "eval_s": time.perf_counter() - t0,
+                         "wall_s": t.train_seconds, "cpu_s": t.train_cpu_seconds, **t.throughput()})
+            print(f"    -> {rows[-1]['mark_s'] / 60:.1f} min: step {info.step}, PSNR {ev['psnr_test']:.2f} dB",
+                  file=sys.stderr)
+            if not pending:
+                t.stop_requested = True
+
+    tr.run(cb)
+    run.last_trainer = tr  # type: ignore[attr-defined]
+    return rows
+
+
+def curve(data: Path, out: Path, marks_min: list[float], kind: str, repeats: int) -> dict[str, Any]:
+    runs = [run(data, out / f"curve{r}", [60 * m for m in marks_min], kind, seed=r) for r in range(repeats)]
+    print(f"\nheld-out PSNR vs training time on {data.parent.name} ({kind} clock, median of {repeats}; "
+          f"preset cpu, 1 thread)")
+    print(f"{'minutes':>8}{'steps':>8}{'PSNR dB':>9}{'SSIM':>7}{'samples/ray':>13}{'grid occ.':>10}{'wall s':>8}")
+    table = []
+    for k, m in enumerate(marks_min):
+        rows = [r[k] for r in runs if len(r) > k]
+        med = {key: statistics.median(row[key] for row in rows) for key in
+               ("steps", "psnr", "ssim", "samples_per_ray", "grid_occupied", "wall_s")}
+        table.append({"minutes": m, **med})
+        print(f"{m:>8.1f}{med['steps']:>8.0f}{med['psnr']:>9.2f}{med['ssim']:>7.3f}{med['samples_per_ray']:>13.1f}"
+              f"{med['grid_occupied']:>10.3f}{med['wall_s']:>8.0f}")
+    return {"curve": table}
+
+
+def occlusion(data: Path, out: Path, minutes: float, kind: str, sparse: int, repeats: int) -> dict[str, Any]:
+    print(f"\nocclusion term on/off after {minutes} min ({kind} clock, median of {repeats})", file=sys.stderr)
+    table = []
+    for views in (None, sparse):
+        for w in (0.0, 0.01):
+            ps = []
+            for r in range(repeats):
+                rows = run(data, out / f"occ_{views}_{w}_{r}", [60 * minutes], kind, occ_weight=w, train_views=views,
+                           seed=r)
+                ps.append(rows[-1]["psnr"])
+            table.append({"train_views": views or "all", "occ_weight": w, "psnr": statistics.median(ps)})
+    print(f"\nocclusion term on {data.parent.name}: held-out PSNR after {minutes} min ({kind} clock)")
+    print(f"{'train views':>12}{'λ_occ = 0':>11}{'λ_occ = 0.01':>14}{'gain dB':>9}")
+    for k in range(0, len(table), 2):
+        off, on = table[k]["psnr"], table[k + 1]["psnr"]
+        print(f"{table[k]['train_views']!s:>12}{off:>11.2f}{on:>14.2f}{on - off:>+9.2f}")
+    return {"occlusion": table}
+
+
+def speed(data: Path, out: Path, kind: str, repeats: int, minutes: float) -> dict[str, Any]:
+    """Training throughput, then rendering the held-out views densely, with the grid, with the
+    grid and early termination: samples per ray and seconds."""
+    import torch
+
+    from phenocli.nerf.data import view_rays
+    from phenocli.nerf.render import RenderOptions, render_rays
+
+    rows = run(data, out / "speed", [60 * minutes], kind)
+    tr = run.last_trainer  # type: ignore[attr-defined]
+    m = tr.model
+    o, d = zip(*(view_rays(v, tr.box) for v in tr.test_views), strict=True)
+    origins, dirs = torch.cat(o), torch.cat(d)
+    modes = {"dense (no grid, no early stop)": (None, 0.0), "occupancy grid": (m.grid, 0.0),
+             "grid + early termination": (m.grid, m.render_options.early_stop)}
+    res = {}
+    ref = None
+    for name, (grid, es) in modes.items():
+        times, spr = [], 0.0
+        for _ in range(repeats):
+            opts = RenderOptions(n_steps=m.render_options.n_steps, early_stop=es)
+            t0, c0 = time.perf_counter(), time.process_time()
+            n = 0
+            rgb = []
+            with torch.no_grad():
+                for i in range(0, len(origins), 2**14):
+                    r = render_rays(m.field, m.background, grid, origins[i:i + 2**14], dirs[i:i + 2**14], opts)
+                    n += r.n_samples
+                    rgb.append(r.rgb)
+            times.append(time.process_time() - c0 if kind == "cpu" else time.perf_counter() - t0)
+            spr = n / len(origins)
+        img = torch.cat(rgb)
+        ref = img if ref is None else ref
+        res[name] = {"seconds": statistics.median(times), "samples_per_ray": spr,
+                     "max_diff": float((img - ref).abs().max()), "mean_diff": float((img - ref).abs().mean())}
+    th = rows[-1]
+    print(f"\nthroughput on {data.parent.name} ({kind} clock, preset cpu, 1 thread, after {minutes} min)")
+    print(f"  training: {th['samples_per_cpu_second' if kind == 'cpu' else 'samples_per_second']:,.0f} samples/s, "
+          f"{th['rays_per_second'] * th['wall_s'] / max(th['cpu_s' if kind == 'cpu' else 'wall_s'], 1e-9):,.0f} "
+          f"rays/s, {th['samples_per_ray']:.1f} samples/ray evaluated of {th['candidates_per_ray']:.1f} in the box "
+          f"({th['after_grid_per_ray']:.1f} after the grid; grid {th['grid_occupied']:.1%} occupied)")
+    print(f"  rendering the {len(tr.test_views)} held-out views ({len(origins):,} rays, median of {repeats}):")
+    print(f"  {'mode':<34}{'samples/ray':>12}{'seconds':>9}{'speed-up':>9}{'max |Δ|':>9}{'mean |Δ|':>10}")
+    base = res["dense (no grid, no early stop)"]["seconds"]
+    for name, r in res.items():
+        print(f"  {name:<34}{r['samples_per_ray']:>12.1f}{r['seconds']:>9.2f}{base / r['seconds']:>8.1f}x"
+              f"{r['max_diff']:>9.4f}{r['mean_diff']:>10.5f}")
+    return {"throughput": th, "render": res}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=ROOT / "work" / "bench" / "nerf")
+    ap.add_argument("--only", choices=["curve", "occ", "speed"], action="append")
+    ap.add_argument("--marks", default="2,5,10", help="minutes at which to evaluate")
+    ap.add_argument("--clock", choices=["cpu", "wall"], default="wall")
+    ap.add_argument("--occ-minutes", type=float, default=3.0)
+    ap.add_argument("--speed-minutes", type=float, default=2.0)
+    ap.add_argument("--sparse", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--data", type=Path, help="a transforms.json (default: the plant datasets)")
+    args = ap.parse_args()
+    datasets = [args.data] if args.data else plant_data(args.out)
+    only = set(args.only or ["curve", "occ", "speed"])
+    import torch
+
+    torch.set_num_threads(1)
+    results: dict[str, Any] = {"clock": args.clock}
+    for data in datasets:
+        print(f"dataset {data.relative_to(ROOT) if data.is_relative_to(ROOT) else data}", file=sys.stderr)
+        r: dict[str, Any] = {}
+        if "curve" in only:
+            r.update(curve(data, args.out, [float(x) for x in args.marks.split(",")], args.clock, args.repeats))
+        if "occ" in only:
+            r.update(occlusion(data, args.out, args.occ_minutes, args.clock, args.sparse, args.repeats))
+        if "speed" in only:
+            r.update(speed(data, args.out, args.clock, args.repeats, args.speed_minutes))
+        results[str(data)] = r
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = "results_" + "_".join(sorted(only)) + f"_{args.clock}.json"
+    (args.out / name).write_text(json.dumps(results, indent=2, default=str) + "\n")
+
+
+if __name__ == "__main__":
+    main()
