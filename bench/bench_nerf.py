@@ -3,7 +3,8 @@ FreeNeRF occlusion term on and off (all views, ~10 views), throughput and occupa
 
 The plant: issue 5's sample plants (``sample_data/*/plants/plant_*/transforms.json``) when they
 exist, and always our own render of the orchard's ground-truth plant 0 (48 views at 200x200 on
-soil under sky, ``phenocli.nerf.testscene.plant_dataset``) in ``work/bench/nerf/``.
+a 3 m square of soil, the rest an environment at infinity: sky and distant ground;
+``phenocli.nerf.testscene.plant_dataset``) in ``work/bench/nerf/plant0``.
 
 ``--clock cpu`` measures the budgets in CPU seconds of the process (one torch thread), which is
 what a quiet machine would give in wall time when the machine is shared; ``--clock wall`` is

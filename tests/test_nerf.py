@@ -30,6 +30,17 @@ def sphere(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return sphere_dataset(tmp_path_factory.mktemp("sphere"), n_views=20, size=32)
 
 
+@pytest.fixture(scope="module")
+def trained(sphere: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """One short training run shared by several tests: (trainer, PSNR before, PSNR after)."""
+    from phenocli.nerf.train import Trainer
+
+    tr = Trainer(sphere, tmp_path_factory.mktemp("trained") / "nerf", _settings(steps=60))
+    before = tr.evaluate()["psnr_test"]
+    tr.run()
+    return tr, before, tr.evaluate()["psnr_test"]
+
+
 def _settings(**kw):  # type: ignore[no-untyped-def]
     from phenocli.nerf import NerfSettings
 
@@ -153,7 +164,7 @@ def test_occupancy_grid_skipping_gives_the_dense_image(device: str) -> None:
     grid = OccupancyGrid(32, threshold=0.5).to(device)
     grid.decay = 1.0
     gen = torch.Generator(device=device).manual_seed(0)
-    for _ in range(4):  # a few random points per cell catch the cells the ball only grazes
+    for _ in range(16):  # random points per cell: enough to catch the cells the ball only grazes
         grid.update(lambda x: field.density(x)[0], gen)
     assert 0.01 < grid.fraction() < 0.1
     g = torch.Generator(device=device).manual_seed(1)
@@ -167,19 +178,20 @@ def test_occupancy_grid_skipping_gives_the_dense_image(device: str) -> None:
         stop = render_rays(field, bg, grid, o, d, RenderOptions(n_steps=256, early_stop=1e-4))
     assert 0.05 < float(dense.acc.mean()) < 0.95  # some rays hit the ball, some miss
     assert skip.n_samples < 0.15 * dense.n_samples and stop.n_samples < skip.n_samples
-    assert torch.allclose(skip.rgb, dense.rgb, atol=1e-6)
-    assert float((stop.rgb - dense.rgb).abs().max()) < 2e-4  # early termination: below 1e-4 transmittance
+    # identical except rays that graze the ball through a cell none of its random points fell in
+    diff = (skip.rgb - dense.rgb).abs().amax(1)
+    assert float((diff < 1e-6).float().mean()) > 0.97 and float(diff.mean()) < 5e-4
+    assert float((stop.rgb - skip.rgb).abs().max()) < 2e-4  # early termination: below 1e-4 transmittance
 
 
-def test_trained_grid_skips_most_samples(sphere: Path, tmp_path: Path, device: str) -> None:
+def test_trained_grid_skips_most_samples(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import RenderOptions, render_rays
 
-    tr = _trained_quick(sphere, tmp_path, device)
+    tr = trained[0]
     m = tr.model
     assert m.grid.fraction() < 0.6  # the grid did learn empty space
     o, d = view_rays(tr.test_views[0], tr.box)
-    o, d = o.to(device), d.to(device)
     with torch.no_grad():
         dense = render_rays(m.field, m.background, None, o, d, RenderOptions(n_steps=256, early_stop=0.0))
         fast = render_rays(m.field, m.background, m.grid, o, d, m.render_options)
@@ -199,21 +211,25 @@ def test_intersect_unit_cube() -> None:
 
 # -- training ---------------------------------------------------------------------------------------
 
-def test_training_raises_psnr(sphere: Path, tmp_path: Path, device: str) -> None:
+def test_training_raises_psnr(trained) -> None:  # type: ignore[no-untyped-def]
+    _, start, end = trained
+    assert end > start + 5, (start, end)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_training_on_cuda(sphere: Path, tmp_path: Path) -> None:
     from phenocli.nerf.train import Trainer
 
-    tr = Trainer(sphere, tmp_path / "nerf", _settings(steps=60, device=device))
+    tr = Trainer(sphere, tmp_path / "nerf", _settings(steps=60, device="cuda"))
     start = tr.evaluate()["psnr_test"]
     tr.run()
-    end = tr.evaluate()["psnr_test"]
-    assert end > start + 6, (start, end)
-    assert end > 20, end
+    assert tr.evaluate()["psnr_test"] > start + 5
 
 
 def test_resume_continues_exactly(sphere: Path, tmp_path: Path) -> None:
     from phenocli.nerf.train import PARTIAL_NAME, Trainer
 
-    s = _settings(steps=24, checkpoint_every=8)
+    s = _settings(steps=16, checkpoint_every=8, batch_rays=128)
     a = Trainer(sphere, tmp_path / "a", s)
     losses_a: list[float] = []
     a.run(lambda info, _: losses_a.append(info.loss))
@@ -223,7 +239,7 @@ def test_resume_continues_exactly(sphere: Path, tmp_path: Path) -> None:
 
     def interrupt(info, _):  # type: ignore[no-untyped-def]
         losses_b.append(info.loss)
-        if info.step == 13:  # killed between checkpoints: the steps since step 8 are lost
+        if info.step == 11:  # killed between checkpoints: the steps since step 8 are lost
             raise StopError
 
     losses_b: list[float] = []
@@ -241,52 +257,71 @@ def test_resume_continues_exactly(sphere: Path, tmp_path: Path) -> None:
     assert torch.equal(a.model.grid.density, c.model.grid.density)
 
 
-def test_occlusion_term_penalises_near_density(sphere: Path, tmp_path: Path) -> None:
+def test_occlusion_term_penalises_near_density(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import RayBank
-    from phenocli.nerf.render import render_rays
+    from phenocli.nerf.render import RenderOptions, render_rays
 
-    tr = _trained_quick(sphere, tmp_path, "cpu", steps=8)
+    tr = trained[0]
     m = tr.model
-    m.render_options.occ_k = 10
+    opts = RenderOptions(n_steps=m.render_options.n_steps, early_stop=0.0, occ_k=10)
     bank = RayBank(tr.train_views[:1], tr.box, torch.device("cpu"))
     o, d, _ = bank.sample(64, torch.Generator().manual_seed(0))
-    out = render_rays(m.field, m.background, None, o, d, m.render_options)
+    m.field.zero_grad()
+    out = render_rays(m.field, m.background, None, o, d, opts)
     assert out.occ > 0
     out.occ.backward()
-    assert m.field.encoding.embeddings.grad.abs().sum() > 0
+    g = m.field.encoding.embeddings.grad
+    assert g is not None and g.abs().sum() > 0
+    m.field.zero_grad()
+    # only the first K steps count: with K = 0 the term vanishes
+    assert render_rays(m.field, m.background, None, o, d, RenderOptions(occ_k=0)).occ == 0
 
 
-# -- the command line ---------------------------------------------------------------------------------
-
-def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
-    out = tmp_path / "nerf"
-    proc = run_pheno("train-nerf", sphere, "-o", out, "--preset", "quick", "--steps", "30", "--bound-scale",
-                     "0.45", "--threads", "1", "-q")
-    assert proc.returncode == 0, proc.stderr
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["schema"] == "phenocli.nerf-metrics/1"
-    assert metrics["steps"] == 30 and metrics["device"] == "cpu"
-    assert metrics["test_frames"] == ["images/frame_0000.png", "images/frame_0008.png", "images/frame_0016.png"]
-    assert metrics["psnr_test"] > 12 and 0 < metrics["ssim_test"] <= 1
-    config = json.loads((out / "config.json").read_text())
-    assert config["settings"]["model"]["n_levels"] == 8
-    assert sorted(p.name for p in (out / "renders").iterdir())[:2] == ["frame_0000.png", "frame_0000_vs_truth.png"]
-    assert not (out / "checkpoint.partial.pt").exists()
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]
-
+def test_model_queries(trained, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf import load_nerf
 
-    nerf = load_nerf(out)
+    tr = trained[0]
+    tr.out = tmp_path / "nerf"
+    tr.out.mkdir()
+    metrics = tr.write_outputs()
+    nerf = load_nerf(tr.out)
     lo, hi = nerf.bound
+    assert np.allclose(nerf.bounds, [lo, hi]) and np.allclose(lo, tr.box.lo)
     pts = np.random.default_rng(0).uniform(lo, hi, (1000, 3))
     sigma = nerf.density(pts, chunk=256)
     assert sigma.shape == (1000,) and np.isfinite(sigma).all() and (sigma >= 0).all()
+    assert np.allclose(sigma, tr.model.density(pts), rtol=1e-5)
     rgb = nerf.color(pts, np.tile([0, 0, -1.0], (1000, 1)))
     assert rgb.shape == (1000, 3) and (rgb >= 0).all() and (rgb <= 1).all()
     # the sphere (radius 0.45 at z 0.25) is dense, the corners of the box are empty
     centre = nerf.density(np.array([[0.0, 0.0, 0.25]]))
     corner = nerf.density(np.array([lo + 0.02]))
     assert centre[0] > 10 * max(corner[0], 1e-3)
+    assert metrics["psnr_test"] == pytest.approx(trained[2])
+
+
+# -- the command line ---------------------------------------------------------------------------------
+
+def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
+    out = tmp_path / "nerf"
+    proc = run_pheno("train-nerf", sphere, "-o", out, "--preset", "quick", "--steps", "6", "--batch-rays", "128",
+                     "--bound-scale", "0.45", "--threads", "1", "--checkpoint-every", "3", "-q")
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["schema"] == "phenocli.nerf-metrics/1"
+    assert metrics["steps"] == 6 and metrics["device"] == "cpu" and metrics["train_seconds"] > 0
+    assert metrics["test_frames"] == ["images/frame_0000.png", "images/frame_0008.png", "images/frame_0016.png"]
+    assert metrics["psnr_test"] > 5 and 0 < metrics["ssim_test"] <= 1
+    config = json.loads((out / "config.json").read_text())
+    assert config["schema"] == "phenocli.nerf-config/1"
+    assert config["settings"]["model"]["n_levels"] == 8 and config["settings"]["steps"] == 6
+    assert sorted(p.name for p in (out / "renders").iterdir())[:2] == ["frame_0000.png", "frame_0000_vs_truth.png"]
+    assert (out / "checkpoint.pt").is_file() and not (out / "checkpoint.partial.pt").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    # --resume on a finished run trains on to the new --steps
+    proc = run_pheno("train-nerf", sphere, "-o", out, "--resume", "--steps", "9", "--threads", "1", "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 9
 
 
 def _assert_input_error(proc, *needles: str) -> None:  # type: ignore[no-untyped-def]

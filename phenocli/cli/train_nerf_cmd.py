@@ -53,7 +53,7 @@ def train_nerf_command(
     box: Annotated[Optional[str], typer.Option(help="Scene box xmin,ymin,zmin,xmax,ymax,zmax (e.g. the "
                                                "plant's box); default: from the poses.")] = None,
     bound_scale: Annotated[float, typer.Option(help="Box half-side = this x median camera distance to "
-                                               "the look-at point (or x --box).")] = 1.0,
+                                               "the look-at point (or x --box).")] = 0.7,
     background: Annotated[str, typer.Option(help="learned (sky, far ground), white, black, random "
                                             "(RGBA); auto: random for RGBA images, else learned.")] = "auto",
     n_levels: Annotated[Optional[int], typer.Option(help="Hash-grid levels.")] = None,

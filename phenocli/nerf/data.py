@@ -149,7 +149,7 @@ def split(n: int, holdout: int) -> tuple[list[int], list[int]]:
     return [i for i in range(n) if i % holdout], test
 
 
-def scene_box(c2w: npt.NDArray[np.float64], scale: float = 1.0,
+def scene_box(c2w: npt.NDArray[np.float64], scale: float = 0.7,
               box: tuple[float, float, float, float, float, float] | None = None) -> SceneBox:
     """The cube of the field: around ``box`` (xmin, ymin, zmin, xmax, ymax, zmax, world) when
     given, enlarged by ``scale``; else centred where the cameras look (the point nearest to all

@@ -45,9 +45,17 @@ def orbit_poses(n: int, radius: float, center: npt.ArrayLike, heights: tuple[flo
     return out
 
 
+GROUND_HORIZON = np.array([0.55, 0.52, 0.42])
+GROUND_NADIR = np.array([0.36, 0.30, 0.20])
+
+
 def sky(d: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The environment at infinity: a sky gradient above the horizon, distant ground below."""
     t = np.clip(d[:, 2], 0, 1)[:, None] ** 0.6
-    return SKY_HORIZON * (1 - t) + SKY_ZENITH * t
+    g = np.clip(-d[:, 2], 0, 1)[:, None] ** 0.5
+    up = SKY_HORIZON * (1 - t) + SKY_ZENITH * t
+    down = GROUND_HORIZON * (1 - g) + GROUND_NADIR * g
+    return np.where(d[:, 2:3] >= 0, up, down)
 
 
 def render_mesh(vertices: npt.NDArray, faces: npt.NDArray, face_colors: npt.NDArray, c2w: npt.NDArray,
@@ -152,8 +160,9 @@ def ground_grid(center: npt.NDArray[np.float64], z: float, half: float = 8.0, ce
 
 
 def plant_dataset(folder: str | Path, mesh_path: str | Path, n_views: int = 48, size: int = 200,
-                  seed: int = 0, radius: float | None = None) -> Path:
-    """A plant mesh on soil under sky, seen from a helix of ``n_views`` cameras around it."""
+                  seed: int = 0, radius: float | None = None, soil: float = 1.5) -> Path:
+    """A plant mesh on a square of soil (half-side ``soil`` metres), seen from a helix of
+    ``n_views`` cameras around it; beyond, an environment at infinity (sky, distant ground)."""
     import trimesh
 
     rng = np.random.default_rng(seed)
@@ -162,7 +171,7 @@ def plant_dataset(folder: str | Path, mesh_path: str | Path, n_views: int = 48, 
     lo, hi = pv.min(0), pv.max(0)
     center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.5 * (hi[2] - lo[2])])
     height = hi[2] - lo[2]
-    gv, gf, gc = ground_grid(center, lo[2] + 0.02, rng=rng)
+    gv, gf, gc = ground_grid(center, lo[2] + 0.02, half=soil, cell=0.1, rng=rng)
     V = np.concatenate([pv, gv])
     F = np.concatenate([pf, gf + len(pv)])
     C = np.concatenate([plant_colors(pv, pf, rng), gc])

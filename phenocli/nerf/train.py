@@ -81,8 +81,9 @@ class NerfSettings:
     """Train on only this many of the training views, evenly spaced (sparse-view runs)."""
     downscale: float = 1.0
     """Divide the image size by this."""
-    bound_scale: float = 1.0
-    """Scene box: half-side = this x median camera distance to the look-at point (or x the box)."""
+    bound_scale: float = 0.7
+    """Scene box: half-side = this x median camera distance to the look-at point (or x the box);
+    below 1 the cameras stay outside the box, which keeps floaters away from them."""
     box: tuple[float, float, float, float, float, float] | None = None
     """Scene box from the plant's box instead of the poses: xmin,ymin,zmin,xmax,ymax,zmax (world)."""
     background: str = "auto"
