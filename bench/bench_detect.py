@@ -2,7 +2,8 @@
 
 The sample orchard's map is tiled (copies shifted along and across the rows, with a little
 jitter so no point repeats) until it holds ``--points`` points, then detected once per repeat.
-Prints a table of where the time goes.
+Prints a table of where the time goes, and the wall and user CPU time of each run with their
+medians (the machine is shared: user CPU time is what load from others hardly changes).
 
     .venv/bin/python bench/bench_detect.py [--map MAP.ply] [--points 5000000] [--repeats 1]
 """
@@ -11,6 +12,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import resource
+import statistics
 import time
 from pathlib import Path
 
@@ -49,18 +53,27 @@ def main() -> None:
     xyz = tiled(base, args.points, np.random.default_rng(0))
     print(f"map {src}: {len(base)} points, tiled to {len(xyz)} points "
           f"over {np.ptp(xyz[:, 0]):.0f} x {np.ptp(xyz[:, 1]):.0f} m")
+    walls: list[float] = []
+    users: list[float] = []
     for r in range(args.repeats):
+        u0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime
         t0 = time.perf_counter()
         det = detect(xyz)
         total = time.perf_counter() - t0
+        user = resource.getrusage(resource.RUSAGE_SELF).ru_utime - u0
+        walls.append(total)
+        users.append(user)
         secs = det.stats["seconds"]
-        print(f"\nrun {r + 1}: {len(det.instances.instances)} instances in {total:.2f} s")
+        print(f"\nrun {r + 1}: {len(det.instances.instances)} instances in {total:.2f} s wall, "
+              f"{user:.2f} s user CPU")
         print(f"{'step':<28}{'seconds':>10}{'share':>8}")
         for k, v in secs.items():
             print(f"{k:<28}{v:>10.3f}{100 * v / total:>7.1f}%")
         print(f"{'total':<28}{total:>10.3f}{'':>8}")
-        print("target: <= 30 s on the 2-core machine:", "met" if total <= 30 else "NOT met")
-
+    wall, user = statistics.median(walls), statistics.median(users)
+    print(f"\nmedian of {len(walls)}: {wall:.2f} s wall, {user:.2f} s user CPU "
+          f"(load average {os.getloadavg()[0]:.1f})")
+    print("target: <= 30 s on the 2-core machine:", "met" if wall <= 30 else "NOT met")
 
 if __name__ == "__main__":
     main()

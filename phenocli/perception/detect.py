@@ -151,6 +151,35 @@ def _quantile_span(val: F64, lab: I64, starts: I64, counts: I64, q: float = 0.05
     return np.asarray(hi - lo)
 
 
+def _slice_cover(flat: I64, sl: I64, n_sl: int, shape: tuple[int, int]) -> F64:
+    """(ny, nx) number of height slices occupied in each cell or its 8 neighbours.
+
+    The occupied slices of a cell are bits of uint64 words (one word per 64 slices); the
+    3 x 3 neighbourhood is an OR of nine shifted images and the count a popcount, so the
+    cost is a few passes over the grid whatever the number of slices.
+    """
+    ny, nx = shape
+    cover = np.zeros(shape, dtype=np.float64)
+    for w in range(0, n_sl, 64):  # loop over 64-slice words, not points
+        m = (sl >= w) & (sl < w + 64)
+        key = np.unique(flat[m] * 64 + (sl[m] - w))
+        cell, bit = key // 64, (key % 64).astype(np.uint64)
+        words = np.zeros(ny * nx, dtype=np.uint64)
+        starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]]) if len(cell) else cell
+        if len(cell):
+            words[cell[starts]] = np.bitwise_or.reduceat(np.left_shift(np.uint64(1), bit), starts)
+        img = words.reshape(shape)
+        pad = np.zeros((ny + 2, nx + 2), dtype=np.uint64)
+        pad[1:-1, 1:-1] = img
+        acc = img.copy()
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy != 1 or dx != 1:
+                    acc |= pad[dy:dy + ny, dx:dx + nx]
+        cover += np.bitwise_count(acc)
+    return cover
+
+
 def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: float,
            base: float = 0.05, slice_h: float = 0.05, trim: float = 5.0) -> F64:
     """(k, 2) stem positions, none closer than ``min_spacing``.
@@ -173,12 +202,7 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     n_sl = max(1, math.ceil((band[1] - base) / slice_h))
     sl = np.clip(((h[col] - base) / slice_h).astype(np.int64), 0, n_sl - 1)
     flat = grid.flat(pc)
-    cover = np.zeros(grid.shape, dtype=np.float64)
-    box = np.ones((3, 3), bool)
-    for k in range(n_sl):  # loop over height slices, not points
-        occ = np.zeros(grid.nx * grid.ny, dtype=bool)
-        occ[flat[sl == k]] = True
-        cover += ndi.binary_dilation(occ.reshape(grid.shape), structure=box)
+    cover = _slice_cover(flat, sl, n_sl, grid.shape)
     dens = ndi.gaussian_filter(grid.count(pc).astype(np.float64), 1.0)
     score = cover + dens / (dens.max() + 1e-9)  # density breaks ties between equal covers
     win = max(3, round(min_spacing / res) | 1)
@@ -238,7 +262,10 @@ def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
     # settle on, but not a surface: its "ground" returns scatter around a jagged terrain
     rough = float(np.median(np.abs(h[ground])))
     gy, gx = np.gradient(terrain.z, terrain.res)
-    steep = float(np.percentile(np.degrees(np.arctan(np.hypot(gx, gy))), 90))
+    slope_deg = np.degrees(np.arctan(np.hypot(gx, gy)))
+    if terrain.known is not None and terrain.known.sum() >= 10:
+        slope_deg = slope_deg[terrain.known]  # where the ground was seen, not filled
+    steep = float(np.percentile(slope_deg, 90))
     stats["ground_roughness"], stats["terrain_slope_p90_deg"] = round(rough, 4), round(steep, 2)
     if rough > 0.04 and steep > 15.0:
         raise InputError(f"no ground found: what CSF calls ground is rough ({rough:.3f} m median "

@@ -98,9 +98,12 @@ def _lowest_per_cell(xyz: F64, cell: float) -> npt.NDArray[np.intp]:
     ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
     ij -= ij.min(axis=0)
     key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    order = np.lexsort((xyz[:, 2], key))
+    # one argsort of key + a height rank in [0, 1) (twice as fast as a lexsort of both)
+    z = xyz[:, 2] - xyz[:, 2].min()
+    order = np.argsort(key + z / (2.0 * (float(z.max()) + 1.0)))
+    ks = key[order]
     first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order][1:] != key[order][:-1]
+    first[1:] = ks[1:] != ks[:-1]
     return order[first]
 
 
@@ -168,6 +171,8 @@ class Terrain:
     x0: float
     y0: float
     res: float
+    known: npt.NDArray[np.bool_] | None = None
+    """(ny, nx) cells that held ground points (the rest are filled); None: all."""
 
     def height(self, xy: F64) -> F64:
         """(n,) ground height under (n, 2) points, bilinear, clamped at the border."""
@@ -182,6 +187,31 @@ class Terrain:
         return xyz[:, 2] - self.height(xyz[:, :2])
 
 
+def _fill_holes(z: F64, known: npt.NDArray[np.bool_]) -> F64:
+    """Fill the unknown cells of a grid from the known ones around them: normalised Gaussian
+    convolution at a growing scale (1, 2, 4, ... cells), each hole cell taking the first
+    scale that reaches known cells. Linear across a small hole under a crown, smooth across
+    a large one, and a few Gaussian passes over the grid instead of a triangulation of every
+    known cell (10 s on a 200 x 170 m farm at 0.25 m)."""
+    from scipy import ndimage as ndi
+
+    out = z.copy()
+    todo = ~known
+    val = np.where(known, z, 0.0)
+    w = known.astype(np.float64)
+    sigma = 1.0
+    while todo.any() and sigma <= 4 * max(z.shape):
+        num = ndi.gaussian_filter(val, sigma, mode="nearest", truncate=3.0)
+        den = ndi.gaussian_filter(w, sigma, mode="nearest", truncate=3.0)
+        ok = todo & (den > 1e-3)
+        out[ok] = num[ok] / den[ok]
+        todo &= ~ok
+        sigma *= 2.0
+    if todo.any():  # pragma: no cover - the largest scale covers the grid
+        out[todo] = float(np.median(z[known]))
+    return out
+
+
 def terrain_from_ground(xyz: F64, ground: npt.NDArray[np.bool_], res: float,
                         quantile: float = 0.3) -> Terrain:
     """Grid the ground points: per cell their ``quantile`` height, holes interpolated.
@@ -189,7 +219,7 @@ def terrain_from_ground(xyz: F64, ground: npt.NDArray[np.bool_], res: float,
     A low quantile rather than the mean keeps grass tufts and the bases of stems that CSF
     counted as ground from lifting the terrain.
     """
-    from scipy.interpolate import griddata
+
 
     g = xyz[ground]
     if len(g) < 3:
@@ -216,21 +246,10 @@ def terrain_from_ground(xyz: F64, ground: npt.NDArray[np.bool_], res: float,
     z = z.reshape(ny, nx)
     known = np.isfinite(z)
     if (~known).any():
-        yy, xx = np.nonzero(known)
-        qy, qx = np.nonzero(~known)
-        vals = z[known]
-        if known.sum() >= 4 and np.ptp(xx) > 0 and np.ptp(yy) > 0:
-            fill = griddata(np.column_stack([xx, yy]), vals, np.column_stack([qx, qy]), method="linear")
-        else:
-            fill = np.full(len(qx), np.nan)
-        bad = ~np.isfinite(fill)
-        if bad.any():
-            fill[bad] = griddata(np.column_stack([xx, yy]), vals, np.column_stack([qx[bad], qy[bad]]),
-                                 method="nearest")
-        z[qy, qx] = fill
+        z = _fill_holes(z, known)
     if not np.isfinite(z).all():  # pragma: no cover - nearest always fills
         raise RunError("the terrain model has holes that could not be filled")
-    return Terrain(z, float(lo[0]), float(lo[1]), float(res))
+    return Terrain(z, float(lo[0]), float(lo[1]), float(res), known)
 
 
 def ground_and_terrain(xyz: F64, params: CSFParams | None = None,
