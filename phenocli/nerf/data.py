@@ -101,7 +101,7 @@ def load_views(source: str | Path | Transforms, downscale: float = 1.0) -> list[
             K = _scaled(K, w / K.w, h / K.h, w, h)
         if downscale > 1.0:
             nw, nh = max(1, round(w / downscale)), max(1, round(h / downscale))
-            img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+            img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA).astype(np.float32)
             K = _scaled(K, nw / w, nh / h, nw, nh)
         c2w = np.asarray(fr.transform_matrix, np.float64)
         if not np.isfinite(c2w).all():
