@@ -151,6 +151,9 @@ class _Ball(torch.nn.Module):
         inside = (x - torch.tensor([0.5, 0.45, 0.55], device=x.device)).norm(dim=1) < 0.2
         return inside.float() * 80.0, x
 
+    def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        return geo.clamp(0, 1)
+
     def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.density(x)[0], x.clamp(0, 1)
 

@@ -90,16 +90,20 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
         keep = grid.query(x)
         ray, step, ts, x = ray[keep], step[keep], ts[keep], x[keep]
     n_after_grid = int(ray.numel())
+    inference = not torch.is_grad_enabled()
+    sigma = rgb = None
     if opts.early_stop > 0 and ray.numel():
         with torch.no_grad():
-            sig = field.density(x)[0]
+            sig, geo = field.density(x)
             sd = torch.zeros(R, S, device=dev, dtype=sig.dtype)
             sd[ray, step] = sig * dt
             trans = torch.exp(-(torch.cumsum(sd, 1) - sd))  # transmittance before each sample
             keep = trans[ray, step] > opts.early_stop
         ray, step, ts, x = ray[keep], step[keep], ts[keep], x[keep]
-    dirs = d[ray]
-    sigma, rgb = field(x, dirs) if ray.numel() else (x.new_zeros(0), x.new_zeros(0, 3))
+        if inference:  # no gradients wanted: reuse the density pass, run only the colour MLP
+            sigma, rgb = sig[keep], field.color(geo[keep], d[ray])
+    if sigma is None or rgb is None:
+        sigma, rgb = field(x, d[ray]) if ray.numel() else (x.new_zeros(0), x.new_zeros(0, 3))
     sd = torch.zeros(R, S, device=dev, dtype=sigma.dtype).index_put((ray, step), sigma * dt)
     trans = torch.exp(-(torch.cumsum(sd, 1) - sd))
     w = (trans * (1.0 - torch.exp(-sd)))[ray, step]  # equation (10): T_i (1 - exp(-σ_i δ_i))
