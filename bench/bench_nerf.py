@@ -91,18 +91,19 @@ def curve(data: Path, out: Path, marks_min: list[float], kind: str, repeats: int
     return {"curve": table}
 
 
-def occlusion(data: Path, out: Path, minutes: float, kind: str, sparse: int, repeats: int) -> dict[str, Any]:
+def occlusion(data: Path, out: Path, minutes: float, kind: str, sparse: int, repeats: int,
+              sets: tuple[str, ...] = ("all", "sparse"), **extra: Any) -> dict[str, Any]:
     print(f"\nocclusion term on/off after {minutes} min ({kind} clock, median of {repeats})", file=sys.stderr)
     table = []
-    for views in (None, sparse):
+    for views in [None if s == "all" else sparse for s in sets]:
         for w in (0.0, 0.01):
             ps = []
             for r in range(repeats):
                 rows = run(data, out / f"occ_{views}_{w}_{r}", [60 * minutes], kind, occ_weight=w, train_views=views,
-                           seed=r)
+                           seed=r, **extra)
                 ps.append(rows[-1]["psnr"])
             table.append({"train_views": views or "all", "occ_weight": w, "psnr": statistics.median(ps)})
-    print(f"\nocclusion term on {data.parent.name}: held-out PSNR after {minutes} min ({kind} clock)")
+    print(f"\nocclusion term on {data.parent.name}: held-out PSNR after {minutes} min ({kind} clock, {extra})")
     print(f"{'train views':>12}{'λ_occ = 0':>11}{'λ_occ = 0.01':>14}{'gain dB':>9}")
     for k in range(0, len(table), 2):
         off, on = table[k]["psnr"], table[k + 1]["psnr"]
@@ -169,6 +170,8 @@ def main() -> None:
     ap.add_argument("--occ-minutes", type=float, default=3.0)
     ap.add_argument("--speed-minutes", type=float, default=2.0)
     ap.add_argument("--sparse", type=int, default=10)
+    ap.add_argument("--occ-sets", default="all,sparse", help="all and/or sparse (--sparse training views)")
+    ap.add_argument("--downscale", type=float, default=1.0, help="for the occlusion runs")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--data", type=Path, help="a transforms.json (default: the plant datasets)")
     args = ap.parse_args()
@@ -184,7 +187,8 @@ def main() -> None:
         if "curve" in only:
             r.update(curve(data, args.out, [float(x) for x in args.marks.split(",")], args.clock, args.repeats))
         if "occ" in only:
-            r.update(occlusion(data, args.out, args.occ_minutes, args.clock, args.sparse, args.repeats))
+            r.update(occlusion(data, args.out, args.occ_minutes, args.clock, args.sparse, args.repeats,
+                               tuple(args.occ_sets.split(",")), downscale=args.downscale))
         if "speed" in only:
             r.update(speed(data, args.out, args.clock, args.repeats, args.speed_minutes))
         results[str(data)] = r
