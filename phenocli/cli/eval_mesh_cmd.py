@@ -19,6 +19,9 @@ def eval_mesh_command(
     threshold: Annotated[float, typer.Option(help="F-score distance threshold (m).")] = 0.01,
     points: Annotated[int, typer.Option(help="Surface samples per mesh.")] = 200_000,
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="metrics JSON to write.")] = None,
+    views: Annotated[Optional[Path], typer.Option(help="transforms.json of the plant: render the textured mesh "
+                                                  "from some of its cameras above the real images.")] = None,
+    render: Annotated[Optional[Path], typer.Option(help="PNG for --views (default: beside the mesh).")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Compare a mesh with the ground-truth mesh: Chamfer distance, F-score, trait errors.
@@ -29,6 +32,13 @@ def eval_mesh_command(
     from phenocli.evaluation.mesh import evaluate_mesh_files
 
     result = evaluate_mesh_files(mesh, truth, plant, threshold, points, seed)
+    if views is not None:
+        from phenocli.evaluation.mesh import compare_views
+
+        mdir = mesh if mesh.is_dir() else mesh.parent
+        png = render or mdir / "views_vs_truth.png"
+        compare_views(mdir, views, png)
+        result["views_png"] = str(png)
     text = json.dumps(result, indent=2)
     if output is not None:
         from phenocli.io.atomic import write_json

@@ -28,7 +28,7 @@ def mesh_command(
     margin: Annotated[float, typer.Option(help="Grow the plant's box by this fraction.")] = 0.15,
     resolution: Annotated[int, typer.Option(help="Grid nodes along the region's longest side.")] = 256,
     threshold: Annotated[Optional[float], typer.Option(
-        help="σ per metre of the surface (default 8.1: 2 cm of matter blocks 15 %% of light).")] = None,
+        help="σ per metre of the surface (default: the density where the cameras see it).")] = None,
     min_component: Annotated[float, typer.Option(help="Floaters: components below this area fraction.")] = 0.02,
     visibility: Annotated[bool, typer.Option(help="Drop faces no training camera sees.")] = True,
     max_faces: Annotated[int, typer.Option(help="Decimate to at most this many faces.")] = 150_000,

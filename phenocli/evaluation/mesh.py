@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["chamfer_fscore", "evaluate_mesh_files", "point_to_mesh", "sample_surface", "trait_errors"]
+__all__ = ["chamfer_fscore", "compare_views", "evaluate_mesh_files", "point_to_mesh", "render_textured",
+           "sample_surface", "trait_errors"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -129,3 +130,64 @@ def evaluate_mesh_files(mesh: Any, truth: Any, plant: int | None, threshold: flo
     out["truth_traits"] = truth_traits
     out["trait_errors"] = trait_errors(pred_traits, truth_traits)
     return out
+
+
+def render_textured(v: F64, f: npt.NDArray[np.int64], uv: F64, texture: npt.NDArray[np.uint8],
+                    c2w_gl: F64, K: Any, background: tuple[int, int, int] = (255, 255, 255)) -> npt.NDArray[np.uint8]:
+    """Ray-cast a textured mesh from a camera (OpenGL camera-to-world, pinhole ``K`` with fl_x,
+    fl_y, cx, cy, w, h): each pixel takes the texel at its hit point (nearest texel)."""
+    import open3d as o3d
+
+    origin = c2w_gl[:3, 3]
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor((v - origin).astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    w, h = int(K.w), int(K.h)
+    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    # OpenGL camera: x right, y up, looking down -z
+    d_cam = np.stack([(xs - K.cx) / K.fl_x, -(ys - K.cy) / K.fl_y, -np.ones_like(xs)], axis=-1).reshape(-1, 3)
+    d = d_cam @ c2w_gl[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = np.hstack([np.zeros_like(d), d]).astype(np.float32)
+    ans = rc.cast_rays(o3d.core.Tensor(rays))
+    prim = ans["primitive_ids"].numpy().astype(np.int64)
+    bary = ans["primitive_uvs"].numpy().astype(np.float64)
+    hit = prim != np.iinfo(np.uint32).max
+    img = np.tile(np.array(background, np.uint8), (w * h, 1))
+    fi = f[prim[hit]]
+    b1, b2 = bary[hit, 0], bary[hit, 1]
+    t = (1 - b1 - b2)[:, None] * uv[fi[:, 0]] + b1[:, None] * uv[fi[:, 1]] + b2[:, None] * uv[fi[:, 2]]
+    th, tw = texture.shape[:2]
+    px = np.clip((t[:, 0] * tw).astype(int), 0, tw - 1)
+    py = np.clip(((1 - t[:, 1]) * th).astype(int), 0, th - 1)
+    img[hit] = texture[py, px, :3]
+    return img.reshape(h, w, 3)
+
+
+def compare_views(mesh_dir: Any, transforms: Any, out_png: Any, n_views: int = 3) -> None:
+    """A PNG with, for a few training cameras, the textured mesh's render above the real image."""
+    from pathlib import Path
+
+    import cv2
+    import trimesh
+
+    from phenocli.errors import InputError
+    from phenocli.io.atomic import atomic_path
+    from phenocli.io.transforms import read_transforms
+
+    m = trimesh.load(Path(mesh_dir) / "mesh.obj", process=False, force="mesh")
+    tex = np.asarray(m.visual.material.image.convert("RGB"))
+    t = read_transforms(transforms)
+    pick = np.linspace(0, len(t.frames) - 1, min(n_views, len(t.frames))).astype(int)
+    cols = []
+    for k in pick:
+        fr = t.frames[k]
+        K = t.intrinsics_of(fr)
+        raw = cv2.imread(str(fr.image))
+        if raw is None:
+            raise InputError("cannot read image", fr.image)
+        truth = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
+        render = render_textured(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.visual.uv), tex,
+                                 fr.transform_matrix, K)
+        cols.append(np.vstack([render, truth]))
+    with atomic_path(out_png, suffix=".png") as tmp:
+        cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(cols), cv2.COLOR_RGB2BGR))

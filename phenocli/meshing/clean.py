@@ -18,8 +18,11 @@ def remove_unreferenced(v: F64, f: I64) -> tuple[F64, I64]:
     return v[used], remap[f]
 
 
-def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02) -> tuple[F64, I64]:
-    """Drop connected components with less than ``min_fraction`` of the largest one's area."""
+def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
+                          footprint: npt.NDArray[np.float64] | None = None) -> tuple[F64, I64]:
+    """Drop connected components with less than ``min_fraction`` of the largest one's area, and,
+    with ``footprint`` ((k, 2) polygon of the plant's box), those whose centre lies outside it:
+    a neighbour's crown or a post that reaches into the region is not this plant."""
     import trimesh
 
     if len(f) == 0:
@@ -28,7 +31,17 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02) -> tuple[F
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     comp_area = np.bincount(labels, area)
-    keep = comp_area[labels] >= min_fraction * comp_area.max()
+    ok = np.ones(len(comp_area), bool)
+    if footprint is not None:
+        from matplotlib.path import Path as MplPath
+
+        sums = np.column_stack([np.bincount(labels, area * tri[:, :, k].mean(axis=1)) for k in range(2)])
+        cent = sums / np.maximum(comp_area, 1e-30)[:, None]
+        ok = MplPath(footprint).contains_points(cent)
+        if not ok.any():
+            ok[:] = True  # nothing centred on the plant: keep what there is rather than nothing
+    big = comp_area >= min_fraction * comp_area[ok].max()
+    keep = (ok & big)[labels]
     return remove_unreferenced(v, f[keep])
 
 

@@ -11,7 +11,8 @@ import numpy.typing as npt
 from phenocli.errors import RunError
 from phenocli.meshing.field import RadianceField
 
-__all__ = ["SURFACE_SIGMA", "DensityGrid", "auto_threshold", "marching_cubes", "sample_grid", "surface_threshold"]
+__all__ = ["SURFACE_SIGMA", "DensityGrid", "auto_threshold", "marching_cubes", "sample_grid", "surface_threshold",
+           "visible_surface_threshold"]
 
 # The default surface: where a 2 cm layer of matter blocks 15 % of the light, σ = -ln(0.85) / 0.02 m.
 # A physical density (per metre), so it does not depend on the grid; a leaf layer is that opaque.
@@ -76,6 +77,50 @@ def surface_threshold(grid: DensityGrid, sigma: float = SURFACE_SIGMA) -> float:
     if grid.sigma.max() > sigma > grid.sigma.min():
         return sigma
     return auto_threshold(grid)
+
+
+def visible_surface_threshold(grid: DensityGrid, camera_centers: npt.NDArray[np.float64], rays_per_camera: int = 1500,
+                              max_cameras: int = 16, seed: int = 0) -> float | None:
+    """σ where the training cameras see the surface: rays from camera centres through the region,
+    marched through the density grid; the density where transmittance falls to 0.5 (the median
+    depth of volume rendering), over rays that end opaque, median of those.
+
+    Self-calibrating: a soft NeRF gets a low threshold, a sharp one a high one, and either way the
+    iso-surface lies near where the renders put the surface. None when no ray hits anything."""
+    from scipy.ndimage import map_coordinates
+
+    if len(camera_centers) == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    cams = camera_centers[np.linspace(0, len(camera_centers) - 1, min(max_cameras, len(camera_centers))).astype(int)]
+    lo, hi = grid.lo, grid.hi
+    step = float(grid.spacing.min())
+    n_s = int(np.ceil(np.linalg.norm(hi - lo) / step)) + 1
+    found: list[npt.NDArray[np.float32]] = []
+    for c in cams:
+        target = lo + rng.random((rays_per_camera, 3)) * (hi - lo)
+        d = target - c
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta, tb = (lo - c) / d, (hi - c) / d
+        t0 = np.nanmax(np.minimum(ta, tb), axis=1).clip(min=0)
+        t1 = np.nanmin(np.maximum(ta, tb), axis=1)
+        ok = t1 > t0
+        if not ok.any():
+            continue
+        t = t0[ok, None] + step * np.arange(n_s)[None]
+        pts = c + d[ok, None, :] * t[..., None]
+        idx = ((pts - lo) / grid.spacing).reshape(-1, 3).T
+        sig = map_coordinates(grid.sigma, idx, order=1, mode="constant", cval=0.0).reshape(t.shape)
+        sig = np.where(t <= t1[ok, None], sig, 0.0)
+        trans = np.exp(-np.cumsum(sig * step, axis=1))
+        opaque = trans[:, -1] < 0.1
+        k = np.argmax(trans < 0.5, axis=1)
+        found.append(sig[np.flatnonzero(opaque), k[opaque]].astype(np.float32))
+    vals = np.concatenate(found) if found else np.zeros(0, np.float32)
+    if len(vals) < 50:
+        return None
+    return float(np.median(vals))
 
 
 def marching_cubes(grid: DensityGrid, level: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:

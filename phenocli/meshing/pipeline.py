@@ -14,7 +14,7 @@ from phenocli.io.meshfolder import MeshArtefact
 from phenocli.log import get_logger
 from phenocli.meshing.bake import bake_texture, vertex_normals
 from phenocli.meshing.clean import decimate, keep_large_components, keep_visible
-from phenocli.meshing.extract import marching_cubes, sample_grid, surface_threshold
+from phenocli.meshing.extract import marching_cubes, sample_grid, surface_threshold, visible_surface_threshold
 from phenocli.meshing.field import RadianceField
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
@@ -29,7 +29,8 @@ class MeshSettings:
     resolution: int = 256
     """Grid nodes along the longest side of the region."""
     threshold: float | None = None
-    """σ (per metre) of the surface; None takes the physical default ``SURFACE_SIGMA``."""
+    """σ (per metre) of the surface; None: where the cameras see the surface (median-depth
+    density), or without cameras the physical default ``SURFACE_SIGMA``."""
     roi: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """Region (lower, upper corner) in the map frame; default the field's bounds."""
     min_component: float = 0.02
@@ -40,6 +41,8 @@ class MeshSettings:
     uv: UvMethod = "xatlas"
     texture_size: int = 2048
     ground_z: float | None = None
+    footprint: tuple[tuple[float, float], ...] | None = None
+    """The plant's box on the ground (polygon, map frame): components centred outside it go."""
 
 
 @dataclass
@@ -54,12 +57,17 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
     lo, hi = (np.asarray(s.roi[0], float), np.asarray(s.roi[1], float)) if s.roi else (f.bounds[0], f.bounds[1])
     grid = sample_grid(f, lo, hi, s.resolution)
     timings = dict(grid.timings)
-    level = s.threshold if s.threshold is not None else surface_threshold(grid)
+    level = s.threshold
+    if level is None and camera_centers is not None:
+        level = visible_surface_threshold(grid, camera_centers)
+    if level is None:
+        level = surface_threshold(grid)
     v, faces = marching_cubes(grid, level)
     timings.update(grid.timings)
     t0 = time.perf_counter()
     n0 = len(faces)
-    v, faces = keep_large_components(v, faces, s.min_component)
+    v, faces = keep_large_components(v, faces, s.min_component,
+                                     None if s.footprint is None else np.asarray(s.footprint, float))
     if s.visibility and camera_centers is not None and len(camera_centers):
         v, faces = keep_visible(v, faces, camera_centers)
     if len(faces) == 0:
@@ -87,15 +95,15 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
 
 
 def _region(instances: Any, plant: int | None, roi: tuple[float, ...] | None, margin: float,
-            ground_z: float | None) -> tuple[tuple[np.ndarray, np.ndarray] | None, float | None]:
+            ground_z: float | None) -> tuple[tuple[np.ndarray, np.ndarray] | None, float | None, Any]:
     """The region of interest and the ground under the plant, from --roi or the plant's box."""
     from phenocli.errors import InputError
 
     if roi is not None:
         v = np.asarray(roi, dtype=np.float64)
-        return (v[:3], v[3:]), ground_z
+        return (v[:3], v[3:]), ground_z, None
     if instances is None:
-        return None, ground_z
+        return None, ground_z, None
     from phenocli.io.instances import read_instances
 
     inst = read_instances(instances)
@@ -110,7 +118,7 @@ def _region(instances: Any, plant: int | None, roi: tuple[float, ...] | None, ma
     # start just above the ground so the ground plane the NeRF also learnt stays out
     lo = np.array([*corners.min(axis=0), g + 0.01])
     hi = np.array([*corners.max(axis=0), g + i.height * (1 + margin)])
-    return (lo, hi), g
+    return (lo, hi), g, i.corners_xy()
 
 
 def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float:
@@ -141,7 +149,7 @@ def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int |
     from phenocli.nerf.train import resolve_device
 
     field = NerfRadianceField(nerf, device=str(resolve_device(device)))
-    region, g = _region(instances, plant, roi, margin, ground_z)
+    region, g, footprint = _region(instances, plant, roi, margin, ground_z)
     if region is not None and map_path is not None and ground_z is None:
         g = _ground_from_map(map_path, region)
         region = (np.array([*region[0][:2], g + 0.01]), region[1])
@@ -150,8 +158,9 @@ def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int |
     s = MeshSettings(resolution=resolution, threshold=threshold,
                      roi=None if region is None else (tuple(region[0]), tuple(region[1])),  # type: ignore[arg-type]
                      min_component=min_component, visibility=visibility, max_faces=max_faces, uv=uv,
-                     texture_size=texture_size, ground_z=g)
-    res = extract_mesh(field, s, camera_centers(nerf) if visibility else None)
+                     texture_size=texture_size, ground_z=g,
+                     footprint=None if footprint is None else tuple(map(tuple, footprint)))
+    res = extract_mesh(field, s, camera_centers(nerf))
     res.artefact.traits["plant"] = plant
     res.artefact.traits["nerf"] = str(nerf)
     write_mesh_folder(out, res.artefact)
