@@ -44,8 +44,8 @@ sample-data: setup ## Regenerate sample_data/ (deterministic) with the recipes' 
 	done
 	du -sh $(SAMPLE)/*/
 
-demo: setup $(foreach s,$(SCENES),$(WORK)/$(s)/plan.json $(WORK)/$(s)/poses.done) ## Run the chain on the sample data into work/
-	@echo "demo outputs in $(WORK)/ (maps, instances, graphs, grids, plans, posed frames and their PNGs)"
+demo: setup $(foreach s,$(SCENES),$(WORK)/$(s)/plan.json $(WORK)/$(s)/scene/scene.json) ## Run the chain on the sample data into work/
+	@echo "demo outputs in $(WORK)/: maps, instances, graphs, grids, plans, posed frames, NeRFs, meshes, scenes"
 
 # site settings (robot size, camera radius, ...) live in recipes/<scene>.toml when the defaults do not fit
 site = $(if $(wildcard recipes/$*.toml),--config recipes/$*.toml)
@@ -73,6 +73,25 @@ $(WORK)/%/poses.done: $(SAMPLE)/%/phenotyping.bag $(WORK)/%/instances.json
 	$(PHENO) extract-frames $< -o $(WORK)/$*/plants --instances $(word 2,$^) --max-frames 60 $(site) -q
 	for p in $(WORK)/$*/plants/plant_*; do $(PHENO) pose $$p -q; done
 	touch $@
+
+# a NeRF and a mesh for each plant the robot circled (at least MIN_VIEWS frames), quick CPU preset
+MIN_VIEWS ?= 40
+NERF_PRESET ?= quick
+$(WORK)/%/meshes.done: $(WORK)/%/poses.done
+	rm -rf $(WORK)/$*/nerf $(WORK)/$*/mesh
+	for p in $(WORK)/$*/plants/plant_*; do \
+	  [ "$$(ls $$p/images | wc -l)" -ge $(MIN_VIEWS) ] || continue; \
+	  id=$${p##*/}; \
+	  $(PHENO) train-nerf $$p/transforms.json -o $(WORK)/$*/nerf/$$id --preset $(NERF_PRESET) -q; \
+	  $(PHENO) mesh $(WORK)/$*/nerf/$$id -o $(WORK)/$*/mesh/$$id --instances $(WORK)/$*/instances.json \
+	    --plant $${id#plant_} --map $(WORK)/$*/map.ply --resolution 192 --texture-size 1024 -q; \
+	  $(PHENO) eval mesh $(WORK)/$*/mesh/$$id --truth $(SAMPLE)/$* -o $(WORK)/$*/mesh/$$id.eval.json -q; \
+	done
+	touch $@
+
+$(WORK)/%/scene/scene.json: $(WORK)/%/meshes.done
+	$(PHENO) scene --map $(WORK)/$*/map.ply --instances $(WORK)/$*/instances.json \
+	  --meshes $(WORK)/$*/mesh --nerfs $(WORK)/$*/nerf -o $(WORK)/$*/scene -q
 
 test: setup ## Run the tests
 	$(BIN)/pytest -q
