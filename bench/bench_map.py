@@ -34,7 +34,7 @@ def main() -> None:
     rows = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        with open_bag(bag) as (reader, info):
+        with open_bag(bag) as (reader, _info):
             n = sum(1 for _ in iter_messages(reader, ["/lidar/points"], bag))
         t_read_only = time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -42,7 +42,8 @@ def test_map_settings_and_report_written(orchard_map: Path) -> None:
 
 
 def test_drift_moves_the_map_off_the_truth(tmp_path: Path) -> None:
-    args = ["--rows", "2", "--plants-per-row", "4", "--lidar-columns", "90", "--lidar-rate", "2", "--no-phenotyping", "-q"]
+    args = ["--rows", "2", "--plants-per-row", "4", "--lidar-columns", "90", "--lidar-rate", "2",
+            "--no-phenotyping", "-q"]
     run_pheno("synth", tmp_path / "d", "--drift", "0.02", *args, check=True)
     run_pheno("map", tmp_path / "d" / "survey.bag", "-o", tmp_path / "d.ply", "-q", check=True)
     d = _distance_to_truth(read_cloud(tmp_path / "d.ply").xyz, tmp_path / "d" / "truth")

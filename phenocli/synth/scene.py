@@ -175,7 +175,8 @@ def _box(sx: float, sy: float, z0: float, z1: float) -> tuple[F64, npt.NDArray[n
     import trimesh
 
     m = trimesh.creation.box(extents=[sx, sy, z1 - z0])
-    return np.asarray(m.vertices, dtype=np.float64) + np.array([0.0, 0.0, (z0 + z1) / 2]), np.asarray(m.faces, dtype=np.int32)
+    v = np.asarray(m.vertices, dtype=np.float64) + np.array([0.0, 0.0, (z0 + z1) / 2])
+    return v, np.asarray(m.faces, dtype=np.int32)
 
 
 def _blob(rng: np.random.Generator, radii: tuple[float, float, float], shape: str,
