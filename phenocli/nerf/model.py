@@ -66,10 +66,16 @@ class NerfModel:
         return np.stack(self.bound)
 
     def _points(self, points: npt.ArrayLike | Tensor) -> Tensor:
-        x = torch.as_tensor(points, dtype=torch.float32).to(self.device)
-        if x.ndim != 2 or x.shape[1] != 3:
-            raise InputError(f"points must be (n, 3), got {tuple(x.shape)}")
-        return self.box.to_unit(x)
+        if isinstance(points, Tensor):
+            x = points.to(self.device, torch.float32)
+            if x.ndim != 2 or x.shape[1] != 3:
+                raise InputError(f"points must be (n, 3), got {tuple(x.shape)}")
+            return self.box.to_unit(x)
+        # world coordinates may be UTM-sized: go to the unit cube in float64 first
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise InputError(f"points must be (n, 3), got {p.shape}")
+        return torch.from_numpy(((p - self.box.lo) / self.box.side).astype(np.float32)).to(self.device)
 
     @torch.no_grad()
     def density(self, points: npt.ArrayLike | Tensor, chunk: int = 2**18) -> npt.NDArray[np.float32]:
