@@ -7,24 +7,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, parse_box, start
 
 # model sizes settable from the command line (None: the preset's)
 _MODEL_OPTIONS = ("n_levels", "n_features", "log2_table", "max_res", "hidden", "color_hidden", "color_layers")
-
-
-def _box(text: str | None) -> tuple[float, float, float, float, float, float] | None:
-    if text is None:
-        return None
-    from phenocli.errors import InputError
-
-    try:
-        v = tuple(float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise InputError(f"--box needs six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {text!r}") from exc
-    if len(v) != 6 or any(v[k] >= v[k + 3] for k in range(3)):
-        raise InputError(f"--box needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {text!r}")
-    return v  # type: ignore[return-value]
 
 
 def train_nerf_command(
@@ -90,7 +76,8 @@ def train_nerf_command(
     settings = NerfSettings(
         preset=preset, steps=steps, minutes=minutes, batch_rays=batch_rays, lr=lr, lr_decay_steps=lr_decay_steps,
         occ_weight=occ_weight, occ_k=occ_k, march_steps=march_steps, early_stop=early_stop, grid_res=grid_res,
-        holdout=holdout, downscale=downscale, bound_scale=bound_scale, box=_box(box), background=background,
+        holdout=holdout, downscale=downscale, bound_scale=bound_scale, box=parse_box(box, "--box"),
+        background=background,
         checkpoint_every=checkpoint_every, seed=seed, device=device, threads=threads,
         model=FieldConfig(**given))
     trainer = Trainer(transforms, output, settings, user_model=set(given), resume=resume)
