@@ -39,26 +39,23 @@ def _root(
     """phenocli: from robot bags to plant maps, routes, NeRFs, meshes and traits."""
 
 
-def _register() -> None:
-    # Command modules import only typer at module level; heavy work is imported inside them.
-    from phenocli.cli import map_cmd, synth_cmd
+# One module per subcommand; each imports only typer at module level (heavy work is imported
+# inside the command), so `pheno --help` stays fast.
+COMMAND_MODULES = (
+    "synth_cmd", "map_cmd",  # foundation
+    "detect_cmd", "eval_detect_cmd", "graph_cmd",  # perception
+    "traverse_cmd", "plan_cmd",  # traversability and planning
+    "extract_frames_cmd", "pose_cmd", "eval_pose_cmd",  # frames and poses
+    "train_nerf_cmd",  # in-situ modelling
+    "mesh_cmd", "eval_mesh_cmd", "scene_cmd",  # meshes, traits, hierarchy map
+)
 
-    for mod in (map_cmd, synth_cmd):
-        mod.register(app, eval_app)
-    from phenocli.cli import detect_cmd, eval_detect_cmd, graph_cmd  # issue 3: perception
-    for mod3 in (detect_cmd, eval_detect_cmd, graph_cmd):
-        mod3.register(app, eval_app)
-    from phenocli.cli import plan_cmd, traverse_cmd  # issue 4: traversability and planning
-    for mod4 in (traverse_cmd, plan_cmd):
-        mod4.register(app, eval_app)
-    from phenocli.cli import eval_pose_cmd, extract_frames_cmd, pose_cmd  # issue 5: frames and poses
-    for mod5 in (extract_frames_cmd, pose_cmd, eval_pose_cmd):
-        mod5.register(app, eval_app)
-    from phenocli.cli import eval_mesh_cmd, mesh_cmd, scene_cmd  # issue 7: meshes, traits, hierarchy map
-    for mod7 in (eval_mesh_cmd, mesh_cmd, scene_cmd):
-        mod7.register(app, eval_app)
-    from phenocli.cli import train_nerf_cmd  # issue 6: NeRF
-    train_nerf_cmd.register(app, eval_app)
+
+def _register() -> None:
+    import importlib
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"phenocli.cli.{name}").register(app, eval_app)
 
 
 _register()
