@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["decimate", "keep_large_components", "keep_visible", "remove_unreferenced"]
+__all__ = ["clip_to_footprint", "decimate", "keep_large_components", "keep_visible", "remove_unreferenced"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -43,6 +43,17 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
     big = comp_area >= min_fraction * comp_area[ok].max()
     keep = (ok & big)[labels]
     return remove_unreferenced(v, f[keep])
+
+
+def clip_to_footprint(v: F64, f: I64, footprint: npt.NDArray[np.float64]) -> tuple[F64, I64]:
+    """Keep the faces whose centre lies inside the plant's footprint polygon (k, 2): where
+    canopies touch, the detector's split of the footprint is the plant's own share."""
+    from matplotlib.path import Path as MplPath
+
+    if len(f) == 0:
+        return v, f
+    inside = MplPath(footprint).contains_points(v[f][:, :, :2].mean(axis=1))
+    return remove_unreferenced(v, f[inside])
 
 
 def keep_visible(v: F64, f: I64, camera_centers: F64, max_cameras: int = 24) -> tuple[F64, I64]:

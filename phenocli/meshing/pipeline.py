@@ -13,7 +13,7 @@ from phenocli.errors import RunError
 from phenocli.io.meshfolder import MeshArtefact
 from phenocli.log import get_logger
 from phenocli.meshing.bake import bake_texture, vertex_normals
-from phenocli.meshing.clean import decimate, keep_large_components, keep_visible
+from phenocli.meshing.clean import clip_to_footprint, decimate, keep_large_components, keep_visible
 from phenocli.meshing.extract import marching_cubes, sample_grid, surface_threshold, visible_surface_threshold
 from phenocli.meshing.field import RadianceField
 from phenocli.meshing.traits import plant_traits
@@ -42,7 +42,8 @@ class MeshSettings:
     texture_size: int = 2048
     ground_z: float | None = None
     footprint: tuple[tuple[float, float], ...] | None = None
-    """The plant's box on the ground (polygon, map frame): components centred outside it go."""
+    """The plant's box on the ground (polygon, map frame): the mesh is clipped to it and components
+    centred outside it go (a neighbour's touching canopy, a post)."""
 
 
 @dataclass
@@ -66,6 +67,8 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
     timings.update(grid.timings)
     t0 = time.perf_counter()
     n0 = len(faces)
+    if s.footprint is not None:
+        v, faces = clip_to_footprint(v, faces, np.asarray(s.footprint, float))
     v, faces = keep_large_components(v, faces, s.min_component,
                                      None if s.footprint is None else np.asarray(s.footprint, float))
     if s.visibility and camera_centers is not None and len(camera_centers):
@@ -118,7 +121,8 @@ def _region(instances: Any, plant: int | None, roi: tuple[float, ...] | None, ma
     # start just above the ground so the ground plane the NeRF also learnt stays out
     lo = np.array([*corners.min(axis=0), g + 0.01])
     hi = np.array([*corners.max(axis=0), g + i.height * (1 + margin)])
-    return (lo, hi), g, i.corners_xy()
+    # the footprint a little larger than the detected box: the box is the extent of the points
+    return (lo, hi), g, i.corners_xy(margin=0.05)
 
 
 def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float:
