@@ -82,3 +82,12 @@ def parse_box(text: str | None, option: str) -> tuple[float, float, float, float
     if len(v) != 6 or any(v[k] >= v[k + 3] for k in range(3)):
         raise InputError(f"{option} needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {text!r}")
     return v  # type: ignore[return-value]
+
+
+def check_suffix(path: Path | None, what: str, *suffixes: str) -> None:
+    """Refuse an output path whose suffix is not one of ``suffixes`` (None passes)."""
+    if path is None or path.suffix.lower() in suffixes:
+        return
+    from phenocli.errors import InputError
+
+    raise InputError(f"{what} must end in {' or '.join(suffixes)}", path)

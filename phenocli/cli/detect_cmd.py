@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start, write_settings
 
 
 def _band(text: str | None) -> tuple[float, float] | None:
@@ -66,10 +66,8 @@ def detect_command(
     from phenocli.perception.ground import CSFParams
 
     log = get_logger("detect")
-    if output.suffix.lower() != ".json":
-        raise InputError("output must end in .json", output)
-    if preview is not None and preview.suffix.lower() != ".png":
-        raise InputError("preview must end in .png", preview)
+    check_suffix(output, "output", ".json")
+    check_suffix(preview, "preview", ".png")
     for name, v in (("cloth-resolution", cloth_resolution), ("terrain-resolution", terrain_resolution),
                     ("resolution", resolution), ("min-spacing", min_spacing)):
         if not v > 0:

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start
 
 
 def eval_detect_command(
@@ -33,8 +33,7 @@ def eval_detect_command(
 
     if radius is not None and not radius > 0:
         raise InputError(f"--radius must be positive, got {radius}")
-    if output is not None and output.suffix.lower() != ".json":
-        raise InputError("output must end in .json", output)
+    check_suffix(output, "output", ".json")
     det = read_instances(instances)
     tr = read_truth(truth)
     m = evaluate_detection(det, tr.plants, radius)

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start
 
 
 def eval_pose_command(
@@ -23,13 +23,11 @@ def eval_pose_command(
     Example: pheno eval pose plants/plant_0005/transforms.json --truth sample_data/orchard -o pose.json
     """
     start(ctx, verbose, quiet, seed)
-    from phenocli.errors import InputError
     from phenocli.evaluation.pose import evaluate_poses, write_metrics
     from phenocli.io.transforms import read_transforms
     from phenocli.io.truth import read_truth
 
-    if output is not None and output.suffix.lower() != ".json":
-        raise InputError("output must end in .json", output)
+    check_suffix(output, "output", ".json")
     m = evaluate_poses(read_transforms(transforms), read_truth(truth))
     if output is not None:
         write_metrics(output, m)

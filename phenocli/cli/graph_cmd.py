@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start, write_settings
 
 
 def graph_command(
@@ -38,10 +38,8 @@ def graph_command(
     from phenocli.io.instances import read_instances
     from phenocli.perception.graph import build_graph, render_graph
 
-    if output.suffix.lower() != ".json":
-        raise InputError("output must end in .json", output)
-    if preview is not None and preview.suffix.lower() != ".png":
-        raise InputError("preview must end in .png", preview)
+    check_suffix(output, "output", ".json")
+    check_suffix(preview, "preview", ".png")
     if row_tolerance is not None and not row_tolerance > 0:
         raise InputError(f"--row-tolerance must be positive, got {row_tolerance}")
     inst = read_instances(instances)

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, parse_box, start, write_settings
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, parse_box, start, write_settings
 
 
 def map_command(
@@ -34,14 +34,12 @@ def map_command(
     Example: pheno map survey.bag -o map.ply --voxel 0.05 --preview map.png
     """
     start(ctx, verbose, quiet, seed)
-    from phenocli.errors import InputError
     from phenocli.io.pointcloud import CLOUD_SUFFIXES, read_cloud, write_cloud
     from phenocli.log import get_logger
     from phenocli.mapping import MapSettings, clean_cloud, map_from_bag
 
     log = get_logger("map")
-    if output.suffix.lower() not in CLOUD_SUFFIXES:
-        raise InputError(f"output must end in one of {', '.join(CLOUD_SUFFIXES)}", output)
+    check_suffix(output, "output", *CLOUD_SUFFIXES)
     box = parse_box(crop, "--crop")
     extra = {}
     if source.suffix.lower() in CLOUD_SUFFIXES and source.is_file():

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start, write_settings
 
 
 def _targets(text: str | None) -> list[int] | None:
@@ -83,8 +83,7 @@ def plan_command(
     from phenocli.planning.preview import render_plan
 
     log = get_logger("plan")
-    if output.suffix.lower() != ".json":
-        raise InputError("output must end in .json", output)
+    check_suffix(output, "output", ".json")
     chosen = sum([targets is not None, all_, random is not None])
     if chosen > 1:
         raise InputError("give one of --targets, --all, --random")

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start, write_settings
 
 
 def traverse_command(
@@ -41,19 +41,15 @@ def traverse_command(
     Example: pheno traverse map.ply -o traverse.npz --obstacles obstacles.geojson --preview traverse.png
     """
     start(ctx, verbose, quiet, seed)
-    from phenocli.errors import InputError
     from phenocli.io.grid import write_grid
     from phenocli.io.pointcloud import read_cloud
     from phenocli.log import get_logger
     from phenocli.traverse import TraverseParams, compute_traverse, obstacle_polygons, write_obstacles_geojson
 
     log = get_logger("traverse")
-    if output.suffix.lower() != ".npz":
-        raise InputError("output must end in .npz", output)
-    if preview is not None and preview.suffix.lower() != ".png":
-        raise InputError("preview must end in .png", preview)
-    if obstacles is not None and obstacles.suffix.lower() not in (".geojson", ".json"):
-        raise InputError("obstacles must end in .geojson", obstacles)
+    check_suffix(output, "output", ".npz")
+    check_suffix(preview, "preview", ".png")
+    check_suffix(obstacles, "obstacles", ".geojson", ".json")
     params = TraverseParams(
         resolution=resolution, clearance=clearance, robot_height=robot_height, slope_cube=slope_cube,
         s_crit=math.radians(s_crit), step_crit=step_crit, alpha_s=alpha_s, alpha_step=alpha_step,
