@@ -17,7 +17,7 @@ from phenocli.io.artefact import check_schema, load_json, require, schema_tag
 from phenocli.io.atomic import write_json
 from phenocli.io.instances import Instance, InstanceSet
 
-__all__ = ["SCHEMA", "Truth", "read_truth", "truth_json_path", "write_truth"]
+__all__ = ["SCHEMA", "Truth", "load_scene_meshes", "read_truth", "truth_json_path", "write_truth"]
 
 KIND, VERSION = "truth", 1
 SCHEMA = schema_tag(KIND, VERSION)
@@ -86,9 +86,7 @@ def write_truth(path: str | Path, truth: Truth) -> None:
     data.update(truth.meta)
     data["terrain"] = truth.terrain
     data["rows"] = truth.rows
-    data["plants"] = [i.to_json() | {"score": 1.0} for i in truth.plants.instances]
-    for d in data["plants"]:
-        d.pop("score", None)
+    data["plants"] = [{k: v for k, v in i.to_json().items() if k != "score"} for i in truth.plants.instances]
     write_json(path, data)
 
 
