@@ -73,15 +73,10 @@ class PlanningGrid:
 
     # -- look-ups --------------------------------------------------------------------------------
     def cell(self, xy: npt.ArrayLike) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        ix = np.floor((p[:, 0] - self.origin[0]) / self.res).astype(np.intp)
-        iy = np.floor((p[:, 1] - self.origin[1]) / self.res).astype(np.intp)
-        return iy, ix
+        return self.grid.cell_of(xy)
 
     def inside(self, xy: npt.ArrayLike) -> npt.NDArray[np.bool_]:
-        iy, ix = self.cell(xy)
-        ny, nx = self.free.shape
-        return (iy >= 0) & (iy < ny) & (ix >= 0) & (ix < nx)
+        return self.grid.inside(xy)
 
     def distance(self, xy: npt.ArrayLike) -> F64:
         """(n,) distance to the nearest obstacle (m), bilinear; negative deep inside, -1 outside."""

@@ -82,6 +82,20 @@ def _image_size(image_dir: Path, names: list[str], k: Intrinsics | None) -> tupl
     return 1000, 1000
 
 
+def _database(pc: Any, work: Path, image_dir: Path, names: list[str], k: Intrinsics | None, fisheye: bool,
+              matching: str, threads: int) -> tuple[Path, dict[str, float]]:
+    """A fresh COLMAP database in ``work`` with features and matches (auto: exhaustive up to 40
+    images, sequential beyond); returns it and the time taken."""
+    work.mkdir(parents=True, exist_ok=True)
+    db = work / "database.db"
+    db.unlink(missing_ok=True)
+    if matching == "auto":
+        matching = "exhaustive" if len(names) <= 40 else "sequential"
+    t0 = time.perf_counter()
+    _features(pc, db, image_dir, names, k, fisheye, matching, threads)
+    return db, {"features_and_matching": time.perf_counter() - t0}
+
+
 def _features(pc: Any, db: Path, image_dir: Path, names: list[str], k: Intrinsics | None, fisheye: bool,
               matching: str, threads: int) -> None:
     reader = pc.ImageReaderOptions()
@@ -134,15 +148,7 @@ def run_sfm(image_dir: Path, names: list[str], work: Path, intrinsics: Intrinsic
     fixed; without them COLMAP estimates a SIMPLE_RADIAL camera. ``matching``: sequential
     (video-like frames in time order), exhaustive, or auto (exhaustive up to 40 images)."""
     pc = _pycolmap()
-    work.mkdir(parents=True, exist_ok=True)
-    db = work / "database.db"
-    db.unlink(missing_ok=True)
-    if matching == "auto":
-        matching = "exhaustive" if len(names) <= 40 else "sequential"
-    secs: dict[str, float] = {}
-    t0 = time.perf_counter()
-    _features(pc, db, image_dir, names, intrinsics, fisheye, matching, threads)
-    secs["features_and_matching"] = time.perf_counter() - t0
+    db, secs = _database(pc, work, image_dir, names, intrinsics, fisheye, matching, threads)
     opts = pc.IncrementalPipelineOptions()
     opts.num_threads = threads
     opts.random_seed = seed
@@ -194,14 +200,7 @@ def refine_with_known_poses(image_dir: Path, names: list[str], T_world_cam: dict
     A frame whose adjusted pose moves by more than ``max_change_deg`` / ``max_change_m``, or that
     sees fewer than ``min_points`` points, keeps its input pose."""
     pc = _pycolmap()
-    work.mkdir(parents=True, exist_ok=True)
-    db = work / "database.db"
-    db.unlink(missing_ok=True)
-    if matching == "auto":
-        matching = "exhaustive" if len(names) <= 40 else "sequential"
-    t0 = time.perf_counter()
-    _features(pc, db, image_dir, names, intrinsics, fisheye, matching, threads)
-    secs = {"features_and_matching": time.perf_counter() - t0}
+    db, secs = _database(pc, work, image_dir, names, intrinsics, fisheye, matching, threads)
     database = pc.Database.open(db)
     try:
         cams = database.read_all_cameras()
