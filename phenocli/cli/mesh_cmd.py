@@ -32,6 +32,8 @@ def mesh_command(
         help="σ per metre of the surface (default: the density where the cameras see it).")] = None,
     min_component: Annotated[float, typer.Option(help="Floaters: components below this area fraction.")] = 0.02,
     visibility: Annotated[bool, typer.Option(help="Drop faces no training camera sees.")] = True,
+    fill_unseen: Annotated[bool, typer.Option(help="Close space the cameras have in view but never see through "
+                                              "(inside a crown, under one seen from above) as matter.")] = True,
     max_faces: Annotated[int, typer.Option(help="Decimate to at most this many faces.")] = 150_000,
     uv: Annotated[Uv, typer.Option(help="UV unwrapping: lscm (libigl, as the paper) or xatlas.")] = Uv.lscm,
     texture_size: Annotated[int, typer.Option(help="Texture side in pixels.")] = 2048,
@@ -49,8 +51,8 @@ def mesh_command(
     res = mesh_nerf_folder(nerf, output, instances=instances, plant=plant, roi=parse_box(roi, "--roi"),
                            map_path=map_path,
                            ground_z=ground_z, margin=margin, resolution=resolution, threshold=threshold,
-                           min_component=min_component, visibility=visibility, max_faces=max_faces,
-                           uv=uv.value, texture_size=texture_size, device=device)
+                           min_component=min_component, visibility=visibility, fill_unseen=fill_unseen,
+                           max_faces=max_faces, uv=uv.value, texture_size=texture_size, device=device)
     write_settings(output, ctx, {"timings": res.timings})
     if not quiet:
         t = res.artefact.traits

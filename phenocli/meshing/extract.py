@@ -11,8 +11,8 @@ import numpy.typing as npt
 from phenocli.errors import RunError
 from phenocli.meshing.field import RadianceField
 
-__all__ = ["SURFACE_SIGMA", "DensityGrid", "auto_threshold", "marching_cubes", "sample_grid", "surface_threshold",
-           "visible_surface_threshold"]
+__all__ = ["SURFACE_SIGMA", "DensityGrid", "auto_threshold", "check_level", "marching_cubes", "sample_grid",
+           "surface_threshold", "visible_surface_threshold"]
 
 # The default surface: where a 2 cm layer of matter blocks 15 % of the light, σ = -ln(0.85) / 0.02 m.
 # A physical density (per metre), so it does not depend on the grid; a leaf layer is that opaque.
@@ -123,14 +123,19 @@ def visible_surface_threshold(grid: DensityGrid, camera_centers: npt.NDArray[np.
     return float(np.median(vals))
 
 
+def check_level(grid: DensityGrid, level: float) -> None:
+    """A clear error when the density never crosses ``level`` in the region."""
+    if not (grid.sigma.min() < level < grid.sigma.max()):
+        raise RunError(f"the density threshold {level:g} gives no surface "
+                       f"(density in the region spans {grid.sigma.min():.3g}..{grid.sigma.max():.3g})")
+
+
 def marching_cubes(grid: DensityGrid, level: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
     """Vertices (n, 3) in world coordinates and faces (m, 3), oriented outward."""
     from skimage.measure import marching_cubes as mc
 
     t0 = time.perf_counter()
-    if not (grid.sigma.min() < level < grid.sigma.max()):
-        raise RunError(f"the density threshold {level:g} gives no surface "
-                       f"(density in the region spans {grid.sigma.min():.3g}..{grid.sigma.max():.3g})")
+    check_level(grid, level)
     v, f, _n, _ = mc(grid.sigma, level=level, spacing=tuple(grid.spacing), allow_degenerate=False)
     grid.timings["marching_cubes"] = time.perf_counter() - t0
     # skimage orients faces towards increasing values (inside); flip to point outward

@@ -11,8 +11,9 @@ import numpy as np
 import numpy.typing as npt
 
 from phenocli.errors import InputError
+from phenocli.meshing.carve import Camera
 
-__all__ = ["NerfRadianceField", "camera_centers"]
+__all__ = ["NerfRadianceField", "camera_centers", "cameras"]
 
 
 class NerfRadianceField:
@@ -34,19 +35,29 @@ class NerfRadianceField:
         return np.asarray(self.model.color(xyz, view_dirs, chunk=self.chunk), dtype=np.float32)
 
 
-def camera_centers(folder: str | Path) -> npt.NDArray[np.float64]:
-    """Camera centres of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
+def cameras(folder: str | Path) -> list[Camera]:
+    """Poses and intrinsics of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
     from phenocli.io.transforms import read_transforms
 
     cfg = Path(folder) / "config.json"
     if not cfg.is_file():
-        return np.zeros((0, 3))
+        return []
     try:
         tpath = json.loads(cfg.read_text()).get("transforms")
         if not tpath:
-            return np.zeros((0, 3))
+            return []
         t = read_transforms(tpath, require_images=False)
     except (InputError, json.JSONDecodeError, OSError):
-        return np.zeros((0, 3))
-    return np.array([f.transform_matrix[:3, 3] for f in t.frames], dtype=np.float64).reshape(-1, 3)
+        return []
+    out = []
+    for f in t.frames:
+        try:
+            out.append(Camera(np.asarray(f.transform_matrix, np.float64), t.intrinsics_of(f)))
+        except InputError:
+            continue
+    return out
 
+
+def camera_centers(folder: str | Path) -> npt.NDArray[np.float64]:
+    """Camera centres of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
+    return np.array([c.c2w[:3, 3] for c in cameras(folder)], dtype=np.float64).reshape(-1, 3)

@@ -13,8 +13,15 @@ from phenocli.errors import RunError
 from phenocli.io.meshfolder import MeshArtefact
 from phenocli.log import get_logger
 from phenocli.meshing.bake import bake_texture, vertex_normals
+from phenocli.meshing.carve import Camera, fill_unseen
 from phenocli.meshing.clean import clip_to_footprint, decimate, keep_large_components, keep_visible
-from phenocli.meshing.extract import marching_cubes, sample_grid, surface_threshold, visible_surface_threshold
+from phenocli.meshing.extract import (
+    check_level,
+    marching_cubes,
+    sample_grid,
+    surface_threshold,
+    visible_surface_threshold,
+)
 from phenocli.meshing.field import RadianceField
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
@@ -37,6 +44,9 @@ class MeshSettings:
     """Components with less area than this fraction of the largest are floaters."""
     visibility: bool = True
     """Drop faces that no training camera sees."""
+    fill_unseen: bool = True
+    """Close space that the cameras have in view but never see through (inside a crown, under one
+    seen from above) as matter, where seen space encloses it: see :mod:`phenocli.meshing.carve`."""
     max_faces: int = 150_000
     uv: UvMethod = "xatlas"
     texture_size: int = 2048
@@ -53,16 +63,20 @@ class MeshResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def extract_mesh(f: RadianceField, s: MeshSettings,
-                 camera_centers: npt.NDArray[np.float64] | None = None) -> MeshResult:
+def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None = None) -> MeshResult:
     lo, hi = (np.asarray(s.roi[0], float), np.asarray(s.roi[1], float)) if s.roi else (f.bounds[0], f.bounds[1])
     grid = sample_grid(f, lo, hi, s.resolution)
     timings = dict(grid.timings)
+    camera_centers = np.array([c.c2w[:3, 3] for c in cameras or []], dtype=np.float64).reshape(-1, 3)
     level = s.threshold
-    if level is None and camera_centers is not None:
+    if level is None and len(camera_centers):
         level = visible_surface_threshold(grid, camera_centers)
     if level is None:
         level = surface_threshold(grid)
+    if s.fill_unseen and cameras:
+        check_level(grid, level)  # the NeRF's own density must reach the surface; the fill adds none where it does not
+        filled = fill_unseen(grid, cameras, level)
+        log.info(f"closed {100 * filled:.1f} % of the region as unseen matter")
     v, faces = marching_cubes(grid, level)
     timings.update(grid.timings)
     t0 = time.perf_counter()
@@ -71,7 +85,7 @@ def extract_mesh(f: RadianceField, s: MeshSettings,
         v, faces = clip_to_footprint(v, faces, np.asarray(s.footprint, float))
     v, faces = keep_large_components(v, faces, s.min_component,
                                      None if s.footprint is None else np.asarray(s.footprint, float))
-    if s.visibility and camera_centers is not None and len(camera_centers):
+    if s.visibility and len(camera_centers):
         v, faces = keep_visible(v, faces, camera_centers)
     if len(faces) == 0:
         raise RunError("every face was removed as a floater: nothing of the surface is seen by the cameras")
@@ -118,8 +132,29 @@ def _region(instances: Any, plant: int | None, roi: tuple[float, ...] | None, ma
     # start just above the ground so the ground plane the NeRF also learnt stays out
     lo = np.array([*corners.min(axis=0), g + 0.01])
     hi = np.array([*corners.max(axis=0), g + i.height * (1 + margin)])
-    # the footprint a little larger than the detected box: the box is the extent of the points
-    return (lo, hi), g, i.corners_xy(margin=0.05)
+    return (lo, hi), g, _footprint(instances, i)
+
+
+def _footprint(instances: Any, own: Any, grow: float = 0.05) -> npt.NDArray[np.float64]:
+    """The plant's share of the ground: its box a little larger (the box is the extent of the
+    points), less what lies in a neighbour's box and not in its own (where crowns touch, a
+    neighbour's leaves reach into the grown box)."""
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    from phenocli.io.instances import read_instances
+
+    box = Polygon(own.corners_xy())
+    fp = Polygon(own.corners_xy(margin=grow))
+    others = [Polygon(o.corners_xy()) for o in read_instances(instances).instances if o.id != own.id]
+    near = [o for o in others if o.intersects(fp)]
+    if near:
+        cut = fp.difference(unary_union(near).difference(box))
+        if cut.geom_type == "MultiPolygon":  # keep the part on the plant
+            cut = max(cut.geoms, key=lambda p: p.intersection(box).area)
+        if cut.geom_type == "Polygon" and not cut.is_empty:
+            fp = cut
+    return np.asarray(fp.exterior.coords, dtype=np.float64)[:-1]
 
 
 def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float:
@@ -149,11 +184,12 @@ def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float
 def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int | None = None,
                      roi: tuple[float, ...] | None = None, map_path: Any = None, ground_z: float | None = None,
                      margin: float = 0.15, resolution: int = 256, threshold: float | None = None,
-                     min_component: float = 0.02, visibility: bool = True, max_faces: int = 150_000,
+                     min_component: float = 0.02, visibility: bool = True, fill_unseen: bool = True,
+                     max_faces: int = 150_000,
                      uv: UvMethod = "lscm", texture_size: int = 2048, device: str = "auto") -> MeshResult:
     """``pheno mesh``: load the NeRF, extract, write the mesh folder."""
     from phenocli.io.meshfolder import write_mesh_folder
-    from phenocli.meshing.nerf_field import NerfRadianceField, camera_centers
+    from phenocli.meshing.nerf_field import NerfRadianceField, cameras
     from phenocli.nerf.train import resolve_device
 
     field = NerfRadianceField(nerf, device=str(resolve_device(device)))
@@ -167,10 +203,10 @@ def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int |
         log.warning("no --instances/--plant or --roi: meshing the NeRF's whole box, which may hold ground")
     s = MeshSettings(resolution=resolution, threshold=threshold,
                      roi=None if region is None else (tuple(region[0]), tuple(region[1])),  # type: ignore[arg-type]
-                     min_component=min_component, visibility=visibility, max_faces=max_faces, uv=uv,
-                     texture_size=texture_size, ground_z=g,
+                     min_component=min_component, visibility=visibility, fill_unseen=fill_unseen,
+                     max_faces=max_faces, uv=uv, texture_size=texture_size, ground_z=g,
                      footprint=None if footprint is None else tuple(map(tuple, footprint)))
-    res = extract_mesh(field, s, camera_centers(nerf))
+    res = extract_mesh(field, s, cameras(nerf))
     res.artefact.traits["plant"] = plant
     res.artefact.traits["nerf"] = str(nerf)
     write_mesh_folder(out, res.artefact)
