@@ -1,8 +1,10 @@
 """Benchmark of mesh extraction: a 256³ density grid and a 2048² texture.
 
 Prints the split between grid queries, marching cubes, clean-up, UV unwrapping and baking
-(medians of --repeats runs). The field is a trained NeRF folder when given (``--nerf DIR``),
-else an analytic tree-shaped field, so the meshing cost is measured on its own.
+(medians of --repeats runs). The field is a trained NeRF folder when given (``--nerf DIR``), with
+its training cameras as ``pheno mesh`` uses them (the surface threshold, closing unseen space,
+dropping faces no camera sees), else an analytic tree-shaped field, so the meshing cost is
+measured on its own.
 
     .venv/bin/python bench/bench_mesh.py [--nerf nerf/plant_3] [--uv lscm|xatlas] [--repeats 3]
 """
@@ -37,19 +39,25 @@ def main() -> None:
     from phenocli.meshing.pipeline import MeshSettings, extract_mesh
 
     f = _field(args.nerf)
+    cams = None
+    if args.nerf:
+        from phenocli.meshing.nerf_field import cameras
+
+        cams = cameras(args.nerf)
     runs: list[dict[str, float]] = []
     faces = 0
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        res = extract_mesh(f, MeshSettings(resolution=args.resolution, texture_size=args.texture, uv=args.uv))
+        res = extract_mesh(f, MeshSettings(resolution=args.resolution, texture_size=args.texture, uv=args.uv), cams)
         res.timings["total"] = time.perf_counter() - t0
         runs.append(res.timings)
         faces = len(res.artefact.faces)
-    keys = ["grid_query", "marching_cubes", "clean_decimate", "vertex_colors", "uv", "bake_raster",
+    keys = ["grid_query", "fill_unseen", "marching_cubes", "clean_decimate", "vertex_colors", "uv", "bake_raster",
             "bake_query", "bake_pad", "total"]
     med = {k: statistics.median(r.get(k, 0.0) for r in runs) for k in keys}
-    print(f"mesh extraction: {args.resolution}^3 grid, {args.texture}^2 texture, --uv {args.uv}, "
-          f"{'NeRF ' + args.nerf if args.nerf else 'analytic field'}, {faces} faces (median of {args.repeats})")
+    src = f"NeRF {args.nerf} ({len(cams or [])} cameras)" if args.nerf else "analytic field"
+    print(f"mesh extraction: {args.resolution}^3 grid, {args.texture}^2 texture, --uv {args.uv}, {src}, "
+          f"{faces} faces (median of {args.repeats})")
     print(f"{'stage':<20}{'seconds':>10}{'share':>8}")
     for k in keys:
         print(f"{k:<20}{med[k]:>10.2f}{med[k] / med['total']:>8.0%}")

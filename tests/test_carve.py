@@ -173,3 +173,18 @@ def test_footprint_gives_a_touching_neighbours_box_to_the_neighbour(tmp_path: Pa
     # a plant with no neighbour near keeps the grown box
     lone = Polygon(_footprint(path, read_instance(path, 3)))
     assert lone.area == pytest.approx(Polygon(read_instance(path, 3).corners_xy(margin=0.05)).area)
+
+
+def test_texture_is_asked_from_the_camera_that_faces_the_surface() -> None:
+    from phenocli.meshing.bake import view_directions
+
+    pts = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    normals = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # a crown's top, its side
+    cams = np.array([[3.0, 0.0, 1.0], [0.0, 0.5, 3.0], [-3.0, 0.0, 0.5]])
+    d = view_directions(pts, normals, cams)
+    # the top from the camera nearly above it, not straight down (no camera stood there)
+    np.testing.assert_allclose(d[0], (pts[0] - cams[1]) / np.linalg.norm(pts[0] - cams[1]))
+    np.testing.assert_allclose(d[1], (pts[1] - cams[0]) / np.linalg.norm(pts[1] - cams[0]))
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+    # without cameras: along the inward normal
+    np.testing.assert_allclose(view_directions(pts, normals, None), -normals)

@@ -188,6 +188,17 @@ def test_pheno_mesh_on_a_trained_nerf(tmp_path: Path) -> None:
     assert traits["height_m"] == pytest.approx(0.9, rel=0.1)
     assert 0.45 < traits["crown_diameter_m"] < 1.05
     assert traits["sigma_threshold"] > 0
+    # the texture against the photos, where the mesh covers them
+    import trimesh
+
+    trimesh.creation.icosphere(subdivisions=3, radius=0.45).apply_translation([0, 0, 0.25]).export(tmp_path / "t.ply")
+    proc = run_pheno("eval", "mesh", out, "--truth", tmp_path / "t.ply", "--views", data, "--render",
+                     tmp_path / "r.png", "-o", tmp_path / "e.json", "-q")
+    assert proc.returncode == 0, proc.stderr
+    ev = json.loads((tmp_path / "e.json").read_text())
+    assert ev["texture_views"] >= 10 and (tmp_path / "r.png").is_file()
+    print("texture PSNR", ev["texture_psnr_db"], "chamfer", ev["chamfer_m"])
+    assert ev["texture_psnr_db"] > 14.0  # 16 dB on this crude 32-pixel NeRF; a wrong texture gives under 10
     # bad input: no checkpoint, a threshold that gives nothing
     proc = run_pheno("mesh", tmp_path / "sphere", "-o", tmp_path / "m2")
     assert proc.returncode == 2 and "checkpoint" in proc.stderr and not (tmp_path / "m2").exists()

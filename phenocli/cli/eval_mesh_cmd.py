@@ -20,7 +20,8 @@ def eval_mesh_command(
     points: Annotated[int, typer.Option(help="Surface samples per mesh.")] = 200_000,
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="metrics JSON to write.")] = None,
     views: Annotated[Optional[Path], typer.Option(help="transforms.json of the plant: render the textured mesh "
-                                                  "from some of its cameras above the real images.")] = None,
+                                                  "from some of its cameras above the real images, and measure the "
+                                                  "texture's PSNR against them.")] = None,
     render: Annotated[Optional[Path], typer.Option(help="PNG for --views (default: beside the mesh).")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
@@ -37,7 +38,7 @@ def eval_mesh_command(
 
         mdir = mesh if mesh.is_dir() else mesh.parent
         png = render or mdir / "views_vs_truth.png"
-        compare_views(mdir, views, png)
+        result.update(compare_views(mdir, views, png))
         result["views_png"] = str(png)
     text = json.dumps(result, indent=2)
     if output is not None:

@@ -163,8 +163,11 @@ def render_textured(v: F64, f: npt.NDArray[np.int64], uv: F64, texture: npt.NDAr
     return img.reshape(h, w, 3)
 
 
-def compare_views(mesh_dir: Any, transforms: Any, out_png: Any, n_views: int = 3) -> None:
-    """A PNG with, for a few training cameras, the textured mesh's render above the real image."""
+def compare_views(mesh_dir: Any, transforms: Any, out_png: Any, n_views: int = 3,
+                  n_metric_views: int = 12) -> dict[str, Any]:
+    """A PNG with, for a few training cameras, the textured mesh's render above the real image;
+    returns the texture's PSNR against the photos over the pixels the mesh covers (median over
+    ``n_metric_views`` cameras; neighbours in front of the plant count against it)."""
     from pathlib import Path
 
     import cv2
@@ -176,18 +179,27 @@ def compare_views(mesh_dir: Any, transforms: Any, out_png: Any, n_views: int = 3
 
     m = trimesh.load(Path(mesh_dir) / "mesh.obj", process=False, force="mesh")
     tex = np.asarray(m.visual.material.image.convert("RGB"))
+    v, f, uv = np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.visual.uv)
     t = read_transforms(transforms)
-    pick = np.linspace(0, len(t.frames) - 1, min(n_views, len(t.frames))).astype(int)
-    cols = []
-    for k in pick:
+    show = set(np.linspace(0, len(t.frames) - 1, min(n_views, len(t.frames))).astype(int).tolist())
+    measure = set(np.linspace(0, len(t.frames) - 1, min(n_metric_views, len(t.frames))).astype(int).tolist())
+    cols, psnr = [], []
+    for k in sorted(show | measure):
         fr = t.frames[k]
         K = t.intrinsics_of(fr)
         raw = cv2.imread(str(fr.image))
         if raw is None:
             raise InputError("cannot read image", fr.image)
         truth = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
-        render = render_textured(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.visual.uv), tex,
-                                 fr.transform_matrix, K)
-        cols.append(np.vstack([render, truth]))
+        # a background no texel has, to tell the mesh's pixels
+        render = render_textured(v, f, uv, tex, fr.transform_matrix, K, background=(255, 0, 255))
+        hit = ~np.all(render == (255, 0, 255), axis=-1)
+        if k in measure and hit.sum() >= 20 and truth.shape == render.shape:
+            mse = float(np.mean((render[hit].astype(float) - truth[hit]) ** 2)) / 255.0**2
+            psnr.append(-10 * np.log10(max(mse, 1e-10)))
+        if k in show:
+            render[~hit] = 255
+            cols.append(np.vstack([render, truth]))
     with atomic_path(out_png, suffix=".png") as tmp:
         cv2.imwrite(str(tmp), cv2.cvtColor(np.hstack(cols), cv2.COLOR_RGB2BGR))
+    return {"texture_psnr_db": float(np.median(psnr)) if psnr else None, "texture_views": len(psnr)}

@@ -11,7 +11,7 @@ import numpy.typing as npt
 
 from phenocli.meshing.field import RadianceField
 
-__all__ = ["bake_texture", "pad_charts", "vertex_normals"]
+__all__ = ["bake_texture", "pad_charts", "vertex_normals", "view_directions"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -39,9 +39,29 @@ def pad_charts(tex: npt.NDArray[np.uint8], filled: npt.NDArray[np.bool_], pixels
     return out
 
 
+def view_directions(pts: F64, normals: F64, camera_centers: F64 | None) -> F64:
+    """The direction to look at each surface point from: from the training camera that faces it
+    most squarely (largest cosine between the normal and the way to the camera), else along the
+    inward normal. The NeRF's colour depends on the view; asked from where no camera stood (the
+    top of a crown, straight down) it extrapolates and comes out wrong."""
+    if camera_centers is None or len(camera_centers) == 0:
+        return -normals
+    out = np.empty_like(pts)
+    for s in range(0, len(pts), 1 << 16):
+        p, n = pts[s:s + (1 << 16)], normals[s:s + (1 << 16)]
+        to_cam = camera_centers[None, :, :] - p[:, None, :]
+        to_cam /= np.linalg.norm(to_cam, axis=2, keepdims=True) + 1e-30
+        best = np.argmax(np.einsum("pcd,pd->pc", to_cam, n), axis=1)
+        out[s:s + len(p)] = -to_cam[np.arange(len(p)), best]
+    return out
+
+
 def bake_texture(field: RadianceField, v: F64, f: I64, uv: F64, size: int = 2048, chunk: int = 1 << 18,
-                 timings: dict[str, float] | None = None) -> npt.NDArray[np.uint8]:
-    """(size, size, 3) uint8 texture; row 0 is the top (v = 1), as image files store it."""
+                 timings: dict[str, float] | None = None,
+                 camera_centers: F64 | None = None) -> npt.NDArray[np.uint8]:
+    """(size, size, 3) uint8 texture; row 0 is the top (v = 1), as image files store it. Each
+    texel is the NeRF's colour at its surface point, seen from ``camera_centers``'s best view of
+    it (:func:`view_directions`)."""
     import open3d as o3d
 
     t0 = time.perf_counter()
@@ -68,8 +88,8 @@ def bake_texture(field: RadianceField, v: F64, f: I64, uv: F64, size: int = 2048
     rgb = np.zeros((size * size, 3), np.float32)
     for s in range(0, len(idx), chunk):
         sl = slice(s, s + chunk)
-        # look at the surface from just outside it, along the inward normal
-        rgb[idx[sl]] = field.color(pts[sl] + 0.002 * nrm[sl], -nrm[sl])
+        # look at the surface from just outside it
+        rgb[idx[sl]] = field.color(pts[sl] + 0.002 * nrm[sl], view_directions(pts[sl], nrm[sl], camera_centers))
     t2 = time.perf_counter()
     tex = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3)
     tex = pad_charts(tex, hit.reshape(size, size))

@@ -49,9 +49,11 @@ def _scaled(K: Intrinsics, max_side: int) -> tuple[float, float, float, float, i
     return K.fl_x * sx, K.fl_y * sy, K.cx * sx, K.cy * sy, w, h
 
 
-def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, chunk: int = 1 << 21) -> tuple[F64, tuple[float, ...]]:
+def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, step: float,
+               chunk: int = 1 << 21) -> tuple[F64, tuple[float, ...]]:
     """Distance along each pixel's ray (pinhole, a ``max_side``-pixel image) to where transmittance
-    through the grid falls to 0.5; inf where the ray leaves the region (or misses it) still clear."""
+    through the grid falls to 0.5, interpolated between samples ``step`` apart; inf where the ray
+    leaves the region (or misses it) still clear."""
     from scipy.ndimage import map_coordinates
 
     fx, fy, cx, cy, w, h = _scaled(cam.K, max_side)
@@ -69,10 +71,10 @@ def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, chunk: int = 1 << 
     hit = np.flatnonzero(t1 > t0)
     if len(hit) == 0:
         return depth.reshape(h, w), (fx, fy, cx, cy, w, h)
-    step = float(grid.spacing.min())
     n_s = int(np.ceil(float((t1[hit] - t0[hit]).max()) / step)) + 1
     rays_per_chunk = max(1, chunk // n_s)
     ks = np.arange(n_s)
+    half = np.log(2.0)  # optical depth where transmittance is 0.5
     for i in range(0, len(hit), rays_per_chunk):
         r = hit[i:i + rays_per_chunk]
         t = t0[r, None] + step * ks[None]
@@ -80,10 +82,13 @@ def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, chunk: int = 1 << 
         idx = ((pts - lo) / grid.spacing).reshape(-1, 3).T
         sig = map_coordinates(grid.sigma, idx, order=1, mode="constant", cval=0.0).reshape(t.shape)
         sig = np.where(t <= t1[r, None], sig, 0.0)
-        opaque = np.cumsum(sig * step, axis=1) > np.log(2.0)  # transmittance below 0.5
-        first = np.argmax(opaque, axis=1)
-        got = opaque[np.arange(len(r)), first]
-        depth[r[got]] = t[got, first[got]]
+        tau = np.cumsum(sig * step, axis=1)
+        first = np.argmax(tau > half, axis=1)
+        rows = np.arange(len(r))
+        got = tau[rows, first] > half
+        prev = np.where(first > 0, tau[rows, np.maximum(first - 1, 0)], 0.0)
+        frac = (half - prev) / np.maximum(tau[rows, first] - prev, 1e-12)
+        depth[r[got]] = (t[rows, first] - step * (1.0 - frac))[got]
     return depth.reshape(h, w), (fx, fy, cx, cy, w, h)
 
 
@@ -104,7 +109,7 @@ def _surrounding_table(sectors: int = _SECTORS) -> npt.NDArray[np.bool_]:
     return (bits.sum(axis=1) > 0) & (np.minimum(best, sectors) < sectors // 2)
 
 
-def unseen_mask(grid: DensityGrid, cameras: list[Camera], factor: int = 2, max_cameras: int = 32,
+def unseen_mask(grid: DensityGrid, cameras: list[Camera], factor: int = 2, max_cameras: int = 24,
                 depth_side: int = 128, margin_nodes: float = 1.5) -> tuple[npt.NDArray[np.bool_], float]:
     """Unseen space that the cameras surround, on a grid ``factor`` times coarser than ``grid`` (see the module
     docstring), and that grid's node spacing."""
@@ -119,7 +124,8 @@ def unseen_mask(grid: DensityGrid, cameras: list[Camera], factor: int = 2, max_c
     pick = np.linspace(0, len(cameras) - 1, min(max_cameras, len(cameras))).astype(int) if cameras else ()
     for k in pick:
         cam = cameras[k]
-        depth, (fx, fy, cx, cy, w, h) = _depth_map(grid, cam, depth_side)
+        # march at the fine grid's spacing: a coarser step can pass through a leaf without seeing it
+        depth, (fx, fy, cx, cy, w, h) = _depth_map(grid, cam, depth_side, float(grid.spacing.min()))
         c = cam.c2w[:3, 3]
         q = (P - c) @ cam.c2w[:3, :3]  # camera frame (OpenGL)
         z = -q[:, 2]

@@ -12,7 +12,7 @@ import numpy.typing as npt
 from phenocli.errors import RunError
 from phenocli.io.meshfolder import MeshArtefact
 from phenocli.log import get_logger
-from phenocli.meshing.bake import bake_texture, vertex_normals
+from phenocli.meshing.bake import bake_texture, vertex_normals, view_directions
 from phenocli.meshing.carve import Camera, fill_unseen
 from phenocli.meshing.clean import clip_to_footprint, decimate, keep_large_components, keep_visible
 from phenocli.meshing.extract import (
@@ -94,12 +94,12 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
     log.info(f"marching cubes at σ={level:.3g}: {n0} faces -> {len(faces)} after clean-up")
     t0 = time.perf_counter()
     vn = vertex_normals(v, faces)
-    vcol = f.color(v + 0.002 * vn, -vn)
+    vcol = f.color(v + 0.002 * vn, view_directions(v, vn, camera_centers))
     timings["vertex_colors"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     v2, f2, uv = unwrap(v, faces, s.uv, s.texture_size)
     timings["uv"] = time.perf_counter() - t0
-    tex = bake_texture(f, v2, f2, uv, s.texture_size, timings=timings)
+    tex = bake_texture(f, v2, f2, uv, s.texture_size, timings=timings, camera_centers=camera_centers)
     # vertex colours follow the seam-split vertices of the UV mesh
     from scipy.spatial import cKDTree
 
