@@ -113,6 +113,18 @@ def test_eval_mesh_against_itself_and_cli(tree_mesh, tmp_path: Path) -> None:  #
     write_mesh_folder(out, res.artefact)
     m = evaluate_mesh_files(out, out / "mesh.obj", None, 0.005, 20000)
     assert m["chamfer_m"] < 0.003 and m["fscore"] > 0.95
+    w = m["crown_widths_on_truth_axes"]
+    assert abs(w["along_rel_error"]) < 1e-9 and abs(w["across_rel_error"]) < 1e-9
+    # the tree's crown is 1.2 x 0.9 m (its mesh a few per cent more): along its long axis, across it
+    assert w["along_truth_m"] == pytest.approx(1.2, rel=0.05) and w["across_truth_m"] == pytest.approx(0.9, rel=0.05)
+    # a crown 10 % wider across, against the tree: the width across says so, whatever axis its own
+    # largest extent takes
+    v = res.artefact.vertices.copy()
+    v[:, 1] *= 1.1
+    from phenocli.evaluation.mesh import crown_widths_on_axes
+
+    w2 = crown_widths_on_axes(v, res.artefact.vertices)
+    assert w2["across_rel_error"] == pytest.approx(0.1, abs=0.01) and abs(w2["along_rel_error"]) < 0.01
     proc = run_pheno("eval", "mesh", out, "--truth", tmp_path / "none.ply")
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "no such mesh" in proc.stderr
 

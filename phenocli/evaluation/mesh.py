@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["chamfer_fscore", "compare_views", "evaluate_mesh_files", "point_to_mesh", "render_textured",
-           "sample_surface", "trait_errors"]
+__all__ = ["chamfer_fscore", "compare_views", "crown_widths_on_axes", "evaluate_mesh_files", "point_to_mesh",
+           "render_textured", "sample_surface", "trait_errors"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -129,6 +129,28 @@ def evaluate_mesh_files(mesh: Any, truth: Any, plant: int | None, threshold: flo
     out["traits"] = {k: pred_traits.get(k) for k in truth_traits}
     out["truth_traits"] = truth_traits
     out["trait_errors"] = trait_errors(pred_traits, truth_traits)
+    out["crown_widths_on_truth_axes"] = crown_widths_on_axes(v, tv)
+    return out
+
+
+def crown_widths_on_axes(pred: F64, truth: F64) -> dict[str, float]:
+    """Both crowns' horizontal widths along the truth's largest-extent axis and across it.
+
+    The perpendicular crown diameter is measured across each mesh's own largest axis; on a nearly
+    round crown that axis can swing by up to 90 degrees with a few millimetres of surface, and the
+    two diameters then measure different directions. On the same axes they compare like with like."""
+    from scipy.spatial import ConvexHull
+
+    h = truth[ConvexHull(truth[:, :2]).vertices, :2]
+    d = np.linalg.norm(h[:, None] - h[None], axis=2)
+    i, j = np.unravel_index(np.argmax(d), d.shape)
+    along = (h[j] - h[i]) / max(float(d[i, j]), 1e-12)
+    across = np.array([-along[1], along[0]])
+    out: dict[str, float] = {}
+    for name, a in (("along", along), ("across", across)):
+        wp, wt = float(np.ptp(pred[:, :2] @ a)), float(np.ptp(truth[:, :2] @ a))
+        out[f"{name}_m"], out[f"{name}_truth_m"] = wp, wt
+        out[f"{name}_rel_error"] = wp / max(wt, 1e-12) - 1.0
     return out
 
 
