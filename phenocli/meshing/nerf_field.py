@@ -1,5 +1,6 @@
 """A trained NeRF folder as a :class:`~phenocli.meshing.field.RadianceField`, plus what the
-folder knows of its cameras (for the visibility clean-up)."""
+folder knows of its cameras (for the surface threshold, closing unseen space, the visibility
+clean-up and the texture's view directions)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy.typing as npt
 from phenocli.errors import InputError
 from phenocli.meshing.carve import Camera
 
-__all__ = ["NerfRadianceField", "camera_centers", "cameras"]
+__all__ = ["NerfRadianceField", "cameras"]
 
 
 class NerfRadianceField:
@@ -57,7 +58,3 @@ def cameras(folder: str | Path) -> list[Camera]:
             continue
     return out
 
-
-def camera_centers(folder: str | Path) -> npt.NDArray[np.float64]:
-    """Camera centres of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
-    return np.array([c.c2w[:3, 3] for c in cameras(folder)], dtype=np.float64).reshape(-1, 3)

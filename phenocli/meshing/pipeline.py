@@ -46,7 +46,7 @@ class MeshSettings:
     """Drop faces that no training camera sees."""
     fill_unseen: bool = True
     """Close space that the cameras have in view but never see through (inside a crown, under one
-    seen from above) as matter, where seen space encloses it: see :mod:`phenocli.meshing.carve`."""
+    seen from above) as matter, where the cameras surround it: see :mod:`phenocli.meshing.carve`."""
     max_faces: int = 150_000
     uv: UvMethod = "xatlas"
     texture_size: int = 2048
