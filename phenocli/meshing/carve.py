@@ -49,11 +49,11 @@ def _scaled(K: Intrinsics, max_side: int) -> tuple[float, float, float, float, i
     return K.fl_x * sx, K.fl_y * sy, K.cx * sx, K.cy * sy, w, h
 
 
-def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, step: float,
+def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, step: float, need: npt.NDArray[np.bool_] | None = None,
                chunk: int = 1 << 21) -> tuple[F64, tuple[float, ...]]:
     """Distance along each pixel's ray (pinhole, a ``max_side``-pixel image) to where transmittance
     through the grid falls to 0.5, interpolated between samples ``step`` apart; inf where the ray
-    leaves the region (or misses it) still clear."""
+    leaves the region (or misses it) still clear, and where ``need`` (h, w) is False (not marched)."""
     from scipy.ndimage import map_coordinates
 
     fx, fy, cx, cy, w, h = _scaled(cam.K, max_side)
@@ -68,7 +68,7 @@ def _depth_map(grid: DensityGrid, cam: Camera, max_side: int, step: float,
     t0 = np.nanmax(np.minimum(ta, tb), axis=1).clip(min=0)
     t1 = np.nanmin(np.maximum(ta, tb), axis=1)
     depth = np.full(len(d), np.inf)
-    hit = np.flatnonzero(t1 > t0)
+    hit = np.flatnonzero((t1 > t0) & (True if need is None else need.ravel()))
     if len(hit) == 0:
         return depth.reshape(h, w), (fx, fy, cx, cy, w, h)
     n_s = int(np.ceil(float((t1[hit] - t0[hit]).max()) / step)) + 1
@@ -122,25 +122,31 @@ def unseen_mask(grid: DensityGrid, cameras: list[Camera], factor: int = 2, max_c
     seen = np.zeros(len(P), bool)
     margin = margin_nodes * step
     pick = np.linspace(0, len(cameras) - 1, min(max_cameras, len(cameras))).astype(int) if cameras else ()
+    todo = np.arange(len(P))  # nodes no camera has seen yet: a seen node stays empty whatever the others see
     for k in pick:
         cam = cameras[k]
-        # march at the fine grid's spacing: a coarser step can pass through a leaf without seeing it
-        depth, (fx, fy, cx, cy, w, h) = _depth_map(grid, cam, depth_side, float(grid.spacing.min()))
+        fx, fy, cx, cy, w, h = _scaled(cam.K, depth_side)
         c = cam.c2w[:3, 3]
-        q = (P - c) @ cam.c2w[:3, :3]  # camera frame (OpenGL)
+        q = (P[todo] - c) @ cam.c2w[:3, :3]  # camera frame (OpenGL)
         z = -q[:, 2]
-        front = z > 1e-3
         with np.errstate(divide="ignore", invalid="ignore"):
             px = np.floor(fx * q[:, 0] / z + cx)
             py = np.floor(-fy * q[:, 1] / z + cy)
-        ok = front & (px >= 0) & (px < w) & (py >= 0) & (py < h)
-        i = np.flatnonzero(ok)
+        ok = (z > 1e-3) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        i = todo[ok]
+        xi, yi = px[ok].astype(int), py[ok].astype(int)
+        need = np.zeros((h, w), bool)
+        need[yi, xi] = True
+        # march at the fine grid's spacing: a coarser step can pass through a leaf without seeing it;
+        # only the pixels that nodes still unseen fall in
+        depth, _ = _depth_map(grid, cam, depth_side, float(grid.spacing.min()), need)
         rel = c - P[i]
         dist = np.linalg.norm(rel, axis=1)
         az = np.arctan2(rel[:, 1], rel[:, 0])
         sec = np.floor((az + np.pi) / (2 * np.pi) * _SECTORS).astype(np.int32) % _SECTORS
         sectors[i] |= np.left_shift(1, sec)
-        seen[i[dist < depth[py[i].astype(int), px[i].astype(int)] - margin]] = True
+        seen[i[dist < depth[yi, xi] - margin]] = True
+        todo = todo[~seen[todo]]
     surrounded = _surrounding_table()[sectors]
     return (surrounded & ~seen).reshape(n), step
 
