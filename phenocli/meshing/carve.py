@@ -152,8 +152,9 @@ def unseen_mask(grid: DensityGrid, cameras: list[Camera], factor: int = 2, max_c
 
 
 def fill_unseen(grid: DensityGrid, cameras: list[Camera], level: float, **kw: float) -> float:
-    """Raise σ in ``grid`` (in place) to above ``level`` through enclosed unseen space, so marching
-    cubes closes the surface there. Returns the filled fraction of the region's volume."""
+    """Raise σ in ``grid`` (in place) to above ``level`` through the unseen space the cameras
+    surround (:func:`unseen_mask`), so marching cubes closes the surface there. Returns the filled
+    fraction of the region's volume."""
     from scipy.ndimage import map_coordinates
 
     t0 = time.perf_counter()
@@ -162,10 +163,11 @@ def fill_unseen(grid: DensityGrid, cameras: list[Camera], level: float, **kw: fl
         nx, ny, nz = grid.sigma.shape
         # full-grid nodes in coarse-grid units, trilinear: the filled boundary is smooth, not blocky
         scale = grid.spacing / step
+        m = mask.astype(np.float32)
         for i in range(nx):
             yy, zz = np.meshgrid(np.arange(ny) * scale[1], np.arange(nz) * scale[2], indexing="ij")
             idx = np.stack([np.full(yy.shape, i * scale[0]), yy, zz])
-            u = map_coordinates(mask.astype(np.float32), idx, order=1, mode="nearest")
+            u = map_coordinates(m, idx, order=1, mode="nearest")
             np.maximum(grid.sigma[i], (2.0 * level * u).astype(np.float32), out=grid.sigma[i])
     grid.timings["fill_unseen"] = time.perf_counter() - t0
     return float(mask.mean())
