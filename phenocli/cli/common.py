@@ -13,7 +13,7 @@ from phenocli import __version__
 from phenocli.io.atomic import write_json
 from phenocli.log import configure
 
-__all__ = ["Config", "Quiet", "Seed", "Verbose", "start", "write_settings"]
+__all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "start", "write_settings"]
 
 Verbose = Annotated[
     int, typer.Option("--verbose", "-v", count=True, help="More output (-vv for debug, tracebacks).")
@@ -91,3 +91,82 @@ def check_suffix(path: Path | None, what: str, *suffixes: str) -> None:
     from phenocli.errors import InputError
 
     raise InputError(f"{what} must end in {' or '.join(suffixes)}", path)
+
+
+def _config_tables(config: Path, path: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(top-level scalar keys, the command's own table) of a ``--config`` TOML file."""
+    import tomllib
+
+    from phenocli.errors import InputError
+
+    try:
+        data = tomllib.loads(config.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise InputError("no such config file", config) from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"malformed TOML: {exc}", config) from exc
+    top = {k.replace("-", "_"): v for k, v in data.items() if not isinstance(v, dict)}
+    table: Any = data
+    for name in path:
+        table = table.get(name, {}) if isinstance(table, dict) else {}
+    own = {k.replace("-", "_"): v for k, v in table.items() if not isinstance(v, dict)} if table is not data else {}
+    return top, own
+
+
+def _coerce(value: Any, default: Any, name: str, where: str) -> Any:
+    from phenocli.errors import InputError
+
+    if isinstance(default, bool) or default is None:
+        return value
+    if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(default, tuple) and isinstance(value, list):
+        return tuple(value)
+    if isinstance(default, (int, float, str)) and not isinstance(value, type(default)):
+        raise InputError(f"{where}: {name} must be {type(default).__name__}, got {value!r}")
+    return value
+
+
+def build_params(cls: type[Any], ctx: typer.Context, config: Path | None, **cli: Any) -> Any:
+    """The command's parameter dataclass: its defaults, then the fields named in ``--config``
+    (top-level keys, then the table named after the command, e.g. ``[detect]``), then the
+    command-line values in ``cli`` that were given (None means not given).
+
+    The dataclass is the one home of each default, its check (``__post_init__``) and its help;
+    the command line carries only the options users change every day. A key of the command's
+    table that is neither a field nor an option of the command is refused, naming the fields.
+    """
+    import dataclasses
+
+    from phenocli.errors import InputError
+
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    base = cls()
+    values: dict[str, Any] = {}
+    if config is not None:
+        path = [c.info_name for c in _ctx_chain(ctx)]
+        top, own = _config_tables(config, path)
+        where = f"{config} [{'.'.join(path)}]"
+        unknown = sorted(k for k in own if k not in fields and k not in ctx.params)
+        if unknown:
+            raise InputError(f"{where}: unknown setting(s) {', '.join(unknown)}; "
+                             f"settings of this command: {', '.join(sorted(fields))}")
+        for src in (top, own):
+            for k, v in src.items():
+                if k in fields:
+                    values[k] = _coerce(v, getattr(base, k), k, where)
+    values.update({k: v for k, v in cli.items() if v is not None})
+    bad = sorted(set(values) - set(fields))
+    if bad:  # pragma: no cover - a programming error in a command module
+        raise TypeError(f"{cls.__name__} has no field(s) {bad}")
+    return dataclasses.replace(base, **values)
+
+
+def _ctx_chain(ctx: typer.Context) -> list[Any]:
+    """The subcommand contexts from below the root down to ``ctx`` (e.g. eval, detect)."""
+    chain = []
+    c: Any = ctx
+    while c is not None and c.parent is not None:
+        chain.append(c)
+        c = c.parent
+    return chain[::-1]
