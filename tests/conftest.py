@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -14,12 +18,32 @@ SAMPLE = ROOT / "sample_data"
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
-def run_pheno(*args: str, check: bool = False) -> subprocess.CompletedProcess[str]:
-    """Run the CLI as a user would, in a subprocess."""
-    proc = subprocess.run([sys.executable, "-m", "phenocli.cli.main", *map(str, args)],
-                          capture_output=True, text=True, cwd=ROOT)
+def run_pheno(*args: str | Path, check: bool = False,
+              subprocess_: bool = False) -> subprocess.CompletedProcess[str]:
+    """Run the CLI as a user would: in-process through ``phenocli.cli.main.main`` (the same
+    argument parsing, error lines and exit codes, without a Python start-up per call), or in a
+    subprocess with ``subprocess_=True`` (or ``PHENO_TEST_SUBPROCESS=1``) for the end-to-end
+    smoke tests that must see the real process."""
+    argv = [str(a) for a in args]
+    if subprocess_ or os.environ.get("PHENO_TEST_SUBPROCESS") == "1":
+        proc = subprocess.run([sys.executable, "-m", "phenocli.cli.main", *argv],
+                              capture_output=True, text=True, cwd=ROOT)
+    else:
+        from phenocli.cli.main import main
+
+        out, err = io.StringIO(), io.StringIO()
+        cwd = os.getcwd()
+        os.chdir(ROOT)
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                rc = main(argv)
+        finally:
+            os.chdir(cwd)
+            logging.getLogger("phenocli").handlers.clear()
+        proc = subprocess.CompletedProcess([sys.executable, "-m", "phenocli.cli.main", *argv], rc,
+                                           out.getvalue(), err.getvalue())
     if check and proc.returncode != 0:
-        raise AssertionError(f"pheno {' '.join(map(str, args))} failed:\n{proc.stderr}")
+        raise AssertionError(f"pheno {' '.join(argv)} failed:\n{proc.stderr}")
     return proc
 
 

@@ -34,7 +34,9 @@ def test_help_has_an_example(cmd: str) -> None:
 
 
 def test_version_and_unknown_option() -> None:
-    assert run_pheno("--version").stdout.startswith("pheno ")
+    # one real process: the entry point, the error line and the exit code as a shell sees them
+    assert run_pheno("--version", subprocess_=True).stdout.startswith("pheno ")
+    _assert_input_error(run_pheno("map", "x.bag", "-o", "y.ply", "--bogus", subprocess_=True), "--bogus")
     _assert_input_error(run_pheno("map", "x.bag", "-o", "y.ply", "--bogus"), "--bogus")
 
 
