@@ -13,7 +13,7 @@ from phenocli import __version__
 from phenocli.io.atomic import write_json
 from phenocli.log import configure
 
-__all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "start", "write_settings"]
+__all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "config_table", "start", "write_settings"]
 
 Verbose = Annotated[
     int, typer.Option("--verbose", "-v", count=True, help="More output (-vv for debug, tracebacks).")
@@ -109,8 +109,15 @@ def _config_tables(config: Path, path: list[str]) -> tuple[dict[str, Any], dict[
     table: Any = data
     for name in path:
         table = table.get(name, {}) if isinstance(table, dict) else {}
-    own = {k.replace("-", "_"): v for k, v in table.items() if not isinstance(v, dict)} if table is not data else {}
+    own = {k.replace("-", "_"): v for k, v in table.items()} if table is not data else {}
     return top, own
+
+
+def config_table(ctx: typer.Context, config: Path | None) -> dict[str, Any]:
+    """The command's own table of ``--config`` (``[detect]``, ``[eval.detect]``), keys with ``_``."""
+    if config is None:
+        return {}
+    return _config_tables(config, [c.info_name for c in _ctx_chain(ctx)])[1]
 
 
 def _coerce(value: Any, default: Any, name: str, where: str) -> Any:
@@ -153,8 +160,22 @@ def build_params(cls: type[Any], ctx: typer.Context, config: Path | None, **cli:
                              f"settings of this command: {', '.join(sorted(fields))}")
         for src in (top, own):
             for k, v in src.items():
-                if k in fields:
-                    values[k] = _coerce(v, getattr(base, k), k, where)
+                if k not in fields:
+                    continue
+                default = getattr(base, k)
+                if dataclasses.is_dataclass(default) and isinstance(v, dict):  # a nested table: [cmd.model]
+                    sub = {f.name for f in dataclasses.fields(default)}
+                    wrong = sorted({kk.replace("-", "_") for kk in v} - sub)
+                    if wrong:
+                        raise InputError(f"{where}: unknown setting(s) {', '.join(f'{k}.{w}' for w in wrong)}; "
+                                         f"settings of {k}: {', '.join(sorted(sub))}")
+                    values[k] = dataclasses.replace(default, **{  # type: ignore[type-var]
+                        kk.replace("-", "_"): _coerce(vv, getattr(default, kk.replace("-", "_")), f"{k}.{kk}", where)
+                        for kk, vv in v.items()})
+                elif isinstance(v, dict):
+                    raise InputError(f"{where}: {k} is a setting, not a table")
+                else:
+                    values[k] = _coerce(v, default, k, where)
     values.update({k: v for k, v in cli.items() if v is not None})
     bad = sorted(set(values) - set(fields))
     if bad:  # pragma: no cover - a programming error in a command module

@@ -7,10 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, parse_box, start
-
-# model sizes settable from the command line (None: the preset's)
-_MODEL_OPTIONS = ("n_levels", "n_features", "log2_table", "max_res", "hidden", "color_hidden", "color_layers")
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, build_params, config_table, parse_box, start
 
 
 def train_nerf_command(
@@ -18,49 +15,22 @@ def train_nerf_command(
     transforms: Annotated[Path, typer.Argument(help="transforms.json (ours, nerfstudio's or instant-ngp's), "
                                                "or its folder.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="NeRF folder to write.")],
-    preset: Annotated[str, typer.Option(help="quick (CPU demo), cpu, ngp (Instant-NGP sizes, CUDA), "
-                                        "auto (ngp on CUDA, cpu otherwise).")] = "auto",
+    preset: Annotated[Optional[str], typer.Option(help="quick (CPU demo), cpu, ngp (Instant-NGP sizes, CUDA), "
+                                                  "auto (ngp on CUDA, cpu otherwise; the default).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Training steps (default: the preset's).")] = None,
     minutes: Annotated[Optional[float], typer.Option(help="Training time limit; with --steps, whichever "
                                                      "comes first.")] = None,
-    device: Annotated[str, typer.Option(help="cpu, cuda or auto.")] = "auto",
-    occ_weight: Annotated[float, typer.Option(help="λ_occ of the FreeNeRF occlusion term (0: off).")] = 0.01,
-    occ_k: Annotated[int, typer.Option(help="K: marching steps from each ray's start that L_occ "
-                                       "penalises.")] = 32,
-    downscale: Annotated[float, typer.Option(help="Divide the image size by this.")] = 1.0,
-    holdout: Annotated[int, typer.Option(help="Hold out every N-th frame for evaluation (0: none).")] = 8,
-    batch_rays: Annotated[Optional[int], typer.Option(help="Rays per step.")] = None,
-    lr: Annotated[float, typer.Option(help="Adam learning rate (decays tenfold over --lr-decay-steps).")] = 1e-2,
-    lr_decay_steps: Annotated[Optional[int], typer.Option(help="Steps of the tenfold decay.")] = None,
-    march_steps: Annotated[Optional[int], typer.Option(help="Ray-marching steps across the box "
-                                                       "diagonal.")] = None,
-    grid_res: Annotated[Optional[int], typer.Option(help="Occupancy grid cells per axis.")] = None,
-    early_stop: Annotated[float, typer.Option(help="When rendering, stop a ray below this transmittance "
-                                              "(0: off).")] = 1e-4,
+    device: Annotated[Optional[str], typer.Option(help="cpu, cuda, cuda:N or auto (the default).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default 0: the idle cores).")] = None,
+    downscale: Annotated[Optional[float], typer.Option(help="Divide the image size by this (default 1).")] = None,
+    holdout: Annotated[Optional[int], typer.Option(help="Hold out every N-th frame for evaluation "
+                                                   "(default 8; 0: none).")] = None,
     box: Annotated[Optional[str], typer.Option(help="Scene box xmin,ymin,zmin,xmax,ymax,zmax (e.g. the "
                                                "plant's box); default: from the poses.")] = None,
     instances: Annotated[Optional[Path], typer.Option(help="instances.json: the scene box around the plant's "
                                                       "box (--plant, or the transforms' instance id).")] = None,
     plant: Annotated[Optional[int], typer.Option(help="Plant id in --instances.")] = None,
-    bound_scale: Annotated[float, typer.Option(help="Box half-side = this x median camera distance to "
-                                               "the look-at point (around --box: at least 1.1 x its "
-                                               "half-extent).")] = 0.7,
-    background: Annotated[str, typer.Option(help="learned (sky, far ground), white, black, random "
-                                            "(RGBA); auto: random for RGBA images, else learned.")] = "auto",
-    space: Annotated[str, typer.Option(help="box (model the box only) or contract (the box and, contracted, "
-                                       "all space beyond: neighbours, posts, ground); auto: contract for "
-                                       "photos, box for RGBA or a plain background.")] = "auto",
-    far_steps: Annotated[int, typer.Option(help="contract: samples per ray beyond the box.")] = 48,
-    n_levels: Annotated[Optional[int], typer.Option(help="Hash-grid levels.")] = None,
-    n_features: Annotated[Optional[int], typer.Option(help="Features per level.")] = None,
-    log2_table: Annotated[Optional[int], typer.Option(help="log2 of the hash table size.")] = None,
-    max_res: Annotated[Optional[int], typer.Option(help="Finest grid resolution.")] = None,
-    hidden: Annotated[Optional[int], typer.Option(help="Density MLP width.")] = None,
-    color_hidden: Annotated[Optional[int], typer.Option(help="Colour MLP width.")] = None,
-    color_layers: Annotated[Optional[int], typer.Option(help="Colour MLP hidden layers.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Write the resume checkpoint every N steps.")] = 500,
     resume: Annotated[bool, typer.Option(help="Continue the run in --output from its last checkpoint.")] = False,
-    threads: Annotated[int, typer.Option(help="CPU threads (0: the idle cores).")] = 0,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Train an Instant-NGP-style NeRF with the FreeNeRF occlusion term; evaluate on held-out views.
@@ -68,17 +38,19 @@ def train_nerf_command(
     Writes checkpoint.pt, config.json, metrics.json (held-out PSNR/SSIM) and renders/ into the
     folder; checkpoints during training go to checkpoint.partial.pt (--resume continues from it).
 
+    Every other setting of phenocli.nerf.NerfSettings (lr, occ_weight, occ_k, batch_rays,
+    march_steps, grid_res, bound_scale, background, space, far_steps, checkpoint_every, ...) is
+    set in the [train-nerf] table of --config, and the model sizes in [train-nerf.model]
+    (n_levels, n_features, log2_table, max_res, hidden, color_hidden, color_layers, ...).
+
     Example: pheno train-nerf plants/plant_0003/transforms.json -o nerf/plant_0003 --minutes 5
     """
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
     from phenocli.log import get_logger
-    from phenocli.nerf.field import BACKGROUNDS, FieldConfig
     from phenocli.nerf.train import NerfSettings, StepInfo, Trainer
 
     log = get_logger("train-nerf")
-    if background not in ("auto", *BACKGROUNDS):
-        raise InputError(f"--background must be auto or one of {', '.join(BACKGROUNDS)}, got {background!r}")
     if not transforms.exists():
         raise InputError("no such file", transforms)
     box_xyz = parse_box(box, "--box")
@@ -88,15 +60,10 @@ def train_nerf_command(
         from phenocli.nerf.data import plant_box
 
         box_xyz = plant_box(instances, transforms, plant)
-    given = {k: ctx.params[k] for k in _MODEL_OPTIONS if ctx.params[k] is not None}
-    settings = NerfSettings(
-        preset=preset, steps=steps, minutes=minutes, batch_rays=batch_rays, lr=lr, lr_decay_steps=lr_decay_steps,
-        occ_weight=occ_weight, occ_k=occ_k, march_steps=march_steps, early_stop=early_stop, grid_res=grid_res,
-        holdout=holdout, downscale=downscale, bound_scale=bound_scale, box=box_xyz,
-        background=background, space=space, far_steps=far_steps,
-        checkpoint_every=checkpoint_every, seed=seed, device=device, threads=threads,
-        model=FieldConfig(**given))
-    trainer = Trainer(transforms, output, settings, user_model=set(given), resume=resume)
+    settings = build_params(NerfSettings, ctx, config, preset=preset, steps=steps, minutes=minutes, device=device,
+                            threads=threads, downscale=downscale, holdout=holdout, box=box_xyz, seed=seed)
+    user_model = {k.replace("-", "_") for k in config_table(ctx, config).get("model", {})}
+    trainer = Trainer(transforms, output, settings, user_model=user_model, resume=resume)
     output.mkdir(parents=True, exist_ok=True)
     s = trainer.settings
     log.info(f"{transforms}: {len(trainer.train_views)} training and {len(trainer.test_views)} held-out views "

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -27,22 +28,29 @@ from phenocli.nerf.data import RayBank, SceneBox, View, load_views, scene_box, s
 from phenocli.nerf.field import FieldConfig
 from phenocli.nerf.metrics import psnr, ssim
 from phenocli.nerf.model import CHECKPOINT_NAME, NerfModel, model_from_checkpoint
-from phenocli.nerf.render import SPACES, RenderOptions, render_rays
+from phenocli.nerf.render import RenderOptions, render_rays
 
-__all__ = ["PARTIAL_NAME", "PRESETS", "NerfSettings", "StepInfo", "TrainResult", "Trainer", "resolve_device",
-           "train_nerf"]
+__all__ = ["PARTIAL_NAME", "PRESETS", "NerfSettings", "Preset", "StepInfo", "TrainResult", "Trainer",
+           "resolve_device", "train_nerf"]
 
 log = get_logger(__name__)
 PARTIAL_NAME = "checkpoint.partial.pt"
 METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
 
+PresetName = Literal["auto", "quick", "cpu", "ngp"]
+BackgroundChoice = Literal["auto", "learned", "white", "black", "random"]
+SpaceChoice = Literal["auto", "box", "contract"]
+# settings that count something and must be at least 1 when given
+_POSITIVE_INTS = ("steps", "batch_rays", "march_steps", "grid_res", "lr_decay_steps", "checkpoint_every",
+                  "grid_every")
+
 
 @dataclass
 class NerfSettings:
     """Every setting of a training run (a preset fills those left as None)."""
 
-    preset: str = "auto"
+    preset: PresetName = "auto"
     """quick (CPU demo, ~1 min), cpu (small tables for CPUs), ngp (Instant-NGP's sizes, for CUDA);
     auto: ngp on CUDA, cpu otherwise."""
     steps: int | None = None
@@ -87,9 +95,9 @@ class NerfSettings:
     least 1.1 x the box); below 1 the cameras stay outside the box, which keeps floaters away."""
     box: tuple[float, float, float, float, float, float] | None = None
     """Scene box from the plant's box instead of the poses: xmin,ymin,zmin,xmax,ymax,zmax (world)."""
-    background: str = "auto"
+    background: BackgroundChoice = "auto"
     """learned, white, black or random; auto: random for RGBA images, learned otherwise."""
-    space: str = "auto"
+    space: SpaceChoice = "auto"
     """box (model the scene box only; the rest is background) or contract (the box plus all of
     space beyond it, contracted as in mip-NeRF 360: neighbours, posts and ground around the plant
     keep their parallax); auto: contract for photos (a learned background), box otherwise."""
@@ -99,11 +107,33 @@ class NerfSettings:
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
     device: str = "auto"
-    """cpu, cuda or auto."""
+    """cpu, cuda, cuda:N or auto."""
     threads: int = 0
     """CPU threads for torch (0: the cores not busy with other work)."""
     model: FieldConfig = field(default_factory=FieldConfig)
     """Model sizes (a preset fills them unless set)."""
+
+    def __post_init__(self) -> None:
+        """Every check of a setting lives here, so the Python API gets them as the CLI does."""
+        for name, choices in (("preset", PresetName), ("background", BackgroundChoice), ("space", SpaceChoice)):
+            if getattr(self, name) not in get_args(choices):
+                raise InputError(f"{name} must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")
+        if self.device not in ("auto", "cpu", "cuda") and not re.fullmatch(r"cuda:\d+", self.device):
+            raise InputError(f"device must be cpu, cuda, cuda:N or auto, got {self.device!r}")
+        for name in _POSITIVE_INTS:
+            v = getattr(self, name)
+            if v is not None and int(v) < 1:
+                raise InputError(f"{name} must be at least 1, got {v}")
+        for name in ("far_steps", "occ_weight", "occ_k", "holdout", "threads", "early_stop", "weight_decay"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name} must not be negative, got {getattr(self, name)}")
+        for name in ("lr", "downscale", "bound_scale"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise InputError(f"minutes must be positive, got {self.minutes}")
+        if self.grid_decay is not None and not 0 < self.grid_decay <= 1:
+            raise InputError(f"grid_decay must be in (0, 1], got {self.grid_decay}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -119,27 +149,40 @@ class NerfSettings:
         return cls(model=FieldConfig.from_dict(d.get("model", {})), **kw)
 
 
-# Preset values fill the settings left unset (None) and the model sizes the user did not give.
-PRESETS: dict[str, dict[str, Any]] = {
-    "quick": {"steps": 300, "batch_rays": 1024, "march_steps": 256, "grid_res": 32, "lr_decay_steps": 300,
-              "grid_warmup": 16, "grid_decay": 0.7, "grid_every": 8,
-              "model": {"n_levels": 8, "n_features": 2, "log2_table": 15, "max_res": 256, "hidden": 32,
-                        "color_hidden": 32, "color_layers": 1}},
-    "cpu": {"steps": 3000, "batch_rays": 1024, "march_steps": 256, "grid_res": 64, "lr_decay_steps": 3000,
-            "grid_warmup": 16, "grid_decay": 0.7, "grid_every": 8,
-            "model": {"n_levels": 12, "n_features": 2, "log2_table": 16, "max_res": 1024, "hidden": 64,
-                      "color_hidden": 64, "color_layers": 2}},
-    "ngp": {"steps": 20000, "batch_rays": 8192, "march_steps": 1024, "grid_res": 128, "lr_decay_steps": 20000,
-            "grid_warmup": 256, "grid_decay": 0.95, "grid_every": 16,
-            "model": {}},
+@dataclass(frozen=True)
+class Preset:
+    """Sizes and schedule of a preset: they fill the settings left unset (None) and the model
+    sizes the user did not give."""
+
+    steps: int
+    batch_rays: int
+    march_steps: int
+    grid_res: int
+    lr_decay_steps: int
+    grid_warmup: int
+    grid_decay: float
+    grid_every: int
+    model: FieldConfig = field(default_factory=FieldConfig)
+
+
+PRESETS: dict[str, Preset] = {
+    "quick": Preset(steps=300, batch_rays=1024, march_steps=256, grid_res=32, lr_decay_steps=300,
+                    grid_warmup=16, grid_decay=0.7, grid_every=8,
+                    model=FieldConfig(n_levels=8, n_features=2, log2_table=15, max_res=256, hidden=32,
+                                      color_hidden=32, color_layers=1)),
+    "cpu": Preset(steps=3000, batch_rays=1024, march_steps=256, grid_res=64, lr_decay_steps=3000,
+                  grid_warmup=16, grid_decay=0.7, grid_every=8,
+                  model=FieldConfig(n_levels=12, n_features=2, log2_table=16, max_res=1024, hidden=64,
+                                    color_hidden=64, color_layers=2)),
+    "ngp": Preset(steps=20000, batch_rays=8192, march_steps=1024, grid_res=128, lr_decay_steps=20000,
+                  grid_warmup=256, grid_decay=0.95, grid_every=16),  # Instant-NGP's own model sizes
 }
+"""The presets by name ("auto": ngp on CUDA, cpu otherwise)."""
 
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        raise InputError(f"--device must be cpu, cuda or auto, got {name!r}")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise InputError("--device cuda asked for but torch sees no CUDA device")
     return torch.device(name)
@@ -149,32 +192,25 @@ def resolve(settings: NerfSettings, device: torch.device, user_model: set[str] |
     """Fill the unset settings from the preset; ``user_model`` names model fields given by the user."""
     s = NerfSettings.from_dict(settings.to_dict())
     preset = s.preset if s.preset != "auto" else ("ngp" if device.type == "cuda" else "cpu")
-    if preset not in PRESETS:
-        raise InputError(f"unknown preset {s.preset!r} (one of auto, {', '.join(PRESETS)})")
     s.preset = preset
     p = PRESETS[preset]
-    for k, v in p.items():
-        if k != "model" and getattr(s, k) is None:
-            if k == "steps" and s.minutes is not None:
+    for f in fields(Preset):
+        if f.name != "model" and getattr(s, f.name) is None:
+            if f.name == "steps" and s.minutes is not None:
                 continue  # --minutes alone: train for the time given
-            setattr(s, k, v)
-    given = user_model or set()
-    for k, v in p["model"].items():
-        if k not in given:
-            setattr(s.model, k, v)
+            setattr(s, f.name, getattr(p, f.name))
+    # a model size the user gave stands: named in user_model, or (from the Python API) set away
+    # from Instant-NGP's default
+    default = FieldConfig()
+    given = user_model if user_model is not None else {
+        f.name for f in fields(FieldConfig) if getattr(s.model, f.name) != getattr(default, f.name)}
+    for f in fields(FieldConfig):
+        if f.name not in given and f.name != "background":
+            setattr(s.model, f.name, getattr(p.model, f.name))
     if s.lr_decay_steps is None:
         s.lr_decay_steps = s.steps or 3000
     if s.steps is None and s.minutes is None:
         raise InputError("give --steps or --minutes")
-    for name in ("batch_rays", "march_steps", "grid_res", "lr_decay_steps", "checkpoint_every", "grid_every"):
-        if int(getattr(s, name)) < 1:
-            raise InputError(f"--{name.replace('_', '-')} must be at least 1")
-    if s.space not in ("auto", *SPACES):
-        raise InputError(f"--space must be auto, {' or '.join(SPACES)}, got {s.space!r}")
-    if s.far_steps < 0:
-        raise InputError("--far-steps must not be negative")
-    if s.occ_weight < 0 or s.occ_k < 0:
-        raise InputError("--occ-weight and --occ-k must not be negative")
     return s
 
 

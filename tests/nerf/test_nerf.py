@@ -367,8 +367,11 @@ def test_model_queries(trained, tmp_path: Path) -> None:  # type: ignore[no-unty
 
 def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
     out = tmp_path / "nerf"
-    proc = run_pheno("train-nerf", sphere, "-o", out, "--preset", "quick", "--steps", "6", "--batch-rays", "128",
-                     "--bound-scale", "0.45", "--threads", "1", "--checkpoint-every", "3", "-q")
+    cfg = tmp_path / "site.toml"  # the settings beside the everyday options come from --config
+    cfg.write_text("[train-nerf]\nbatch_rays = 128\nbound_scale = 0.45\ncheckpoint_every = 3\n"
+                   "[train-nerf.model]\nhidden = 16\n")
+    proc = run_pheno("train-nerf", sphere, "-o", out, "--preset", "quick", "--steps", "6", "--threads", "1",
+                     "--config", cfg, "-q")
     assert proc.returncode == 0, proc.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["schema"] == "phenocli.nerf-metrics/1"
@@ -378,6 +381,7 @@ def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
     config = json.loads((out / "config.json").read_text())
     assert config["schema"] == "phenocli.nerf-config/1"
     assert config["settings"]["model"]["n_levels"] == 8 and config["settings"]["steps"] == 6
+    assert config["settings"]["model"]["hidden"] == 16 and config["settings"]["batch_rays"] == 128
     assert sorted(p.name for p in (out / "renders").iterdir())[:2] == ["frame_0000.png", "frame_0000_vs_truth.png"]
     assert (out / "checkpoint.pt").is_file() and not (out / "checkpoint.partial.pt").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
@@ -425,7 +429,13 @@ def test_bad_inputs(sphere: Path, tmp_path: Path) -> None:
         _assert_input_error(proc, needle, name)
         assert not out.exists() or not any(out.iterdir())
     _assert_input_error(run_pheno("train-nerf", tmp_path / "nope.json", "-o", tmp_path / "x"), "no such file")
-    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "y", "--device", "tpu"), "--device")
+    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "y", "--device", "tpu"), "device must be")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train-nerf]\nspace = 'sphere'\n[train-nerf.model]\nhiden = 3\n")
+    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "w", "--config", bad), "model.hiden")
+    bad.write_text("[train-nerf]\nspace = 'sphere'\n")
+    _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "w", "--config", bad),
+                        "space must be one of auto, box, contract")
     _assert_input_error(run_pheno("train-nerf", sphere, "-o", tmp_path / "z", "--resume", "--steps", "3"), "resume")
 
 
