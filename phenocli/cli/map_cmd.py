@@ -3,11 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, parse_box, start, write_settings
+from phenocli.cli.common import (
+    Config,
+    Quiet,
+    Seed,
+    Verbose,
+    build_params,
+    check_suffix,
+    parse_box,
+    start,
+    write_settings,
+)
 
 
 def map_command(
@@ -15,15 +25,13 @@ def map_command(
     source: Annotated[Path, typer.Argument(help="Survey bag (ROS1 .bag, ROS2 folder or .mcap) "
                                            "or a PLY/PCD/LAS/LAZ map to clean.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Map to write (.ply, .pcd, .las, .laz).")],
-    voxel: Annotated[float, typer.Option(help="Voxel side in metres; 0 keeps every point.")] = 0.05,
+    voxel: Annotated[Optional[float], typer.Option(help="Voxel side in metres (default 0.05); 0 keeps every "
+                                                   "point.")] = None,
     cloud_topic: Annotated[Optional[str], typer.Option(help="PointCloud2 topic (found when only one).")] = None,
     odom_topic: Annotated[Optional[str], typer.Option(help="Odometry topic (found when only one).")] = None,
-    map_frame: Annotated[Optional[str], typer.Option(help="Output frame (default: root of the pose tree).")] = None,
-    min_range: Annotated[float, typer.Option(help="Drop returns closer to the sensor (m).")] = 0.5,
-    max_range: Annotated[float, typer.Option(help="Drop returns farther from the sensor (m).")] = 80.0,
     crop: Annotated[Optional[str], typer.Option(help="xmin,ymin,zmin,xmax,ymax,zmax in the map frame.")] = None,
-    min_points: Annotated[int, typer.Option(help="Drop voxels with fewer points (stray returns).")] = 1,
-    drop_nan: Annotated[bool, typer.Option(help="Drop NaN points instead of refusing the input.")] = False,
+    drop_nan: Annotated[bool, typer.Option(help="A map file: drop NaN points instead of refusing the input "
+                                           "(a bag's NaN returns are always dropped).")] = False,
     clock_offset: Annotated[Optional[float], typer.Option(
         help="Seconds added to pose stamps (default: aligned only when scan and pose clocks differ).")] = None,
     preview: Annotated[Optional[Path], typer.Option(help="Also write a top-view PNG of the map.")] = None,
@@ -31,29 +39,32 @@ def map_command(
 ) -> None:
     """Build the structure map: scans placed with the pose at their stamp, voxel-downsampled.
 
+    The other settings of phenocli.mapping.MapSettings (map_frame, min_range, max_range,
+    min_points, pose_tolerance) are set in the [map] table of --config (recipes/farm-defaults.toml).
+
     Example: pheno map survey.bag -o map.ply --voxel 0.05 --preview map.png
     """
     start(ctx, verbose, quiet, seed)
+    from dataclasses import asdict
+
     from phenocli.io.pointcloud import CLOUD_SUFFIXES, read_cloud, write_cloud
     from phenocli.log import get_logger
     from phenocli.mapping import MapSettings, clean_cloud, map_from_bag
 
     log = get_logger("map")
     check_suffix(output, "output", *CLOUD_SUFFIXES)
-    box = parse_box(crop, "--crop")
-    extra = {}
+    settings = build_params(MapSettings, ctx, config, voxel=voxel, cloud_topic=cloud_topic, odom_topic=odom_topic,
+                            crop=parse_box(crop, "--crop"), clock_offset=clock_offset)
+    extra: dict[str, Any] = {"params": asdict(settings)}
     if source.suffix.lower() in CLOUD_SUFFIXES and source.is_file():
         cloud = read_cloud(source, allow_nan=drop_nan)
         n_in = len(cloud)
-        cloud = clean_cloud(cloud, voxel, box, min_points)
+        cloud = clean_cloud(cloud, settings.voxel, settings.crop, settings.min_points)
         log.info(f"{source}: {n_in} points -> {len(cloud)}")
     else:
         # NaN returns inside scans are no-returns of organised clouds: dropped unless refused.
-        settings = MapSettings(voxel=voxel, cloud_topic=cloud_topic, odom_topic=odom_topic,
-                               map_frame=map_frame, min_range=min_range, max_range=max_range,
-                               crop=box, min_points=min_points, clock_offset=clock_offset)
         cloud, rep = map_from_bag(source, settings)
-        extra = {"report": {k: v for k, v in vars(rep).items() if k != "extra"}}
+        extra["report"] = {k: v for k, v in vars(rep).items() if k != "extra"}
         log.info(f"{source}: {rep.scans_used}/{rep.scans_read} scans from {rep.cloud_topic} "
                  f"({rep.pose_source}, frame {rep.map_frame}): {rep.points_kept} points -> {len(cloud)}")
     write_cloud(output, cloud)

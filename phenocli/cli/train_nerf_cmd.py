@@ -25,6 +25,9 @@ def train_nerf_command(
     downscale: Annotated[Optional[float], typer.Option(help="Divide the image size by this (default 1).")] = None,
     holdout: Annotated[Optional[int], typer.Option(help="Hold out every N-th frame for evaluation "
                                                    "(default 8; 0: none).")] = None,
+    space: Annotated[Optional[str], typer.Option(help="box (model the box only) or contract (the box and, "
+                                                 "contracted, all space beyond: neighbours, posts, ground); auto "
+                                                 "(the default): contract for photos, box for RGBA images.")] = None,
     box: Annotated[Optional[str], typer.Option(help="Scene box xmin,ymin,zmin,xmax,ymax,zmax (e.g. the "
                                                "plant's box); default: from the poses.")] = None,
     instances: Annotated[Optional[Path], typer.Option(help="instances.json: the scene box around the plant's "
@@ -61,7 +64,8 @@ def train_nerf_command(
 
         box_xyz = plant_box(instances, transforms, plant)
     settings = build_params(NerfSettings, ctx, config, preset=preset, steps=steps, minutes=minutes, device=device,
-                            threads=threads, downscale=downscale, holdout=holdout, box=box_xyz, seed=seed)
+                            threads=threads, downscale=downscale, holdout=holdout, space=space, box=box_xyz,
+                            seed=seed)
     user_model = {k.replace("-", "_") for k in config_table(ctx, config).get("model", {})}
     trainer = Trainer(transforms, output, settings, user_model=user_model, resume=resume)
     output.mkdir(parents=True, exist_ok=True)

@@ -33,12 +33,15 @@ class MapSettings:
     voxel: float = 0.05
     """Voxel side in metres (0 keeps every point)."""
     cloud_topic: str | None = None
+    """PointCloud2 topic (found when there is only one)."""
     odom_topic: str | None = None
+    """Odometry topic (found when there is only one; else /tf)."""
     map_frame: str | None = None
     """Frame of the output; default the root of the tree the poses live in (e.g. map, odom)."""
     min_range: float = 0.5
     """Returns closer than this to the sensor are dropped (the robot's own body)."""
     max_range: float = 80.0
+    """Returns farther than this from the sensor are dropped."""
     crop: tuple[float, float, float, float, float, float] | None = None
     """Keep only xmin, ymin, zmin, xmax, ymax, zmax in the map frame."""
     pose_tolerance: float = 0.05
@@ -50,6 +53,18 @@ class MapSettings:
     clock_offset: float | None = None
     """Seconds added to every pose stamp. None: automatic, only when scans and poses do not
     overlap at all and their clocks differ by more than an hour (sim time vs wall time)."""
+
+    def __post_init__(self) -> None:
+        if self.voxel < 0:
+            raise InputError(f"voxel must not be negative (0 keeps every point), got {self.voxel}")
+        if self.min_range < 0 or not self.max_range > self.min_range:
+            raise InputError(f"need 0 <= min_range < max_range, got {self.min_range} and {self.max_range}")
+        if self.min_points < 1:
+            raise InputError(f"min_points must be at least 1, got {self.min_points}")
+        if self.pose_tolerance < 0:
+            raise InputError(f"pose_tolerance must not be negative, got {self.pose_tolerance}")
+        if self.crop is not None and (len(self.crop) != 6 or any(self.crop[k] >= self.crop[k + 3] for k in range(3))):
+            raise InputError(f"crop needs xmin,ymin,zmin,xmax,ymax,zmax with min < max, got {self.crop}")
 
 
 @dataclass

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -48,12 +48,38 @@ class MeshSettings:
     """Close space that the cameras have in view but never see through (inside a crown, under one
     seen from above) as matter, where the cameras surround it: see :mod:`phenocli.meshing.carve`."""
     max_faces: int = 150_000
-    uv: UvMethod = "xatlas"
+    """Decimate to at most this many faces."""
+    uv: UvMethod = "lscm"
+    """UV unwrapping: lscm (libigl, as the paper) or xatlas."""
     texture_size: int = 2048
+    """Texture side in pixels."""
     ground_z: float | None = None
+    """Ground height under the plant (m); the mesh is cut just above it."""
     footprint: tuple[tuple[float, float], ...] | None = None
     """The plant's box on the ground (polygon, map frame): the mesh is clipped to it and components
     centred outside it go (a neighbour's touching canopy, a post)."""
+    margin: float = 0.15
+    """``pheno mesh --instances``: the region is the plant's box grown by this fraction."""
+    device: str = "auto"
+    """cpu, cuda, cuda:N or auto: where the NeRF's density and colour are queried."""
+
+    def __post_init__(self) -> None:
+        from phenocli.errors import InputError
+
+        if self.resolution < 8:
+            raise InputError(f"resolution must be at least 8 grid nodes, got {self.resolution}")
+        if self.threshold is not None and not self.threshold > 0:
+            raise InputError(f"threshold must be a positive density, got {self.threshold}")
+        if not 0 <= self.min_component < 1:
+            raise InputError(f"min_component must be a fraction in [0, 1), got {self.min_component}")
+        if self.max_faces < 4:
+            raise InputError(f"max_faces must be at least 4, got {self.max_faces}")
+        if self.uv not in get_args(UvMethod):
+            raise InputError(f"uv must be one of {', '.join(get_args(UvMethod))}, got {self.uv!r}")
+        if self.texture_size < 16:
+            raise InputError(f"texture_size must be at least 16 pixels, got {self.texture_size}")
+        if self.margin < 0:
+            raise InputError(f"margin must not be negative, got {self.margin}")
 
 
 @dataclass
@@ -181,17 +207,18 @@ def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float
     return float(terrain.height(np.zeros((1, 2)))[0])
 
 
-def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int | None = None,
-                     roi: tuple[float, ...] | None = None, map_path: Any = None, ground_z: float | None = None,
-                     margin: float = 0.15, resolution: int = 256, threshold: float | None = None,
-                     min_component: float = 0.02, visibility: bool = True, fill_unseen: bool = True,
-                     max_faces: int = 150_000,
-                     uv: UvMethod = "lscm", texture_size: int = 2048, device: str = "auto") -> MeshResult:
-    """``pheno mesh``: load the NeRF, extract, write the mesh folder."""
+def mesh_nerf_folder(nerf: Any, out: Any, settings: MeshSettings | None = None, *, instances: Any = None,
+                     plant: int | None = None, roi: tuple[float, ...] | None = None, map_path: Any = None,
+                     ground_z: float | None = None) -> MeshResult:
+    """``pheno mesh``: load the NeRF, extract, write the mesh folder. The region, its ground and
+    the plant's footprint come from ``instances``/``plant`` or ``roi`` (+ ``map_path``)."""
     from phenocli.io.meshfolder import write_mesh_folder
     from phenocli.meshing.nerf_field import NerfRadianceField, cameras
     from phenocli.nerf.train import resolve_device
 
+    settings = settings or MeshSettings()
+    device, margin = settings.device, settings.margin
+    ground_z = ground_z if ground_z is not None else settings.ground_z
     field = NerfRadianceField(nerf, device=str(resolve_device(device)))
     region, g, footprint = _region(instances, plant, roi, margin, ground_z)
     # with --instances the ground is the instance's (detect's whole-map terrain at the stem): better than a terrain
@@ -201,11 +228,8 @@ def mesh_nerf_folder(nerf: Any, out: Any, *, instances: Any = None, plant: int |
         region = (np.array([*region[0][:2], g + 0.01]), region[1])
     if region is None:
         log.warning("no --instances/--plant or --roi: meshing the NeRF's whole box, which may hold ground")
-    s = MeshSettings(resolution=resolution, threshold=threshold,
-                     roi=None if region is None else (tuple(region[0]), tuple(region[1])),  # type: ignore[arg-type]
-                     min_component=min_component, visibility=visibility, fill_unseen=fill_unseen,
-                     max_faces=max_faces, uv=uv, texture_size=texture_size, ground_z=g,
-                     footprint=None if footprint is None else tuple(map(tuple, footprint)))
+    s = replace(settings, roi=None if region is None else (tuple(region[0]), tuple(region[1])), ground_z=g,
+                footprint=None if footprint is None else tuple(map(tuple, footprint)))
     res = extract_mesh(field, s, cameras(nerf))
     res.artefact.traits["plant"] = plant
     res.artefact.traits["nerf"] = str(nerf)
