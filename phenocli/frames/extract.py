@@ -1,14 +1,15 @@
 """``pheno extract-frames``: per plant, the sharp and well-spread frames of a phenotyping bag.
 
-One pass over the bag in record order reads the images, the odometry (parsed from the raw bytes,
-not deserialised) and /tf, and measures each image's sharpness (variance of the Laplacian; JPEGs
+One pass over the bag in record order reads the images, the odometry (read in place from the raw
+bytes, ``ros.odometry``) and /tf, and measures each image's sharpness (variance of the Laplacian; JPEGs
 are decoded straight to grayscale, at a DCT-reduced size for large frames). Recorded JPEGs are
 kept in memory (up to a budget) and the frames kept are written byte for byte; other images, or
 JPEGs beyond the budget, are read again in a second pass over the frames kept only, and encoded
 once.
 
-Cuts: the sampling windows of a ``plan.json`` (its time 0 is the bag's first message), or for
-each instance the images whose camera is within ``radius`` of it and looking at it (poses from
+Cuts: per instance, the sampling windows of a ``plan.json`` (``io.plan``; its time 0 is the
+bag's first message; an instance sampled on two passes gets one cut of both), or for each
+instance the images whose camera is within ``radius`` of it and looking at it (poses from
 odometry/tf), or one ``start``/``stop`` window, else the whole bag as one cut.
 
 Selection within a cut: a frame is a candidate when its sharpness is at least
@@ -21,8 +22,6 @@ and angle.
 
 from __future__ import annotations
 
-import math
-import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ import numpy.typing as npt
 from phenocli.errors import InputError
 from phenocli.io.frames import FrameRecord, FrameSet, write_frames
 from phenocli.log import get_logger, progress
-from phenocli.ros.bag import open_bag, pick_topic, stamp_ns
+from phenocli.ros.bag import deserialize, open_bag, pick_topic, stamp_ns
 
 __all__ = ["IMAGE_TYPES", "Cut", "ExtractReport", "ExtractSettings", "decode_image", "extract_frames",
            "select_frames", "sharpness"]
@@ -42,6 +41,9 @@ __all__ = ["IMAGE_TYPES", "Cut", "ExtractReport", "ExtractSettings", "decode_ima
 log = get_logger(__name__)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 F64 = npt.NDArray[np.float64]
+SHARPNESS_SIDE = 640
+"""Sharpness is measured on frames scaled down to this longer side (so it compares images of one
+size and stays cheap on 4K frames); JPEGs are decoded at the DCT reduction that keeps it."""
 
 
 @dataclass
@@ -74,6 +76,21 @@ class Cut:
     start_ns: int
     stop_ns: int
     indices: list[int] = field(default_factory=list)
+    """The images of the cut, when they are chosen by pose (else those between start and stop)."""
+    spans: list[tuple[int, int]] = field(default_factory=list)
+    """Bag-time windows (ns) whose images make the cut, when it is more than start..stop (a plan's
+    passes along both sides of a plant)."""
+
+    def members(self, stamps: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+        """Indices of the images of the cut, in time order."""
+        if self.indices:
+            idx = np.asarray(self.indices, dtype=np.int64)
+        else:
+            inside = np.zeros(len(stamps), bool)
+            for a, b in self.spans or [(self.start_ns, self.stop_ns)]:
+                inside |= (stamps >= a) & (stamps <= b)
+            idx = np.flatnonzero(inside)
+        return idx[np.argsort(stamps[idx], kind="stable")]
 
 
 @dataclass
@@ -122,7 +139,7 @@ def _to_gray8(img: npt.NDArray[Any], scale: float) -> npt.NDArray[np.uint8]:
     return np.asarray(g, dtype=np.uint8)
 
 
-def sharpness(gray: npt.NDArray[Any], max_side: int = 640) -> float:
+def sharpness(gray: npt.NDArray[Any], max_side: int = SHARPNESS_SIDE) -> float:
     """Variance of the Laplacian of a grayscale image (downscaled to ``max_side``, so the
     measure compares images of one size and stays cheap on 4K frames)."""
     import cv2
@@ -186,51 +203,28 @@ def _motion(T: F64 | None, valid: npt.NDArray[np.bool_] | None, stamps: npt.NDAr
 
 
 # -- cuts -----------------------------------------------------------------------------------------
-def _plan_windows(path: Path, bag_start_ns: int) -> list[tuple[int, int, int]]:
-    """(instance, start_ns, stop_ns) of each sampling window of a plan.json."""
-    from phenocli.io.artefact import load_json, require
+def _plan_cuts(path: Path, bag_start_ns: int) -> list[Cut]:
+    """One cut per instance of a plan: its sampling windows (``io.plan``), in bag time."""
+    from phenocli.io.plan import read_sampling_windows
 
-    data = load_json(path)
-    if not isinstance(data, dict) or not str(data.get("schema", "")).startswith("phenocli.plan/"):
-        raise InputError("not a plan.json (expected schema phenocli.plan/N)", path)
-    traj = require(data, "trajectory", dict, path)
-    t = np.asarray(require(traj, "t", list, path, "trajectory"), dtype=np.float64)
-    mode = list(require(traj, "mode", list, path, "trajectory"))
-    inst = np.asarray(require(traj, "instance", list, path, "trajectory"), dtype=np.int64)
-    if not (len(t) == len(mode) == len(inst)) or len(t) == 0:
-        raise InputError("trajectory t, mode and instance must have the same length", path)
-    key = np.where(np.array([m == "sample" for m in mode]), inst, -1)
-    out: list[tuple[int, int, int]] = []
-    k = 0
-    while k < len(key):
-        if key[k] < 0:
-            k += 1
-            continue
-        j = k
-        while j + 1 < len(key) and key[j + 1] == key[k]:
-            j += 1
-        out.append((int(key[k]), bag_start_ns + round((t[k] - t[0]) * 1e9),
-                    bag_start_ns + round((t[j] - t[0]) * 1e9)))
-        k = j + 1
-    if not out:
-        raise InputError("the plan has no sampling windows (mode 'sample' with an instance)", path)
-    return out
+    spans: dict[int, list[tuple[int, int]]] = {}
+    for w in read_sampling_windows(path):
+        spans.setdefault(w.instance, []).append((bag_start_ns + w.start_ns, bag_start_ns + w.stop_ns))
+    return [Cut(_dir_name(i), i, sp[0][0], sp[-1][1], spans=sp) for i, sp in spans.items()]
 
 
 def _read_instance_centres(path: Path) -> dict[int, F64]:
-    """Instance centres from an instances.json or a synthetic truth.json."""
-    from phenocli.io.artefact import load_json
+    """Instance centres from an instances.json or a synthetic truth.json (or its folder)."""
+    from phenocli.io.instances import read_instances
+    from phenocli.io.truth import read_truth
 
-    data = load_json(path)
-    tag = str(data.get("schema", "")) if isinstance(data, dict) else ""
-    if tag.startswith("phenocli.truth/"):
-        from phenocli.io.truth import read_truth
-
-        insts = read_truth(path).plants.instances
-    else:
-        from phenocli.io.instances import read_instances
-
+    try:
         insts = read_instances(path).instances
+    except InputError as exc:  # a schema error included: a truth.json, perhaps
+        try:
+            insts = read_truth(path).plants.instances
+        except InputError:
+            raise exc from None
     out = {}
     for i in insts:
         c = np.asarray(i.center, dtype=np.float64)
@@ -282,7 +276,6 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
         st_arr, sh = scan.stamps, scan.sharp
         rep.images_decoded = len(st_arr)
         t0 = time.perf_counter()
-        order = np.argsort(st_arr, kind="stable")
         # poses of the camera, when the bag has them (selection spread, --instances)
         T = valid = None
         if scan.pose_source:
@@ -300,10 +293,7 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
         # selection per cut
         keep: dict[int, tuple[Cut, int]] = {}  # message index -> (cut, rank)
         for cut in cuts:
-            idx = order[(st_arr[order] >= cut.start_ns) & (st_arr[order] <= cut.stop_ns)]
-            if cut.indices:
-                idx = np.asarray(cut.indices, dtype=np.int64)
-                idx = idx[np.argsort(st_arr[idx], kind="stable")]
+            idx = cut.members(st_arr)
             if len(idx) == 0:
                 log.warning(f"{p}: no image in cut {cut.name}")
                 continue
@@ -369,6 +359,7 @@ def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, r
     transform buffer (Odometry read from the raw bytes, without deserialising)."""
     import cv2
 
+    from phenocli.ros.odometry import odometry_from_raw
     from phenocli.ros.tf import ODOM_TYPES, TF_TYPES, TfBuffer
 
     tf_topics = [t for t, ty in info.topics.items() if ty in TF_TYPES]
@@ -400,17 +391,16 @@ def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, r
         if conn.topic != topic:
             ty = conn.msgtype
             if ty in ODOM_TYPES:
-                od = _odometry_raw(raw, cdr)
+                od = odometry_from_raw(raw, cdr)
                 if od is None:
-                    msg = _deserialize(reader, raw, ty, p)
+                    msg = deserialize(reader, raw, ty, p)
                     odom_child = msg.child_frame_id.lstrip("/") or "base_link"
                     buf.add_message(ty, msg)
                 else:
-                    parent, child, st, q, tr = od
-                    odom_child = child.lstrip("/") or "base_link"
-                    buf.add_timed(parent, odom_child, st, q, tr)
+                    odom_child = od.child_frame_id.lstrip("/") or "base_link"
+                    buf.add_timed(od.frame_id, odom_child, od.stamp_ns, od.q_xyzw, od.position)
             else:
-                msg = _deserialize(reader, raw, ty, p)
+                msg = deserialize(reader, raw, ty, p)
                 if conn.topic.endswith("tf_static"):
                     buf.add_message(ty, msg, static=True)
                 else:
@@ -418,7 +408,7 @@ def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, r
                         msg.transforms = [t for t in msg.transforms if t.child_frame_id.lstrip("/") != odom_child]
                     buf.add_message(ty, msg)
             continue
-        msg = _deserialize(reader, raw, conn.msgtype, p)
+        msg = deserialize(reader, raw, conn.msgtype, p)
         t1 = time.perf_counter()
         rep.seconds_reading += t1 - t_read
         st = stamp_ns(msg.header) or int(rec)  # some drivers leave the stamp at zero
@@ -464,7 +454,7 @@ def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, r
                  frame_id, scale16, buf, source, jpeg)
 
 
-def _reduced_flag(shape: tuple[int, ...], max_side: int = 640) -> int:
+def _reduced_flag(shape: tuple[int, ...], max_side: int = SHARPNESS_SIDE) -> int:
     """The imdecode flag that decodes a JPEG to grayscale at the largest DCT reduction (1/2, 1/4,
     1/8) that keeps the longer side at least ``max_side`` (what :func:`sharpness` measures at)."""
     import cv2
@@ -475,48 +465,6 @@ def _reduced_flag(shape: tuple[int, ...], max_side: int = 640) -> int:
         if side // f >= max_side:
             return int(flag)
     return int(cv2.IMREAD_GRAYSCALE)
-
-
-_ODOM = struct.Struct("<IiII")
-
-
-_OdomFields = tuple[str, str, int, tuple[float, ...], tuple[float, ...]]
-
-
-def _odometry_raw(raw: bytes | memoryview, cdr: bool) -> _OdomFields | None:
-    """(frame_id, child_frame_id, stamp_ns, quaternion xyzw, position) of a serialised
-    nav_msgs/Odometry (ROS1 or CDR), read in place; None when the bytes do not parse."""
-    try:
-        if not cdr:
-            _seq, sec, nsec, n = _ODOM.unpack_from(raw, 0)
-            o = 16
-            frame = bytes(raw[o:o + n]).decode()
-            o += n
-            (n2,) = struct.unpack_from("<I", raw, o)
-            o += 4
-            child = bytes(raw[o:o + n2]).decode()
-            o += n2
-            v = struct.unpack_from("<7d", raw, o)
-        else:
-            e = "<" if raw[1] == 1 else ">"
-            sec, nsec, n = struct.unpack_from(e + "iII", raw, 4)
-            o = 16
-            frame = bytes(raw[o:o + n]).rstrip(b"\0").decode()
-            o += n
-            o = 4 + ((o - 4 + 3) & ~3)
-            (n2,) = struct.unpack_from(e + "I", raw, o)
-            o += 4
-            child = bytes(raw[o:o + n2]).rstrip(b"\0").decode()
-            o += n2
-            o = 4 + ((o - 4 + 7) & ~7)
-            v = struct.unpack_from(e + "7d", raw, o)
-    except (struct.error, UnicodeDecodeError, IndexError):
-        return None
-    q = v[3:7]
-    qn = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-    if not math.isfinite(sum(v)) or abs(qn - 1.0) > 1e-3 or nsec >= 1_000_000_000:
-        return None
-    return frame, child, int(sec) * 1_000_000_000 + int(nsec), tuple(q), tuple(v[:3])
 
 
 def _write_kept(reader: Any, p: Path, topic: str, keep: dict[int, tuple[Cut, int]], scan: _Scan,
@@ -542,7 +490,7 @@ def _write_kept(reader: Any, p: Path, topic: str, keep: dict[int, tuple[Cut, int
             break
         if k not in keep:
             continue
-        msg = _deserialize(reader, raw, conn.msgtype, p)
+        msg = deserialize(reader, raw, conn.msgtype, p)
         data = bytes(msg.data) if conn.msgtype.endswith("CompressedImage") else b""
         if data[:2] == b"\xff\xd8":
             target(k).write_bytes(data)  # a JPEG already: copied as recorded
@@ -558,20 +506,13 @@ def _write_kept(reader: Any, p: Path, topic: str, keep: dict[int, tuple[Cut, int
         target(k).write_bytes(enc.tobytes())
 
 
-def _deserialize(reader: Any, raw: bytes, msgtype: str, path: Path) -> Any:
-    try:
-        return reader.deserialize(raw, msgtype)
-    except Exception as exc:
-        raise InputError(f"bag is damaged or truncated: {type(exc).__name__}: {exc}", path) from exc
-
-
 def _make_cuts(s: ExtractSettings, p: Path, bag_start: int, stamps: npt.NDArray[np.int64], T: F64 | None,
                valid: npt.NDArray[np.bool_] | None) -> list[Cut]:
     chosen = [x for x in (s.plan, s.instances) if x is not None]
     if len(chosen) > 1 or (chosen and (s.start is not None or s.stop is not None)):
         raise InputError("use one of --plan, --instances or --start/--stop")
     if s.plan is not None:
-        return [Cut(_dir_name(i), i, a, b) for i, a, b in _plan_windows(s.plan, bag_start)]
+        return _plan_cuts(s.plan, bag_start)
     if s.instances is not None:
         if T is None or valid is None:
             raise InputError("--instances needs camera poses (odometry or /tf) in the bag", p)

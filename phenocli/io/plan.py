@@ -2,14 +2,18 @@
 
 ``{"schema": "phenocli.plan/1", "frame", "targets", "skipped": {id: why}, "global_path": [node
 ids], "trajectory": {"t": [ns], "x", "y", "yaw", "v", "mode": ["transit"|"sample"], "instance"},
-"viewpoints": [[x, y]], "robot": {...}, "stats": {...}}``; the trajectory arrays have equal length.
+"viewpoints": [[x, y]], "robot": {...}, "stats": {...}}``; the trajectory arrays have equal length
+and ``t`` is integer nanoseconds (SPEC.md), from any epoch: what counts is the time since ``t[0]``.
+
+This module is the one reader of a plan: the steps that follow a plan (``pheno extract-frames
+--plan``, ``pheno synth --plan``) take its trajectory and its sampling windows from here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -18,7 +22,8 @@ from phenocli.errors import InputError
 from phenocli.io.artefact import check_schema, load_json, require, schema_tag
 from phenocli.io.atomic import write_json, write_text
 
-__all__ = ["SCHEMA", "PlanRecord", "read_plan", "write_plan", "write_plan_csv"]
+__all__ = ["SCHEMA", "PlanRecord", "SamplingWindow", "read_plan", "read_sampling_windows", "sampling_windows",
+           "write_plan", "write_plan_csv"]
 
 KIND, VERSION = "plan", 1
 SCHEMA = schema_tag(KIND, VERSION)
@@ -41,6 +46,50 @@ class PlanRecord:
     viewpoints: list[list[float]] = field(default_factory=list)
     robot: dict[str, Any] = field(default_factory=dict)
     frame: str = "map"
+
+    @property
+    def elapsed_ns(self) -> npt.NDArray[np.int64]:
+        """(n,) int64 nanoseconds since the trajectory's first point."""
+        return self.t_ns - self.t_ns[0] if len(self.t_ns) else self.t_ns.copy()
+
+    def windows(self) -> list[SamplingWindow]:
+        return sampling_windows(self)
+
+
+class SamplingWindow(NamedTuple):
+    """One stretch of the trajectory that samples one instance (``mode == "sample"``)."""
+
+    instance: int
+    start_ns: int
+    """Nanoseconds from the plan's start (``t[0]``) to the window's first point."""
+    stop_ns: int
+    """... to its last point."""
+    first: int
+    """Index of its first trajectory point."""
+    last: int
+    """Index of its last trajectory point (inclusive)."""
+
+
+def sampling_windows(p: PlanRecord) -> list[SamplingWindow]:
+    """The plan's sampling windows in time order: each maximal run of points with ``mode ==
+    "sample"`` and one instance >= 0. An instance passed twice (its two sides) has two windows."""
+    key = np.where(np.asarray(p.mode) == "sample", p.instance, -1)
+    if len(key) == 0:
+        return []
+    change = np.flatnonzero(np.diff(key) != 0) + 1
+    first = np.concatenate([[0], change])
+    last = np.concatenate([change - 1, [len(key) - 1]])
+    rel = p.elapsed_ns
+    return [SamplingWindow(int(key[a]), int(rel[a]), int(rel[b]), int(a), int(b))
+            for a, b in zip(first, last, strict=True) if key[a] >= 0]
+
+
+def read_sampling_windows(path: str | Path) -> list[SamplingWindow]:
+    """The sampling windows of a plan.json; a plan without any is refused."""
+    out = read_plan(path).windows()
+    if not out:
+        raise InputError("the plan has no sampling windows (trajectory mode 'sample' with an instance)", Path(path))
+    return out
 
 
 def write_plan(path: str | Path, p: PlanRecord) -> None:
@@ -80,6 +129,10 @@ def read_plan(path: str | Path) -> PlanRecord:
     bad = sorted(set(arrs["mode"]) - {"transit", "sample"})
     if bad:
         raise InputError(f"trajectory.mode has unknown values {bad}", pth)
+    not_ns = [t_ for t_ in arrs["t"] if isinstance(t_, bool) or not isinstance(t_, int)]
+    if not_ns:
+        raise InputError(f"trajectory.t must be integer nanoseconds, got {not_ns[0]!r} "
+                         "(a plan with times in seconds is not a phenocli plan)", pth)
     try:
         x = np.asarray(arrs["x"], dtype=np.float64)
         y = np.asarray(arrs["y"], dtype=np.float64)
@@ -87,8 +140,10 @@ def read_plan(path: str | Path) -> PlanRecord:
         v = np.asarray(arrs["v"], dtype=np.float64)
         t = np.asarray(arrs["t"], dtype=np.int64)
         inst = np.asarray(arrs["instance"], dtype=np.int64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"trajectory holds a non-number: {exc}", pth) from exc
+    if not all(np.isfinite(a).all() for a in (x, y, yaw, v)):
+        raise InputError("trajectory holds a non-finite number", pth)
     if len(t) > 1 and (np.diff(t) < 0).any():
         raise InputError("trajectory.t is not increasing", pth)
     return PlanRecord(

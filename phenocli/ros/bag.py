@@ -16,7 +16,7 @@ from typing import Any
 
 from phenocli.errors import InputError, TopicError
 
-__all__ = ["BagInfo", "iter_messages", "open_bag", "pick_topic"]
+__all__ = ["BagInfo", "deserialize", "iter_messages", "open_bag", "pick_topic", "stamp_ns"]
 
 
 @dataclass
@@ -97,17 +97,29 @@ def pick_topic(
     )
 
 
+def _damaged(exc: Exception, path: Path) -> InputError:
+    return InputError(f"bag is damaged or truncated: {type(exc).__name__}: {exc}", path)
+
+
+def deserialize(reader: Any, raw: bytes | memoryview, msgtype: str, path: Path) -> Any:
+    """One message of ``reader``'s bag; bytes that do not deserialise are a damaged bag (InputError)."""
+    try:
+        return reader.deserialize(raw, msgtype)
+    except Exception as exc:  # rosbags raises several unrelated error classes here
+        raise _damaged(exc, path) from exc
+
+
 def iter_messages(reader: Any, topics: Iterable[str], path: Path) -> Iterator[tuple[str, int, Any]]:
     """Yield ``(topic, record_ns, message)`` in record order for the named topics."""
     wanted = set(topics)
     conns = [c for c in reader.connections if c.topic in wanted]
     try:
         for conn, record_ns, raw in reader.messages(connections=conns):
-            yield conn.topic, int(record_ns), reader.deserialize(raw, conn.msgtype)
+            yield conn.topic, int(record_ns), deserialize(reader, raw, conn.msgtype, path)
     except InputError:
         raise
-    except Exception as exc:
-        raise InputError(f"bag is damaged or truncated: {type(exc).__name__}: {exc}", path) from exc
+    except Exception as exc:  # reading the records themselves
+        raise _damaged(exc, path) from exc
 
 
 def stamp_ns(header: Any) -> int:

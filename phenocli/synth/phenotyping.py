@@ -1,7 +1,8 @@
 """The phenotyping drive: the robot circles a few chosen plants with a side-mounted camera.
 
-The route follows the planner's ``plan.json`` trajectory (arrays ``t, x, y, yaw`` in the map
-frame, with ``mode`` and ``instance`` marking the sampling windows) when one is given; otherwise
+The route follows the planner's ``plan.json`` trajectory (read by ``io.plan``: ``t`` in ns, ``x, y,
+yaw`` in the map frame, and its sampling windows; the plan's start is the bag's first stamp) when
+one is given; otherwise
 a scripted route drives a U round the nearer row end of each chosen plant, so the camera (on the
 left, looking left) sees the plant from one aisle, the row end and the other aisle, with transits
 between plants. The bag holds ``/camera/image_raw/compressed`` (JPEG), ``/camera/camera_info``,
@@ -14,7 +15,6 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -175,27 +175,6 @@ def _scripted(scene: Scene, params: PhenoParams, plants: list[int]) -> tuple[F64
     return np.vstack(path), np.concatenate(speed), ranges
 
 
-def _read_plan(path: Path) -> dict[str, Any]:
-    from phenocli.io.artefact import load_json, require
-
-    data = load_json(path)
-    if not isinstance(data, dict) or not str(data.get("schema", "")).startswith("phenocli.plan/"):
-        raise InputError("not a plan.json (schema phenocli.plan/N)", path)
-    traj = require(data, "trajectory", dict, path)
-    out: dict[str, Any] = {}
-    for key in ("t", "x", "y", "yaw"):
-        out[key] = np.asarray(require(traj, key, list, path, "trajectory"), dtype=np.float64)
-    n = len(out["t"])
-    if n < 2 or any(len(out[k]) != n for k in ("x", "y", "yaw")):
-        raise InputError("trajectory arrays t, x, y, yaw must have the same length (at least 2)", path)
-    if not all(np.isfinite(out[k]).all() for k in ("t", "x", "y", "yaw")) or np.any(np.diff(out["t"]) <= 0):
-        raise InputError("trajectory t must increase strictly and every value be finite", path)
-    out["mode"] = list(traj.get("mode", ["sample"] * n))
-    out["instance"] = np.asarray(traj.get("instance", [-1] * n), dtype=np.int64)
-    out["targets"] = [int(x) for x in data.get("targets", [])]
-    return out
-
-
 def _windows_from_flags(stamps: npt.NDArray[np.int64], inst: npt.NDArray[np.int64]) -> list[dict[str, int]]:
     """Contiguous runs of the same instance >= 0 as time windows."""
     out: list[dict[str, int]] = []
@@ -215,20 +194,23 @@ def _windows_from_flags(stamps: npt.NDArray[np.int64], inst: npt.NDArray[np.int6
 def plan_phenotyping(scene: Scene, params: PhenoParams) -> PhenoRoute:
     T_map_local = scene.T_map_local()
     rate = params.odom_rate_hz
+    windows: list[dict[str, int]] | None = None
     if params.plan is not None and params.plan.is_file():
-        pl = _read_plan(params.plan)
-        t = np.arange(0.0, pl["t"][-1] - pl["t"][0], 1.0 / rate)
-        tq = pl["t"][0] + t
-        xy_map = np.column_stack([np.interp(tq, pl["t"], pl["x"]), np.interp(tq, pl["t"], pl["y"])])
-        yaw = np.interp(tq, pl["t"], np.unwrap(pl["yaw"])) - scene.yaw
+        from phenocli.io.plan import read_plan
+
+        pl = read_plan(params.plan)
+        if len(pl.t_ns) < 2 or pl.elapsed_ns[-1] <= 0:
+            raise InputError("the plan's trajectory needs at least two points over a positive time", params.plan)
+        t_plan = pl.elapsed_ns.astype(np.float64) * 1e-9
+        t = np.arange(0.0, t_plan[-1], 1.0 / rate)
+        xy_map = np.column_stack([np.interp(t, t_plan, pl.x), np.interp(t, t_plan, pl.y)])
+        yaw = np.interp(t, t_plan, np.unwrap(pl.yaw)) - scene.yaw
         c, s = math.cos(-scene.yaw), math.sin(-scene.yaw)
         d = xy_map - np.asarray(scene.params.origin[:2])
         uv = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]])
-        sample = np.array([m == "sample" for m in pl["mode"]])
-        inst_key = np.where(sample, pl["instance"], -1)
-        idx = np.clip(np.searchsorted(pl["t"], tq, side="right") - 1, 0, len(pl["t"]) - 1)
-        inst = inst_key[idx]
-        plants = pl["targets"] or sorted({int(i) for i in inst if i >= 0})
+        windows = [{"instance": w.instance, "start_ns": T0_PHENO_NS + w.start_ns, "stop_ns": T0_PHENO_NS + w.stop_ns}
+                   for w in pl.windows()]
+        plants = pl.targets or sorted({w["instance"] for w in windows})
         source = "plan"
     else:
         plants = params.plants or _default_plants(scene)
@@ -259,7 +241,9 @@ def plan_phenotyping(scene: Scene, params: PhenoParams) -> PhenoRoute:
         q_uv = np.column_stack([np.interp(tt, key_t, key_uv[:, 0]), np.interp(tt, key_t, key_uv[:, 1])])
         return T_map_local[None] @ _pose_on_terrain(scene, q_uv, np.interp(tt, key_t, key_yaw))
 
-    return PhenoRoute(stamps, pose_at(stamps), _windows_from_flags(stamps, inst), plants, source, pose_at)
+    if windows is None:
+        windows = _windows_from_flags(stamps, inst)
+    return PhenoRoute(stamps, pose_at(stamps), windows, plants, source, pose_at)
 
 
 @dataclass

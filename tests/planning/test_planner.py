@@ -18,7 +18,7 @@ from phenocli.perception.graph import build_graph
 from phenocli.planning import PlanParams, plan_baseline, plan_route
 from phenocli.planning.local import chomp, curvature, speed_profile
 from phenocli.planning.occupancy import PlanningGrid, RobotParams
-from tests.conftest import run_pheno
+from tests.conftest import ROOT, run_pheno
 
 
 def farm(rows: int = 3, per_row: int = 5, spacing: float = 2.0, row_gap: float = 3.0, size: float = 0.8,
@@ -164,24 +164,21 @@ ROBOTS = {"orchard": RobotParams(),
           "greenhouse": RobotParams(width=0.3, length=0.5, margin=0.06, min_turn_radius=0.4)}
 
 
-def _scene(map_ply: Path, out: Path) -> tuple:
+def _scene(files: Path) -> tuple:
     from phenocli.io.graph import read_graph
     from phenocli.io.grid import read_grid
 
-    run_pheno("detect", map_ply, "-o", out / "instances.json", "-q", check=True)
-    run_pheno("graph", out / "instances.json", "-o", out / "graph.json", "--clearance", "0.3", "-q", check=True)
-    run_pheno("traverse", map_ply, "-o", out / "traverse.npz", "-q", check=True)
-    return read_graph(out / "graph.json"), read_grid(out / "traverse.npz")
+    return read_graph(files / "graph.json"), read_grid(files / "traverse.npz")
 
 
 @pytest.fixture(scope="module")
-def orchard_scene(orchard_map: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple:
-    return _scene(orchard_map, tmp_path_factory.mktemp("orchard-plan"))
+def orchard_scene(orchard_files: Path) -> tuple:
+    return _scene(orchard_files)
 
 
 @pytest.fixture(scope="module")
-def greenhouse_scene(greenhouse_map: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple:
-    return _scene(greenhouse_map, tmp_path_factory.mktemp("greenhouse-plan"))
+def greenhouse_scene(greenhouse_files: Path) -> tuple:
+    return _scene(greenhouse_files)
 
 
 def _check_drivable(gm: object, grid: TraverseGrid, robot: RobotParams, targets: list[int] | None) -> None:
@@ -216,7 +213,7 @@ def test_greenhouse_recipe_sets_the_small_robot(greenhouse_scene: tuple, tmp_pat
     gm, grid = greenhouse_scene
     write_graph(tmp_path / "graph.json", gm)
     write_grid(tmp_path / "t.npz", grid)
-    recipe = Path(__file__).resolve().parents[1] / "recipes" / "greenhouse.toml"
+    recipe = ROOT / "recipes" / "greenhouse.toml"
     r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "6,9",
                   "-o", tmp_path / "plan.json", "--config", recipe, "-q")
     assert r.returncode == 0, r.stderr

@@ -12,6 +12,7 @@ import pytest
 from phenocli.frames.extract import relative_sharpness, select_frames, sharpness
 from phenocli.io.frames import read_frames
 from phenocli.io.npz import read_npz
+from phenocli.io.plan import PlanRecord, write_plan
 from phenocli.io.truth import read_truth
 from phenocli.ros.writer import BagWriter
 from tests.conftest import run_pheno
@@ -57,20 +58,20 @@ def test_cut_by_plan_and_by_window(orchard: Path, tmp_path: Path) -> None:
     bag = _pheno_bag(orchard)
     ph = read_truth(orchard).meta["phenotyping"]
     t0 = 1_700_003_600_000_000_000  # the bag's first message (the synth epoch)
-    t, mode, inst = [0.0], ["transit"], [-1]
+    # a plan whose clock starts elsewhere (its own t[0]): only the time since t[0] counts
+    t_plan0 = 5 * 10**18
+    t, mode, inst = [t_plan0], ["transit"], [-1]
     for w in ph["windows"]:
         for s in (w["start_ns"], w["stop_ns"]):
-            t.append((s - t0) * 1e-9)
+            t.append(t_plan0 + s - t0)
             mode.append("sample")
             inst.append(w["instance"])
-        t.append(t[-1] + 0.5)
+        t.append(t[-1] + 500_000_000)
         mode.append("transit")
         inst.append(-1)
     n = len(t)
-    plan = {"schema": "phenocli.plan/1", "targets": ph["plants"], "global_path": [],
-            "trajectory": {"t": t, "x": [0.0] * n, "y": [0.0] * n, "yaw": [0.0] * n, "v": [0.5] * n,
-                           "mode": mode, "instance": inst}, "stats": {}}
-    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    write_plan(tmp_path / "plan.json", PlanRecord(ph["plants"], [], np.array(t), np.zeros(n), np.zeros(n), np.zeros(n),
+                                                 np.full(n, 0.5), mode, np.array(inst)))
     r = run_pheno("extract-frames", bag, "-o", tmp_path / "p", "--plan", tmp_path / "plan.json",
                   "--max-frames", "20", "-q")
     assert r.returncode == 0, r.stderr
@@ -80,6 +81,12 @@ def test_cut_by_plan_and_by_window(orchard: Path, tmp_path: Path) -> None:
         fs = read_frames(tmp_path / "p" / f"plant_{w['instance']:04d}")
         assert len(fs.frames) == 20
         assert all(w["start_ns"] <= f.stamp_ns <= w["stop_ns"] for f in fs.frames)
+    # a plan whose times are seconds (what the old readers took) is refused, not cut past the bag's end
+    data = json.loads((tmp_path / "plan.json").read_text())
+    data["trajectory"]["t"] = [(v - t_plan0) * 1e-9 for v in data["trajectory"]["t"]]
+    (tmp_path / "plan_s.json").write_text(json.dumps(data))
+    r = run_pheno("extract-frames", bag, "-o", tmp_path / "s", "--plan", tmp_path / "plan_s.json")
+    assert r.returncode == 2 and "integer nanoseconds" in r.stderr and not (tmp_path / "s").exists()
     r = run_pheno("extract-frames", bag, "-o", tmp_path / "w", "--start", "2", "--stop", "4", "-q")
     assert r.returncode == 0, r.stderr
     fs = read_frames(tmp_path / "w" / "all")
@@ -177,32 +184,3 @@ def test_real_bags(shared_data: Path, tmp_path: Path) -> None:
         r = run_pheno("extract-frames", bag, "-o", tmp_path / "x")
         assert r.returncode == 2 and what in r.stderr, r.stderr
     assert "/tf_static" in r.stderr and not (tmp_path / "x").exists()
-
-
-@pytest.mark.parametrize("fmt", ["rosbag1", "mcap", "sqlite3"])
-def test_odometry_read_in_place(tmp_path: Path, fmt: str) -> None:
-    """The one pass reads Odometry from the raw bytes (ROS1 and CDR) exactly as rosbags would."""
-    from phenocli.frames.extract import _odometry_raw
-    from phenocli.ros.bag import open_bag
-
-    bag = tmp_path / ("o.bag" if fmt == "rosbag1" else "o")
-    q = np.array([0.1, -0.2, 0.3, 0.9])
-    q /= np.linalg.norm(q)
-    with BagWriter(bag, fmt) as bw:  # type: ignore[arg-type]
-        for k, (parent, child) in enumerate([("map", "base_link"), ("odom", "b"), ("world_frame", "")]):
-            t = 1_000_000_000 + 123_456_789 * k
-            msg = bw.odometry(t, parent, child, q, (1.5 + k, -2.0, 0.25), lin_vel=(0.1, 0, 0), ang_vel=(0, 0, 0.2))
-            bw.write("/odom", "nav_msgs/msg/Odometry", msg, t)
-    with open_bag(bag) as (reader, _info):
-        n = 0
-        for conn, _rec, raw in reader.messages(connections=list(reader.connections)):
-            m = reader.deserialize(raw, conn.msgtype)
-            od = _odometry_raw(raw, bool(reader.is2))
-            assert od is not None
-            p, o = m.pose.pose.position, m.pose.pose.orientation
-            assert od[:3] == (m.header.frame_id, m.child_frame_id,
-                              m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
-            assert od[3] == (o.x, o.y, o.z, o.w) and od[4] == (p.x, p.y, p.z)
-            n += 1
-    assert n == 3
-    assert _odometry_raw(b"\x00" * 10, False) is None
