@@ -21,7 +21,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -36,6 +36,7 @@ __all__ = ["PoseReport", "PoseSettings", "estimate_poses", "intrinsics_from_came
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
 Method = Literal["auto", "odometry", "colmap"]
+Matching = Literal["auto", "sequential", "exhaustive"]
 INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -45,15 +46,22 @@ class PoseSettings:
     bag: Path | None = None
     """Default: the bag named in frames.json."""
     method: Method = "auto"
+    """odometry (odometry/tf at each stamp), colmap (pycolmap SfM), or auto (odometry when there is some)."""
     refine: bool = False
+    """Triangulate from the odometry poses and bundle-adjust them (pycolmap)."""
     intrinsics: Intrinsics | None = None
+    """Camera intrinsics when the bag has no CameraInfo."""
     fisheye: bool = False
+    """The intrinsics are equidistant fisheye (k1..k4)."""
     odom_topic: str | None = None
+    """Odometry topic (found when there is only one)."""
     info_topic: str | None = None
+    """CameraInfo topic (found when there is only one)."""
     camera_frame: str | None = None
     """Default: the images' header.frame_id, as frames.json records it."""
     map_frame: str | None = None
-    matching: str = "auto"
+    matching: Matching = "auto"
+    """SfM matching: sequential for video-like frames, exhaustive for small sets; auto picks."""
     pose_tolerance: float = 0.05
     """Seconds a frame may lie outside the pose data and still get a pose (clamped)."""
     sparse_ply: bool = True
@@ -61,6 +69,16 @@ class PoseSettings:
     """colmap: align the SfM result to the odometry (metric scale, map frame) when the bag has it."""
     seed: int = 0
     threads: int = -1
+    """pycolmap threads (-1: all cores)."""
+
+    def __post_init__(self) -> None:
+        for name, choices in (("method", Method), ("matching", Matching)):
+            if getattr(self, name) not in get_args(choices):
+                raise InputError(f"{name} must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")
+        if self.refine and self.method == "colmap":
+            raise InputError("--refine refines odometry poses; it does not go with --method colmap")
+        if self.pose_tolerance < 0:
+            raise InputError(f"pose_tolerance must not be negative, got {self.pose_tolerance}")
 
 
 @dataclass
