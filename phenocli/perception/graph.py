@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -21,9 +22,31 @@ from phenocli.io.instances import InstanceSet
 from phenocli.perception.preview import box_corners
 from phenocli.perception.rows import find_rows
 
-__all__ = ["build_graph", "corner_id"]
+__all__ = ["GraphParams", "build_graph", "corner_id"]
 
 SIDES = ("right", "left")  # relative to the row direction
+
+
+@dataclass(frozen=True)
+class GraphParams:
+    """Settings of the graph map (``[graph]`` in a ``--config`` file)."""
+
+    clearance: float = 0.3
+    """Margin added around each plant's box (m): the corners the robot passes."""
+    access_distance: float = 1.5
+    """Access nodes stand this far beyond a row's outermost corner (m)."""
+    row_tolerance: float | None = None
+    """Largest offset of a plant from its row line (m); None: 0.35 x the plant spacing."""
+    row_direction_deg: float | None = None
+    """Row direction in degrees; None: found from the instance centres."""
+
+    def __post_init__(self) -> None:
+        if self.clearance < 0:
+            raise InputError(f"clearance must not be negative, got {self.clearance}")
+        if not self.access_distance > 0:
+            raise InputError(f"access_distance must be positive, got {self.access_distance}")
+        if self.row_tolerance is not None and not self.row_tolerance > 0:
+            raise InputError(f"row_tolerance must be positive, got {self.row_tolerance}")
 
 
 def corner_id(instance: int, side: str, end: int, forward: bool) -> str:
@@ -35,19 +58,16 @@ def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
 
-def build_graph(inst: InstanceSet, clearance: float = 0.3, access_distance: float = 1.5,
-                tolerance: float | None = None, direction: float | None = None) -> GraphMap:
-    """Rows and the directed graph map of ``inst``.
-
-    clearance : margin added around each box (m)
-    access_distance : how far beyond a row's outermost corner its access nodes stand (m)
-    """
+def build_graph(inst: InstanceSet, params: GraphParams | None = None, **overrides: Any) -> GraphMap:
+    """Rows and the directed graph map of ``inst``; ``overrides`` replace fields of ``params``
+    (``build_graph(inst, clearance=0.45)``)."""
     import networkx as nx
 
+    p = replace(params or GraphParams(), **overrides)
+    clearance, access_distance, tolerance = p.clearance, p.access_distance, p.row_tolerance
+    direction = None if p.row_direction_deg is None else math.radians(p.row_direction_deg)
     if not inst.instances:
         raise InputError("no instances: nothing to build a graph from")
-    if clearance < 0 or access_distance <= 0:
-        raise InputError("--clearance must be >= 0 and --access-distance > 0")
     items = inst.instances
     xy = np.array([i.center[:2] for i in items], dtype=np.float64)
     fit = find_rows(xy, tolerance, direction=direction)
