@@ -21,7 +21,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, NamedTuple, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -187,8 +187,115 @@ def _image_size(path: Path) -> tuple[int, int]:
     return int(img.shape[1]), int(img.shape[0])
 
 
+class _BagData(NamedTuple):
+    """What the bag gives the frames: intrinsics (if CameraInfo), and odometry camera poses."""
+
+    K: Intrinsics | None
+    fisheye: bool
+    T_odom: F64 | None
+    """(n, 4, 4) T_map_cam per frame, or None without odometry."""
+    valid: npt.NDArray[np.bool_] | None
+    """(n,) frames within the odometry's time span."""
+
+
+class _Posed(NamedTuple):
+    poses: dict[str, F64]
+    points: F64
+    colors: npt.NDArray[np.uint8]
+    K: Intrinsics
+    camera_model: str
+
+
+def _from_bag(bag: Path, fr: _Frames, s: PoseSettings, rep: PoseReport) -> _BagData:
+    """CameraInfo intrinsics (unless given) and the odometry/tf camera pose at each frame's stamp."""
+    from phenocli.pose.tfposes import camera_poses, load_tf
+    from phenocli.ros.bag import open_bag
+
+    assert fr.stamps is not None
+    K, fisheye = s.intrinsics, s.fisheye
+    T_odom: F64 | None = None
+    valid: npt.NDArray[np.bool_] | None = None
+    frame = s.camera_frame or (fr.fs.camera_frame if fr.fs is not None else "")
+    with open_bag(bag) as (reader, info):
+        if K is None:
+            msg = _camera_info(reader, info, s.info_topic, frame)
+            if msg is not None:
+                K, fisheye = intrinsics_from_camera_info(msg)
+                rep.intrinsics_source = "CameraInfo"
+        if s.method != "colmap" or s.align:  # odometry also scales and orients SfM
+            try:
+                buf, src = load_tf(reader, info, s.odom_topic)
+                if buf.roots_with_timed_edges():
+                    cp = camera_poses(buf, frame, fr.stamps, src, s.map_frame, int(s.pose_tolerance * 1e9))
+                    T_odom, valid = cp.T_map_cam, cp.valid
+                    rep.map_frame = cp.map_frame
+                    if cp.alias:
+                        rep.notes.append(f"camera frame {frame!r} not in the tree; taken at {cp.alias!r}")
+            except InputError as exc:
+                if s.method == "odometry":
+                    raise
+                log.warning(f"{bag}: no odometry poses ({exc})")
+    return _BagData(K, fisheye, T_odom, valid)
+
+
+def _odometry_posed(fr: _Frames, b: _BagData, bag: Path | None, work: Path, s: PoseSettings,
+                    rep: PoseReport) -> _Posed:
+    """The odometry poses of the frames within its span; refined by pycolmap when asked."""
+    assert b.T_odom is not None and b.valid is not None and b.K is not None
+    if not b.valid.any():
+        raise InputError("no frame lies within the odometry's time span", bag)
+    poses = {n: b.T_odom[k] for k, n in enumerate(fr.names) if b.valid[k]}
+    points, colors = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8)
+    rep.pose_source = "odometry"
+    if s.refine:
+        from phenocli.pose.sfm import refine_with_known_poses
+
+        res = refine_with_known_poses(fr.image_dir, list(poses), poses, work, b.K, b.fisheye, s.matching, s.threads)
+        poses = {n: res.T_world_cam.get(n, T) for n, T in poses.items()}
+        points, colors = res.points, res.colors
+        rep.pose_source = "odometry+colmap"
+        rep.seconds.update(res.seconds)
+        rep.notes.append(f"refined: mean reprojection error {res.mean_reprojection_error:.3f} px")
+    return _Posed(poses, points, colors, b.K, "OPENCV_FISHEYE" if b.fisheye else "OPENCV")
+
+
+def _sfm_posed(fr: _Frames, b: _BagData, work: Path, s: PoseSettings, rep: PoseReport) -> _Posed:
+    """pycolmap SfM, aligned (Sim(3), Umeyama) to the odometry where at least 3 frames have both."""
+    from phenocli.pose.sfm import run_sfm, umeyama
+
+    res = run_sfm(fr.image_dir, fr.names, work, b.K, b.fisheye, s.matching, s.seed, s.threads)
+    rep.seconds.update(res.seconds)
+    if rep.intrinsics_source == "":
+        rep.intrinsics_source = "colmap"
+    poses, points = res.T_world_cam, res.points
+    rep.pose_source = "colmap"
+    if b.T_odom is not None and b.valid is not None:
+        idx = {n: k for k, n in enumerate(fr.names)}
+        common = [n for n in poses if b.valid[idx[n]]]
+        if len(common) >= 3:
+            T_odom = b.T_odom
+            sc, R, t = umeyama(np.array([poses[n][:3, 3] for n in common]),
+                               np.array([T_odom[idx[n]][:3, 3] for n in common]))
+            S = np.eye(4)
+            S[:3, :3], S[:3, 3] = R, t
+            for n in list(poses):
+                M = poses[n].copy()
+                M[:3, 3] *= sc
+                poses[n] = S @ M
+            points = sc * points @ R.T + t
+            resid = [float(np.linalg.norm(poses[n][:3, 3] - T_odom[idx[n]][:3, 3])) for n in common]
+            rep.sim3 = {"scale": sc, "aligned_to": "odometry", "frames": len(common),
+                        "rmse_m": float(np.sqrt(np.mean(np.square(resid))))}
+    rep.notes.append(f"SfM: mean reprojection error {res.mean_reprojection_error:.3f} px")
+    return _Posed(poses, points, res.colors, res.intrinsics, res.camera_model)
+
+
 def estimate_poses(folder: str | Path, output: str | Path, settings: PoseSettings | None = None) -> PoseReport:
-    """Write ``output`` (a transforms.json) for the frames in ``folder``; return a report."""
+    """Write ``output`` (a transforms.json) for the frames in ``folder``; return a report.
+
+    Stages: the bag's intrinsics and odometry poses (``_from_bag``), the method (auto: odometry
+    when at least half the frames have a pose), then odometry poses (optionally refined) or SfM.
+    """
     import time
 
     s = settings or PoseSettings()
@@ -199,105 +306,32 @@ def estimate_poses(folder: str | Path, output: str | Path, settings: PoseSetting
         out = out / "transforms.json"
     rep.frames_in = len(fr.names)
     bag = s.bag or (fr.fs.bag_path() if fr.fs is not None else None)
-    K: Intrinsics | None = s.intrinsics
-    fisheye = s.fisheye
-    rep.intrinsics_source = "--intrinsics" if K is not None else ""
-    T_odom: F64 | None = None
-    valid: npt.NDArray[np.bool_] | None = None
+    rep.intrinsics_source = "--intrinsics" if s.intrinsics is not None else ""
     t0 = time.perf_counter()
+    b = _BagData(s.intrinsics, s.fisheye, None, None)
     if bag is not None and fr.stamps is not None:
-        from phenocli.pose.tfposes import camera_poses, load_tf
-        from phenocli.ros.bag import open_bag
-
-        frame = s.camera_frame or (fr.fs.camera_frame if fr.fs is not None else "")
-        with open_bag(bag) as (reader, info):
-            if K is None:
-                msg = _camera_info(reader, info, s.info_topic, frame)
-                if msg is not None:
-                    K, fisheye = intrinsics_from_camera_info(msg)
-                    rep.intrinsics_source = "CameraInfo"
-            if s.method != "colmap" or s.align:  # odometry also scales and orients SfM
-                try:
-                    buf, src = load_tf(reader, info, s.odom_topic)
-                    if buf.roots_with_timed_edges():
-                        cp = camera_poses(buf, frame, fr.stamps, src, s.map_frame, int(s.pose_tolerance * 1e9))
-                        T_odom, valid = cp.T_map_cam, cp.valid
-                        rep.map_frame = cp.map_frame
-                        if cp.alias:
-                            rep.notes.append(f"camera frame {frame!r} not in the tree; taken at {cp.alias!r}")
-                except InputError as exc:
-                    if s.method == "odometry":
-                        raise
-                    log.warning(f"{bag}: no odometry poses ({exc})")
+        b = _from_bag(bag, fr, s, rep)
     elif s.method == "odometry":
         raise InputError("--method odometry needs frames.json from extract-frames and the bag (--bag)", folder)
     rep.seconds["bag"] = time.perf_counter() - t0
-    if K is None and fr.names:
+    if b.K is None and fr.names:
         w, h = _image_size(fr.image_dir / fr.names[0])
-        if s.method == "odometry" or (s.method == "auto" and T_odom is not None):
+        if s.method == "odometry" or (s.method == "auto" and b.T_odom is not None):
             raise InputError(f"no CameraInfo in the bag and no --intrinsics: give --intrinsics fx,fy,cx,cy "
                              f"for the {w}x{h} images", bag)
     method = s.method
     if method == "auto":
-        method = "odometry" if T_odom is not None and valid is not None and valid.mean() >= 0.5 else "colmap"
-    poses: dict[str, F64] = {}
-    points = np.zeros((0, 3))
-    colors = np.zeros((0, 3), dtype=np.uint8)
-    camera_model = "OPENCV_FISHEYE" if fisheye else "OPENCV"
+        method = "odometry" if b.T_odom is not None and b.valid is not None and b.valid.mean() >= 0.5 else "colmap"
     with tempfile.TemporaryDirectory(prefix="phenocli-sfm-") as tmpd:
-        work = Path(tmpd)
         if method == "odometry":
-            assert T_odom is not None and valid is not None
-            if not valid.any():
-                raise InputError("no frame lies within the odometry's time span", bag)
-            for k, n in enumerate(fr.names):
-                if valid[k]:
-                    poses[n] = T_odom[k]
-            rep.pose_source = "odometry"
-            if s.refine:
-                assert K is not None
-                from phenocli.pose.sfm import refine_with_known_poses
-
-                res = refine_with_known_poses(fr.image_dir, list(poses), poses, work, K, fisheye, s.matching,
-                                              s.threads)
-                poses = {n: res.T_world_cam.get(n, T) for n, T in poses.items()}
-                points, colors = res.points, res.colors
-                rep.pose_source = "odometry+colmap"
-                rep.seconds.update(res.seconds)
-                rep.notes.append(f"refined: mean reprojection error {res.mean_reprojection_error:.3f} px")
+            posed = _odometry_posed(fr, b, bag, Path(tmpd), s, rep)
         else:
-            from phenocli.pose.sfm import run_sfm, umeyama
-
-            res = run_sfm(fr.image_dir, fr.names, work, K, fisheye, s.matching, s.seed, s.threads)
-            rep.seconds.update(res.seconds)
-            K, camera_model = res.intrinsics, res.camera_model
-            if rep.intrinsics_source == "":
-                rep.intrinsics_source = "colmap"
-            poses, points, colors = res.T_world_cam, res.points, res.colors
-            rep.pose_source = "colmap"
-            if T_odom is not None and valid is not None:
-                idx = {n: k for k, n in enumerate(fr.names)}
-                common = [n for n in poses if valid[idx[n]]]
-                if len(common) >= 3:
-                    sc, R, t = umeyama(np.array([poses[n][:3, 3] for n in common]),
-                                       np.array([T_odom[idx[n]][:3, 3] for n in common]))
-                    S = np.eye(4)
-                    S[:3, :3], S[:3, 3] = R, t
-                    for n in list(poses):
-                        M = poses[n].copy()
-                        M[:3, 3] *= sc
-                        poses[n] = S @ M
-                    points = sc * points @ R.T + t
-                    resid = [float(np.linalg.norm(poses[n][:3, 3] - T_odom[idx[n]][:3, 3])) for n in common]
-                    rep.sim3 = {"scale": sc, "aligned_to": "odometry", "frames": len(common),
-                                "rmse_m": float(np.sqrt(np.mean(np.square(resid))))}
-            rep.notes.append(f"SfM: mean reprojection error {res.mean_reprojection_error:.3f} px")
-    if not poses:
+            posed = _sfm_posed(fr, b, Path(tmpd), s, rep)
+    if not posed.poses:
         raise RunError("no frame got a pose")
-    rep.frames_posed = len(poses)
-    rep.registered_fraction = len(poses) / max(1, rep.frames_in)
-    assert K is not None
-    _write(out, fr, poses, K, camera_model, rep, points, colors, s)
+    rep.frames_posed = len(posed.poses)
+    rep.registered_fraction = len(posed.poses) / max(1, rep.frames_in)
+    _write(out, fr, posed.poses, posed.K, posed.camera_model, rep, posed.points, posed.colors, s)
     return rep
 
 
