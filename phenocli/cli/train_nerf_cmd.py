@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    import logging
+
+    from phenocli.nerf.train import Trainer
 
 from phenocli.cli.common import Config, Quiet, Seed, Verbose, build_params, config_table, parse_box, start
 
@@ -51,7 +56,7 @@ def train_nerf_command(
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
     from phenocli.log import get_logger
-    from phenocli.nerf.train import NerfSettings, StepInfo, Trainer
+    from phenocli.nerf.train import NerfSettings, Trainer
 
     log = get_logger("train-nerf")
     if not transforms.exists():
@@ -73,6 +78,20 @@ def train_nerf_command(
     log.info(f"{transforms}: {len(trainer.train_views)} training and {len(trainer.test_views)} held-out views "
              f"at {trainer.train_views[0].K.w}x{trainer.train_views[0].K.h}, preset {s.preset}, space {s.space}, "
              f"device {trainer.device}, {s.model.n_levels}x{s.model.n_features} levels of 2^{s.model.log2_table}")
+    _train(trainer, quiet, log)
+    metrics = trainer.write_outputs()
+    if not quiet:
+        p = metrics["psnr_test"]
+        held = f"held-out PSNR {p:.2f} dB, SSIM {metrics['ssim_test']:.3f}" if p is not None else "no held-out views"
+        typer.echo(f"wrote {output} ({metrics['steps']} steps in {metrics['train_seconds']:.0f} s on "
+                   f"{metrics['device']}; {held})", err=True)
+
+
+def _train(trainer: Trainer, quiet: bool, log: logging.Logger) -> None:
+    """Run the training loop: a log line every 5 %, and a progress bar on a terminal."""
+    from phenocli.nerf.train import StepInfo
+
+    s = trainer.settings
     total = s.steps
     every = max(1, (total or 1000) // 20)
 
@@ -96,12 +115,6 @@ def train_nerf_command(
                            description=f"loss {info.loss:.4f}  PSNR {info.psnr:5.2f} dB")
 
             trainer.run(show)
-    metrics = trainer.write_outputs()
-    if not quiet:
-        p = metrics["psnr_test"]
-        held = f"held-out PSNR {p:.2f} dB, SSIM {metrics['ssim_test']:.3f}" if p is not None else "no held-out views"
-        typer.echo(f"wrote {output} ({metrics['steps']} steps in {metrics['train_seconds']:.0f} s on "
-                   f"{metrics['device']}; {held})", err=True)
 
 
 def _tty() -> bool:

@@ -135,6 +135,43 @@ def _first_scan_checks(buf: TfBuffer, s: MapSettings, map_frame: str, frame: str
     return frame
 
 
+def _scan_points(msg: Any, T: np.ndarray, stamp: int, s: MapSettings, report: MapReport,
+                 p: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """One scan's points in the map frame ((n, 3) float64) and intensities, range- and crop-filtered."""
+    arr = pointcloud2.decode(msg)
+    xyz_s = pointcloud2.xyz_view(arr)  # sensor frame, as stored (float32 mostly)
+    inten = _intensity(arr)
+    report.points_in += len(xyz_s)
+    if not msg.is_dense:  # the driver says there may be NaN returns
+        n_bad = int((~np.isfinite(xyz_s).all(axis=1)).sum())
+        report.nan_points += n_bad
+        if n_bad and not s.drop_nan:
+            raise InputError(f"scan at {stamp} ns has {n_bad} NaN points", p)
+    r2 = np.einsum("ij,ij->i", xyz_s, xyz_s)
+    keep = (r2 >= s.min_range**2) & (r2 <= s.max_range**2)  # NaN fails both: dropped
+    xyz = xyz_s[keep].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    inten = None if inten is None else inten[keep].astype(np.float32)
+    if s.crop is not None:
+        c = np.asarray(s.crop)
+        inside = ((xyz >= c[:3]) & (xyz <= c[3:])).all(axis=1)
+        xyz, inten = xyz[inside], None if inten is None else inten[inside]
+    report.points_kept += len(xyz)
+    return xyz, inten
+
+
+def _check_report(report: MapReport, cloud_topic: str, p: Path) -> None:
+    """Refuse a bag that gave no map, saying why."""
+    if report.scans_read == 0:
+        raise InputError(f"topic {cloud_topic!r} has no scans", p)
+    if report.scans_used == 0:
+        span = ""
+        if report.scans_without_pose:
+            span = f"; all {report.scans_without_pose} scans fall outside the pose data"
+        raise InputError(f"no scan could be placed in the map{span}", p)
+    if report.points_kept == 0:
+        raise InputError("every point was filtered out (check min_range, max_range, --crop)", p)
+
+
 def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple[Cloud, MapReport]:
     """Build the map of a survey bag. Raises InputError for a bag that cannot give one."""
     s = settings or MapSettings()
@@ -178,24 +215,7 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
                     t_read = time.perf_counter()
                     continue
                 T = buf.lookup(map_frame, frame, [stamp])[0]
-            arr = pointcloud2.decode(msg)
-            xyz_s = pointcloud2.xyz_view(arr)  # sensor frame, as stored (float32 mostly)
-            inten = _intensity(arr)
-            report.points_in += len(xyz_s)
-            if not msg.is_dense:  # the driver says there may be NaN returns
-                n_bad = int((~np.isfinite(xyz_s).all(axis=1)).sum())
-                report.nan_points += n_bad
-                if n_bad and not s.drop_nan:
-                    raise InputError(f"scan at {stamp} ns has {n_bad} NaN points", p)
-            r2 = np.einsum("ij,ij->i", xyz_s, xyz_s)
-            keep = (r2 >= s.min_range**2) & (r2 <= s.max_range**2)  # NaN fails both: dropped
-            xyz = xyz_s[keep].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-            inten = None if inten is None else inten[keep].astype(np.float32)
-            if s.crop is not None:
-                c = np.asarray(s.crop)
-                inside = ((xyz >= c[:3]) & (xyz <= c[3:])).all(axis=1)
-                xyz, inten = xyz[inside], None if inten is None else inten[inside]
-            report.points_kept += len(xyz)
+            xyz, inten = _scan_points(msg, T, stamp, s, report, p)
             report.scans_used += 1
             if acc is not None:
                 acc.add(xyz, inten)
@@ -205,15 +225,7 @@ def map_from_bag(path: str | Path, settings: MapSettings | None = None) -> tuple
             report.seconds_processing += t_read - t_got
         t1 = time.perf_counter()
         report.map_frame = map_frame or ""
-        if report.scans_read == 0:
-            raise InputError(f"topic {cloud_topic!r} has no scans", p)
-        if report.scans_used == 0:
-            span = ""
-            if report.scans_without_pose:
-                span = f"; all {report.scans_without_pose} scans fall outside the pose data"
-            raise InputError(f"no scan could be placed in the map{span}", p)
-        if report.points_kept == 0:
-            raise InputError("every point was filtered out (check --min-range, --max-range, --crop)", p)
+        _check_report(report, cloud_topic, p)
         if acc is not None:
             cloud = acc.result(s.min_points, report.map_frame)
         else:
