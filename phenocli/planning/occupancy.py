@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from phenocli.errors import InputError
 from phenocli.io.grid import TraverseGrid
 
 __all__ = ["PlanningGrid", "RobotParams"]
@@ -26,17 +27,28 @@ class RobotParams:
     """A car-like robot and its limits."""
 
     width: float = 0.6
+    """Robot width (m)."""
     length: float = 0.8
+    """Robot length (m)."""
     min_turn_radius: float = 0.6
+    """Minimum turning radius (m)."""
     margin: float = 0.1
     """Clearance kept beyond half the width (m)."""
     v_sample: float = 0.2
     """Top speed while sampling (m/s), the paper's 0.2."""
     v_transit: float = 1.0
+    """Top speed otherwise (m/s)."""
     a_max: float = 0.5
     """Longitudinal acceleration and braking limit (m/s²)."""
     a_lat: float = 0.5
     """Lateral acceleration limit (m/s²): v ≤ sqrt(a_lat / κ)."""
+
+    def __post_init__(self) -> None:
+        for name in ("width", "length", "min_turn_radius", "v_sample", "v_transit", "a_max", "a_lat"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"robot {name} must be > 0, got {getattr(self, name)}")
+        if not self.margin >= 0:
+            raise InputError(f"robot margin must be >= 0, got {self.margin}")
 
     @property
     def radius(self) -> float:
@@ -132,6 +144,30 @@ class PlanningGrid:
                 best = np.minimum(best, np.hypot(gx, gy))
         out[sel] = np.minimum(best * self.res, reach)
         return out
+
+    def blockers(self, xy: npt.ArrayLike) -> tuple[F64, list[str]]:
+        """What blocks each point: (n, 2) the centre of its nearest obstacle cell (NaN when the
+        point lies outside the grid or the grid has no obstacle) and why that cell is one
+        (``unobserved``, ``collision`` or its slope and step)."""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        out = np.full((len(p), 2), np.nan)
+        why = ["outside the grid"] * len(p)
+        ins = np.flatnonzero(self.inside(p))
+        if not self.obstacle.any():
+            return out, ["no obstacle"] * len(p)
+        iy, ix = self.cell(p[ins])
+        oy, ox = self._nearest[0, iy, ix], self._nearest[1, iy, ix]
+        out[ins] = self.grid.centers(oy, ox)
+        g = self.grid
+        for k, cy, cx in zip(ins, oy, ox, strict=True):
+            if not g.known[cy, cx]:
+                why[k] = "unobserved ground"
+            elif g.collision[cy, cx] >= g.obstacle_threshold:
+                why[k] = "a collision cell"
+            else:
+                slope, step = math.degrees(float(g.slope[cy, cx])), float(g.step[cy, cx])
+                why[k] = f"a cell of slope {slope:.0f}° and step {step:.2f} m"
+        return out, why
 
     def is_free(self, xy: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)

@@ -8,11 +8,13 @@ measures it. ``plan_baseline`` visits the same targets greedily with plain A* on
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -21,10 +23,11 @@ from phenocli.errors import InputError, RunError
 from phenocli.io.graph import GraphMap
 from phenocli.io.grid import TraverseGrid
 from phenocli.log import get_logger
-from phenocli.planning import local
-from phenocli.planning.global_path import FeasibleGraph, build_feasible_graph, plan_global
+from phenocli.planning import local, reachability
+from phenocli.planning.global_path import FeasibleGraph, GlobalPlan, build_feasible_graph, plan_global
 from phenocli.planning.metrics import coverage, trajectory_stats, turn_rounds
 from phenocli.planning.occupancy import PlanningGrid, RobotParams
+from phenocli.planning.reachability import Unreachable
 
 __all__ = ["PlanParams", "Route", "check_inputs", "plan_baseline", "plan_route"]
 
@@ -34,24 +37,47 @@ log = get_logger("plan")
 
 @dataclass
 class PlanParams:
+    """Settings of ``pheno plan`` (the ``[plan]`` table of ``--config``; the robot in ``[plan.robot]``
+    or, for its size, the command's options)."""
+
     robot: RobotParams = field(default_factory=RobotParams)
     ds: float = 0.05
     """Spacing of the output trajectory (m)."""
     viewpoint_spacing: float = 0.25
+    """Spacing of the preset viewpoints around a plant (m)."""
     snap: float = 0.5
     """How far a node may be moved sideways into free space (m)."""
     chomp_iters: int = 100
+    """CHOMP iterations."""
     alpha_s: float = 1.0
+    """CHOMP weight of smoothness."""
     alpha_c: float = 2.0
+    """CHOMP weight of the obstacle cost."""
     alpha_o: float = 0.5
+    """CHOMP weight of the pull towards the view positions (Φ_d)."""
     risk_weight: float = 2.0
     """A* edge cost: length x (1 + risk_weight x Υ)."""
     seed: int = 0
+    """Seed of the RRT's sampling."""
     pass_curvature: float = 0.8
     """Curvature limit of the aisle passes, as a fraction of 1 / turning radius: the rest is room
     for the spline that joins them to the turns."""
     turn_factor: float = 1.1
     """Radius of the headland turns' arcs, as a multiple of the turning radius."""
+
+    def __post_init__(self) -> None:
+        for name in ("ds", "viewpoint_spacing"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"plan {name} must be > 0 (m), got {getattr(self, name)}")
+        for name in ("snap", "alpha_s", "alpha_c", "alpha_o", "risk_weight"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"plan {name} must be >= 0, got {getattr(self, name)}")
+        if self.chomp_iters < 0:
+            raise InputError(f"plan chomp_iters must be >= 0, got {self.chomp_iters}")
+        if not 0 < self.pass_curvature <= 1:
+            raise InputError(f"plan pass_curvature must be in (0, 1], got {self.pass_curvature}")
+        if not self.turn_factor >= 1:
+            raise InputError(f"plan turn_factor must be >= 1, got {self.turn_factor}")
 
 
 @dataclass
@@ -69,6 +95,9 @@ class Route:
     viewpoints: F64
     stats: dict[str, Any]
     skipped: dict[int, str] = field(default_factory=dict)
+    """Target id -> why it was skipped (what blocks it)."""
+    unreachable: list[Unreachable] = field(default_factory=list)
+    """The corners of the skipped targets that the route cannot reach, and what blocks each."""
 
 
 def check_inputs(gm: GraphMap, grid: TraverseGrid) -> list[str]:
@@ -100,15 +129,16 @@ def _instances_of(gm: GraphMap) -> list[int]:
 
 
 def _start_node(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid,
-                start: tuple[float, float, float] | None) -> tuple[int, F64 | None]:
-    """The node Γ starts at, and the A* lead-in from the start pose when one was given."""
+                start: tuple[float, float, float] | None) -> tuple[int, F64 | None] | None:
+    """The node Γ starts at, and the A* lead-in from the start pose when one was given; None
+    when no start pose is given and no access node is in free space."""
     if start is None:
         first = gm.rows[0]["ends"][0] if gm.rows else fg.ids[0]
         k = fg.index[first]
         if not fg.feasible_node[k]:
             ok = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
             if not ok:
-                raise RunError("no access node of the graph is in free space for this robot")
+                return None
             k = ok[0]
         return k, None
     p = np.array(start[:2], dtype=np.float64)
@@ -169,9 +199,22 @@ class _Span:
     smooth: bool
 
 
+class _Passes(NamedTuple):
+    """The aisle passes along Γ (see :func:`_passes`)."""
+
+    eff: dict[int, F64]
+    """The view position at each position q of Γ (the node, or where its pass crosses it)."""
+    seg_poly: dict[int, F64]
+    """The pass's polyline from position q to q + 1."""
+    locked: set[int]
+    """Positions q whose polyline keeps the curvature limit (later steps keep it as it is)."""
+    moved: list[float]
+    """How far each view position moved (m)."""
+    spans: list[_Span]
+
+
 def _passes(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, path: list[int], max_curv: float | None,
-            warnings: list[str], run: float = 0.5
-            ) -> tuple[dict[int, F64], dict[int, F64], set[int], list[float], list[_Span]]:
+            warnings: list[str], run: float = 0.5) -> _Passes:
     """For each run of Γ along one side of a row, the forward-only pass (``aisle.plan_pass``).
 
     A pass reaches on from its first and last corner, on its own line, by ``run`` metres towards
@@ -244,7 +287,7 @@ def _passes(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, path: list[int], 
                 log.warning(w)
                 warnings.append(w)
         i = j + 1
-    return eff, seg_poly, locked, moved, spans
+    return _Passes(eff, seg_poly, locked, moved, spans)
 
 
 def _turns(fg: FeasibleGraph, pg: PlanningGrid, path: list[int], spans: list[_Span],
@@ -295,14 +338,93 @@ def _check_result(P: F64, clearance: F64, kappa: F64, robot: RobotParams, warnin
         warnings.append(w)
 
 
-def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
-               start: tuple[float, float, float] | None = None, params: PlanParams | None = None,
-               pg: PlanningGrid | None = None) -> Route:
-    """Plan the route through ``targets`` (instance ids; None: every instance)."""
-    p = params or PlanParams()
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    warnings = check_inputs(gm, grid)
+# -- the stages of plan_route ------------------------------------------------------------------------
+PIECE_STEP = 0.1
+"""Spacing (m) at which the free pieces are resampled for CHOMP (locked passes keep their points)."""
+CHOMP_REACH = 2
+"""CHOMP sees each free point with this many points on either side (its differences reach two)."""
+JOIN_TOL = 1e-6
+"""Pieces whose ends are farther apart than this (m) are joined by an A* connection."""
+FULL_COVER = 4
+"""View positions a target has (its four corners): covered by the trajectory when all are."""
+
+
+class _Timer:
+    """Seconds per named stage, and the total since it was made."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def stage(self, name: str, since_start: bool = False) -> Iterator[None]:
+        t = self.t0 if since_start else time.perf_counter()
+        yield
+        self.seconds[f"{name}_s"] = time.perf_counter() - t
+
+    def rounded(self) -> dict[str, float]:
+        return {**{k: round(v, 4) for k, v in self.seconds.items()},
+                "total_s": round(time.perf_counter() - self.t0, 4)}
+
+
+@dataclass
+class _Piece:
+    """One stretch of the initial path."""
+
+    poly: F64
+    mode: str
+    """``transit`` or ``sample``."""
+    instance: int
+    """The target it samples (-1: transit)."""
+    locked: bool
+    """A smooth pass or turn: its points stay as they are (CHOMP and the spline leave them)."""
+
+
+@dataclass
+class _Pieces:
+    """The initial path as it is built: pieces joined end to end, and the viewpoints used."""
+
+    pg: PlanningGrid
+    items: list[_Piece] = field(default_factory=list)
+    viewpoints: list[F64] = field(default_factory=list)
+
+    def add(self, poly: F64, mode: str, instance: int, locked: bool) -> None:
+        """Append a piece; where it does not begin where the last one ended (a pass's run-in
+        after a turn that could not be planned), an A* connection first."""
+        if self.items and float(np.linalg.norm(poly[0] - self.items[-1].poly[-1])) > JOIN_TOL:
+            a = self.items[-1].poly[-1]
+            gap = self.pg.astar(a, poly[0])
+            if gap is None:
+                raise RunError(f"A* found no path from ({a[0]:.2f}, {a[1]:.2f}) to "
+                               f"({poly[0][0]:.2f}, {poly[0][1]:.2f})")
+            self.add(gap, "transit", -1, False)
+        self.items.append(_Piece(poly, mode, instance, locked))
+
+
+class _Joined(NamedTuple):
+    """The pieces as one array of points, with each point's mode, instance and whether it is fixed."""
+
+    Q: F64
+    mode: npt.NDArray[np.str_]
+    instance: npt.NDArray[np.int64]
+    fixed: npt.NDArray[np.bool_]
+    w_desired: F64
+    """1 where the point is a view position CHOMP pulls towards (Φ_d), else 0."""
+
+
+class _Timed(NamedTuple):
+    """The interpolated trajectory with its speed profile."""
+
+    P: F64
+    t_s: F64
+    v: F64
+    yaw: F64
+    kappa: F64
+    mode: npt.NDArray[np.str_]
+    instance: npt.NDArray[np.int64]
+
+
+def _resolve_targets(gm: GraphMap, targets: list[int] | None) -> list[int]:
     known_ids = _instances_of(gm)
     if targets is None:
         targets = known_ids
@@ -311,66 +433,58 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         raise InputError(f"targets {', '.join(map(str, bad))} are not instances of the graph "
                          f"(it has {len(known_ids)}: {known_ids[0]}..{known_ids[-1]})" if known_ids
                          else "the graph has no instances")
-    targets = list(dict.fromkeys(targets))
-    if not targets:
+    out = list(dict.fromkeys(targets))
+    if not out:
         raise InputError("no targets")
-    pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
-    timings["grid_s"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    fg = build_feasible_graph(gm, pg, p.snap)
-    timings["feasibility_s"] = time.perf_counter() - t1
-    s_node, lead = _start_node(gm, fg, pg, start)
-    t2 = time.perf_counter()
-    gp = plan_global(gm, fg, targets, s_node)
-    timings["global_s"] = time.perf_counter() - t2
-    for t, why in gp.skipped.items():
-        log.warning(f"target {t} skipped: {why}")
-    if not gp.covered:
-        raise RunError("no target can be covered: " + "; ".join(f"{t}: {w}" for t, w in gp.skipped.items()))
+    return out
 
-    # -- initial path: A* between instances, RRT through viewpoints within one --------------------
-    t3 = time.perf_counter()
+
+def _skip_unreachable(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, gp: GlobalPlan,
+                      targets: list[int]) -> list[Unreachable]:
+    """Name in ``gp.skipped`` what blocks each skipped target; warn with a count and the first few
+    (plan.json lists them all); fail, in one short line, when nothing can be covered."""
+    corners = reachability.explain(gm, fg, pg, list(gp.skipped), gp.path)
+    for t in gp.skipped:
+        gp.skipped[t] = reachability.target_reason(corners[t], gp.skipped[t])
+    if gp.skipped:
+        line = reachability.summary(gp.skipped, len(targets))
+        if not gp.covered:
+            raise RunError(f"no target can be planned: {line}")
+        log.warning(f"{line} (skipped; plan.json lists every reason)")
+    return [u for t in gp.skipped for u in corners[t]]
+
+
+def _no_start(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, targets: list[int]) -> RunError:
+    """The error when no access node is free: what blocks the first of them, and the targets."""
+    acc = [k for k, kind in enumerate(fg.kind) if kind == "access"]
+    where, why = pg.blockers(fg.xy[acc[:1]]) if acc else (np.zeros((0, 2)), [])
+    first = (f"; e.g. {fg.ids[acc[0]]} ({fg.xy[acc[0], 0]:.2f}, {fg.xy[acc[0], 1]:.2f}) is blocked by "
+             f"{why[0]} at ({where[0, 0]:.2f}, {where[0, 1]:.2f})") if acc and np.isfinite(where).all() else ""
+    return RunError(f"no target can be planned: none of the graph's {len(acc)} access nodes is in free space for "
+                    f"this robot (clearance {pg.robot.radius:.2f} m){first}; {len(targets)} targets not planned")
+
+
+def _initial_path(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, gp: GlobalPlan, s_node: int,
+                  lead: F64 | None, p: PlanParams, warnings: list[str]) -> tuple[_Pieces, _Passes]:
+    """A* between instances, RRT through viewpoints within one; the aisle passes and the
+    headland turns where they could be planned."""
     rng = np.random.default_rng(p.seed)
     lat = _lateral(gm)
-    pieces: list[F64] = []
-    piece_mode: list[str] = []
-    piece_inst: list[int] = []
-    piece_locked: list[bool] = []
-    vps: list[F64] = []
-
-    def add(poly: F64, mode: str, inst: int, lock: bool) -> None:
-        """Append a piece; where it does not begin where the last one ended (a pass's run-in
-        after a turn that could not be planned), an A* connection first."""
-        if pieces and float(np.linalg.norm(poly[0] - pieces[-1][-1])) > 1e-6:
-            gap = pg.astar(pieces[-1][-1], poly[0])
-            if gap is None:
-                raise RunError(f"A* found no path from ({pieces[-1][-1][0]:.2f}, {pieces[-1][-1][1]:.2f}) "
-                               f"to ({poly[0][0]:.2f}, {poly[0][1]:.2f})")
-            add(gap, "transit", -1, False)
-        pieces.append(poly)
-        piece_mode.append(mode)
-        piece_inst.append(inst)
-        piece_locked.append(lock)
-
+    pieces = _Pieces(pg)
     if lead is not None:
-        add(lead, "transit", -1, False)
+        pieces.add(lead, "transit", -1, False)
     else:
-        pieces.append(fg.xy[s_node][None].copy())  # where Γ starts: a one-point piece
-        piece_mode.append("transit")
-        piece_inst.append(-1)
-        piece_locked.append(False)
+        pieces.items.append(_Piece(fg.xy[s_node][None].copy(), "transit", -1, False))  # where Γ starts
     # the passes along one side of a row: forward-only lateral profiles through the corners, and
     # the turns in the headland between them
     path = gp.path
-    eff, seg_poly, locked, moved, spans = _passes(gm, fg, pg, path, p.pass_curvature / p.robot.min_turn_radius,
-                                                  warnings, run=p.robot.min_turn_radius)
-    turn_at, skip = _turns(fg, pg, path, spans, p.robot.min_turn_radius * p.turn_factor, start_free=lead is None)
+    ps = _passes(gm, fg, pg, path, p.pass_curvature / p.robot.min_turn_radius, warnings, run=p.robot.min_turn_radius)
+    turn_at, skip = _turns(fg, pg, path, ps.spans, p.robot.min_turn_radius * p.turn_factor, start_free=lead is None)
     # a piece samples while the robot passes a target: between its two corners on one side
     is_target = set(gp.covered)
     open_t: list[int] = []
     for qi in range(len(path) - 1):
         a, b = path[qi], path[qi + 1]
-        pa, pb = eff[qi], eff[qi + 1]
         ka = fg.corner_key[a]
         if ka is not None and ka[0] in is_target:
             if ka[0] in open_t:
@@ -380,129 +494,184 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         if fg.kind[a] == "access":
             open_t.clear()
         if qi in turn_at:
-            add(turn_at[qi], "transit", -1, True)
+            pieces.add(turn_at[qi], "transit", -1, True)
         if qi in skip:
             continue
         kb = fg.corner_key[b]
         if open_t and ka is not None and kb is not None:
-            if qi in seg_poly:
-                poly = seg_poly[qi]
-                vps.append(local.resample(poly, p.viewpoint_spacing)[0])
-            else:
-                away = 1.0 if ka[1] == "left" else -1.0
-                vp = local.viewpoints(pg, pa, pb, p.viewpoint_spacing, lat, away)
-                vps.append(vp)
-                parts = [vp[:1]]
-                for q0, q1 in itertools.pairwise(vp):
-                    seg = local.rrt_connect(pg, q0, q1, rng)
-                    if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
-                        seg = pg.astar(q0, q1, pad=1.0)
-                    if seg is None:
-                        raise RunError(f"RRT found no path between viewpoints of instance {open_t[0]}")
-                    parts.append(seg[1:])
-                poly = np.vstack(parts)
-            add(poly, "sample", open_t[0], qi in locked)
+            poly = _sampling_piece(pg, ps, qi, ka, lat, open_t[0], p, rng, pieces)
+            pieces.add(poly, "sample", open_t[0], qi in ps.locked)
         else:
-            found: F64 | None
-            if qi in seg_poly:
-                found = seg_poly[qi]
-            elif np.array_equal(pa, fg.xy[a]) and np.array_equal(pb, fg.xy[b]):
-                found = fg.edges.get((a, b))
-            else:
-                found = None
-            if found is None:
-                found = pg.astar(pa, pb)
-                if found is None:
-                    raise RunError(f"A* found no path from {fg.ids[a]} to {fg.ids[b]}")
-            add(found, "transit", -1, qi in locked)
-    timings["initial_s"] = time.perf_counter() - t3
+            pieces.add(_transit_piece(fg, pg, ps, qi, a, b), "transit", -1, qi in ps.locked)
+    return pieces, ps
 
-    # -- one array: resampled pieces, nodes fixed --------------------------------------------------
-    t4 = time.perf_counter()
-    step = 0.1
+
+def _sampling_piece(pg: PlanningGrid, ps: _Passes, qi: int, ka: tuple[int, str, int], lat: F64, target: int,
+                    p: PlanParams, rng: np.random.Generator, pieces: _Pieces) -> F64:
+    """From view position qi to qi + 1 past a target: the aisle pass where there is one, else
+    RRT-Connect through preset viewpoints (A* where RRT's budget runs out)."""
+    if qi in ps.seg_poly:
+        poly = ps.seg_poly[qi]
+        pieces.viewpoints.append(local.resample(poly, p.viewpoint_spacing)[0])
+        return poly
+    away = 1.0 if ka[1] == "left" else -1.0
+    vp = local.viewpoints(pg, ps.eff[qi], ps.eff[qi + 1], p.viewpoint_spacing, lat, away)
+    pieces.viewpoints.append(vp)
+    parts = [vp[:1]]
+    for q0, q1 in itertools.pairwise(vp):
+        seg = local.rrt_connect(pg, q0, q1, rng)
+        if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
+            seg = pg.astar(q0, q1, pad=1.0)
+        if seg is None:
+            raise RunError(f"RRT found no path between viewpoints of instance {target}")
+        parts.append(seg[1:])
+    return np.vstack(parts)
+
+
+def _transit_piece(fg: FeasibleGraph, pg: PlanningGrid, ps: _Passes, qi: int, a: int, b: int) -> F64:
+    """From view position qi to qi + 1 in transit: the pass, the graph's own connection, or A*."""
+    pa, pb = ps.eff[qi], ps.eff[qi + 1]
+    found: F64 | None
+    if qi in ps.seg_poly:
+        found = ps.seg_poly[qi]
+    elif np.array_equal(pa, fg.xy[a]) and np.array_equal(pb, fg.xy[b]):
+        found = fg.edges.get((a, b))
+    else:
+        found = None
+    if found is None:
+        found = pg.astar(pa, pb)
+        if found is None:
+            raise RunError(f"A* found no path from {fg.ids[a]} to {fg.ids[b]}")
+    return found
+
+
+def _join(pieces: list[_Piece]) -> _Joined:
+    """The pieces as one array: free pieces resampled, locked ones as they are, nodes fixed."""
     Qs: list[F64] = []
     modes: list[npt.NDArray[np.str_]] = []
     insts: list[npt.NDArray[np.int64]] = []
     fixed: list[npt.NDArray[np.bool_]] = []
     wdes: list[F64] = []
-    for k, poly in enumerate(pieces):
-        if piece_locked[k] or len(poly) < 2:  # a smooth pass or turn: its own points (a step apart)
+    for k, pc in enumerate(pieces):
+        poly = pc.poly
+        if pc.locked or len(poly) < 2:  # a smooth pass or turn: its own points (a step apart)
             q = poly[np.r_[True, np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-9]]
         else:
-            q, _ = local.resample(poly, step)
+            q, _ = local.resample(poly, PIECE_STEP)
         if k > 0:
             q = q[1:]
-            if piece_mode[k] == "sample":  # the node that starts a sampling piece samples too
-                modes[-1][-1], insts[-1][-1], wdes[-1][-1] = "sample", piece_inst[k], 1.0
-            if piece_locked[k]:
+            if pc.mode == "sample":  # the node that starts a sampling piece samples too
+                modes[-1][-1], insts[-1][-1], wdes[-1][-1] = "sample", pc.instance, 1.0
+            if pc.locked:
                 fixed[-1][-1] = True
         Qs.append(q)
-        modes.append(np.full(len(q), piece_mode[k]))
-        insts.append(np.full(len(q), piece_inst[k]))
-        fixed.append(np.full(len(q), piece_locked[k]))
-        wdes.append(np.full(len(q), 1.0 if piece_mode[k] == "sample" else 0.0))
-    Q = np.vstack(Qs)
-    mode_q = np.concatenate(modes)
-    inst_q = np.concatenate(insts)
-    # the end states (start and goal) are fixed; view positions pull through f_o (Φ_d)
+        modes.append(np.full(len(q), pc.mode))
+        insts.append(np.full(len(q), pc.instance))
+        fixed.append(np.full(len(q), pc.locked))
+        wdes.append(np.full(len(q), 1.0 if pc.mode == "sample" else 0.0))
     fix = np.concatenate(fixed)
-    fix[0] = fix[-1] = True
-    # CHOMP moves only the free points: it sees them with two fixed ones on either side (all its
-    # differences reach one point), the long fixed passes and turns left out
-    near = np.convolve((~fix).astype(float), np.ones(5), mode="same") > 0
+    fix[0] = fix[-1] = True  # the end states (start and goal) are fixed
+    return _Joined(np.vstack(Qs), np.concatenate(modes), np.concatenate(insts), fix, np.concatenate(wdes))
+
+
+def _optimise(pg: PlanningGrid, j: _Joined, p: PlanParams) -> F64:
+    """CHOMP on the free points; view positions pull through f_o (Φ_d). It sees them with two
+    fixed ones on either side (all its differences reach one point), the long fixed passes and
+    turns left out."""
+    near = np.convolve((~j.fixed).astype(float), np.ones(2 * CHOMP_REACH + 1), mode="same") > 0
     sub = np.flatnonzero(near)
-    Qopt = Q.copy()
+    Qopt = j.Q.copy()
     if len(sub):
-        Qopt[sub] = local.chomp(pg, Q[sub], fix[sub], desired=Q[sub].copy(), w_desired=np.concatenate(wdes)[sub],
+        Qopt[sub] = local.chomp(pg, j.Q[sub], j.fixed[sub], desired=j.Q[sub].copy(), w_desired=j.w_desired[sub],
                                 alpha_s=p.alpha_s, alpha_c=p.alpha_c, alpha_o=p.alpha_o, iters=p.chomp_iters)
-    timings["chomp_s"] = time.perf_counter() - t4
-    t5 = time.perf_counter()
-    P = local.bspline_between(Qopt, fix, p.ds, pg=pg, r_req=p.robot.radius)
-    # drivable by the car-like robot: Dubins arcs where the spline turns too sharply (the
-    # turn-rounds at access nodes, lateral steps) or cuts too close to an obstacle
-    P, fix_info = local.drivable(P, pg, p.ds)
-    # modes and instances of the interpolated points: those of the nearest optimised point
+    return Qopt
+
+
+def _timed(P: F64, mode: npt.NDArray[np.str_], instance: npt.NDArray[np.int64], robot: RobotParams) -> _Timed:
+    """The speed profile (sampling and transit limits), heading and curvature of a path."""
+    v_max = np.where(mode == "sample", robot.v_sample, robot.v_transit)
+    v, t_s = local.speed_profile(P, v_max, robot)
+    d = np.gradient(P, axis=0)
+    return _Timed(P, t_s, v, np.arctan2(d[:, 1], d[:, 0]), local.curvature(P), mode, instance)
+
+
+def _interpolate(pg: PlanningGrid, j: _Joined, Qopt: F64, p: PlanParams) -> tuple[_Timed, dict[str, int]]:
+    """The B-spline through the optimised points, made drivable (Dubins arcs where it turns too
+    sharply or cuts too close), each point with the mode of its nearest optimised point, timed."""
     from scipy.spatial import cKDTree
 
-    _, j = cKDTree(Qopt).query(P)
-    mode_p = mode_q[j]
-    inst_p = inst_q[j]
-    v_max = np.where(mode_p == "sample", p.robot.v_sample, p.robot.v_transit)
-    v, t_s = local.speed_profile(P, v_max, p.robot)
-    d = np.gradient(P, axis=0)
-    yaw = np.arctan2(d[:, 1], d[:, 0])
-    kappa = local.curvature(P)
-    timings["bspline_speed_s"] = time.perf_counter() - t5
-    t6 = time.perf_counter()
-    clearance = _clearance(pg, grid, P)
+    P = local.bspline_between(Qopt, j.fixed, p.ds, pg=pg, r_req=p.robot.radius)
+    P, fix_info = local.drivable(P, pg, p.ds)
+    _, near = cKDTree(Qopt).query(P)
+    return _timed(P, j.mode[near], j.instance[near], p.robot), fix_info
+
+
+def _measure(gm: GraphMap, grid: TraverseGrid, fg: FeasibleGraph, pg: PlanningGrid, gp: GlobalPlan, ps: _Passes,
+             tr: _Timed, targets: list[int], fix_info: dict[str, int], p: PlanParams,
+             warnings: list[str]) -> dict[str, Any]:
+    clearance = _clearance(pg, grid, tr.P)
+    is_target = set(gp.covered)
     view: dict[int, dict[tuple[str, int], F64]] = {}
-    for qi, k in enumerate(path):  # the view positions the passes went through
+    for qi, k in enumerate(gp.path):  # the view positions the passes went through
         key = fg.corner_key[k]
         if key is not None and key[0] in is_target:
-            view.setdefault(key[0], {})[key[1:]] = eff[qi]  # type: ignore[index]
-    cov = coverage({t: np.array(list(c.values())) for t, c in view.items()}, P, mode_p == "sample")
-    stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
-    _check_result(P, clearance, kappa, p.robot, warnings)
+            view.setdefault(key[0], {})[key[1:]] = ps.eff[qi]  # type: ignore[index]
+    cov = coverage({t: np.array(list(c.values())) for t, c in view.items()}, tr.P, tr.mode == "sample")
+    stats = trajectory_stats(tr.P, tr.v, tr.t_s, tr.mode, clearance, tr.kappa, p.robot)
+    _check_result(tr.P, clearance, tr.kappa, p.robot, warnings)
     stats.update({
         "planner": "graph",
         "targets": len(targets), "covered": len(gp.covered), "skipped": len(gp.skipped),
-        "fully_covered_by_trajectory": int(sum(1 for t in gp.covered if cov.get(t, 0) >= 4)),
-        "turn_rounds_in_aisles": turn_rounds(gm, P),
+        "fully_covered_by_trajectory": int(sum(1 for t in gp.covered if cov.get(t, 0) >= FULL_COVER)),
+        "turn_rounds_in_aisles": turn_rounds(gm, tr.P),
         "rows_order": gp.order,
         "nodes_moved_into_free_space": int((fg.snapped > 1e-9).sum() - (~np.isfinite(fg.snapped)).sum()),
         "nodes_in_obstacles": int((~fg.feasible_node).sum()),
-        "view_positions_moved_max_m": round(max(moved, default=0.0), 3),
-        "view_positions_moved_over_10cm": int(sum(m > 0.1 for m in moved)),
+        "view_positions_moved_max_m": round(max(ps.moved, default=0.0), 3),
+        "view_positions_moved_over_10cm": int(sum(m > 0.1 for m in ps.moved)),
         "dubins_repairs": fix_info["repaired"], "dubins_unrepaired": fix_info["unrepaired"],
         "edges_rejected": fg.rejected,
         "warnings": warnings,
     })
-    timings["measure_s"] = time.perf_counter() - t6
-    timings["total_s"] = time.perf_counter() - t0
-    stats["timings"] = {k: round(v_, 4) for k, v_ in timings.items()}
-    return Route(targets=targets, global_path=[fg.ids[k] for k in gp.path], t_s=t_s, xy=P, yaw=yaw, v=v,
-                 mode=mode_p, instance=inst_p, viewpoints=np.vstack(vps) if vps else np.zeros((0, 2)),
-                 stats=stats, skipped=gp.skipped)
+    return stats
+
+
+def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
+               start: tuple[float, float, float] | None = None, params: PlanParams | None = None,
+               pg: PlanningGrid | None = None) -> Route:
+    """Plan the route through ``targets`` (instance ids; None: every instance). Targets that
+    cannot be reached are skipped, each with what blocks it (``Route.skipped``,
+    ``Route.unreachable``); only when none can be covered is it an error (RunError)."""
+    p = params or PlanParams()
+    clock = _Timer()
+    with clock.stage("grid", since_start=True):
+        warnings = check_inputs(gm, grid)
+        targets = _resolve_targets(gm, targets)
+        pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
+    with clock.stage("feasibility"):
+        fg = build_feasible_graph(gm, pg, p.snap)
+    start_at = _start_node(gm, fg, pg, start)
+    if start_at is None:
+        raise _no_start(gm, fg, pg, targets)
+    s_node, lead = start_at
+    with clock.stage("global"):
+        gp = plan_global(gm, fg, targets, s_node)
+        unreachable = _skip_unreachable(gm, fg, pg, gp, targets)
+    with clock.stage("initial"):
+        pieces, ps = _initial_path(gm, fg, pg, gp, s_node, lead, p, warnings)
+    with clock.stage("chomp"):
+        joined = _join(pieces.items)
+        Qopt = _optimise(pg, joined, p)
+    with clock.stage("bspline_speed"):
+        tr, fix_info = _interpolate(pg, joined, Qopt, p)
+    with clock.stage("measure"):
+        stats = _measure(gm, grid, fg, pg, gp, ps, tr, targets, fix_info, p, warnings)
+        stats["unreachable"] = [u.to_json() for u in unreachable]
+    stats["timings"] = clock.rounded()
+    vps = np.vstack(pieces.viewpoints) if pieces.viewpoints else np.zeros((0, 2))
+    return Route(targets=targets, global_path=[fg.ids[k] for k in gp.path], t_s=tr.t_s, xy=tr.P, yaw=tr.yaw, v=tr.v,
+                 mode=tr.mode, instance=tr.instance, viewpoints=vps, stats=stats, skipped=gp.skipped,
+                 unreachable=unreachable)
 
 
 def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
@@ -510,12 +679,16 @@ def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
                   pg: PlanningGrid | None = None) -> Route:
     """The comparison planner: plain A* on the grid, no graph. From the start it goes to the
     nearest (straight-line) unvisited corner of any target, A* each time, until all are seen."""
+    from scipy.spatial import cKDTree
+
     p = params or PlanParams()
-    t0 = time.perf_counter()
+    clock = _Timer()
     pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
     fg = build_feasible_graph(gm, pg, p.snap)  # the same free view positions as the planner
-    s_node, _ = _start_node(gm, fg, pg, start)  # checks the start pose like the planner does
-    pos = fg.xy[s_node] if start is None else np.array(start[:2], dtype=np.float64)
+    start_at = _start_node(gm, fg, pg, start)  # checks the start pose like the planner does
+    if start_at is None:
+        raise _no_start(gm, fg, pg, targets)
+    pos = fg.xy[start_at[0]] if start is None else np.array(start[:2], dtype=np.float64)
     todo: dict[tuple[int, str, int], F64] = {}
     for k, key in enumerate(fg.corner_key):
         if key is not None and key[0] in targets and fg.feasible_node[k]:
@@ -528,39 +701,28 @@ def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
     while todo:
         keys = list(todo)
         c = np.array([todo[k] for k in keys])
-        order = np.argsort(np.linalg.norm(c - pos, axis=1))
-        for j in order:
-            path = pg.astar(pos, c[j])
-            if path is not None:
-                key = keys[int(j)]
-                q, _ = local.resample(path, 0.1)
-                parts.append(q[1:])
-                same_side = prev is not None and prev[:2] == key[:2]
-                inst_parts.append(np.full(len(q) - 1, key[0] if same_side else -1))
-                mode_parts.append(np.full(len(q) - 1, "sample" if same_side else "transit"))
-                prev = key
-                pos = c[j]
-                del todo[key]
-                break
+        j = int(np.argmin(np.linalg.norm(c - pos, axis=1)))
+        key = keys[j]
+        del todo[key]
+        path = pg.astar(pos, c[j])
+        if path is None:
             unreachable += 1
-            del todo[keys[int(j)]]
-            break
+            continue
+        q, _ = local.resample(path, PIECE_STEP)
+        parts.append(q[1:])
+        same_side = prev is not None and prev[:2] == key[:2]
+        inst_parts.append(np.full(len(q) - 1, key[0] if same_side else -1))
+        mode_parts.append(np.full(len(q) - 1, "sample" if same_side else "transit"))
+        prev = key
+        pos = c[j]
     P0 = np.vstack(parts)
     P, _ = local.resample(P0, p.ds)
-    from scipy.spatial import cKDTree
-
-    _, j = cKDTree(P0).query(P)
-    inst_p = np.concatenate(inst_parts)[j]
-    mode_p = np.concatenate(mode_parts)[j]
-    v_max = np.where(mode_p == "sample", p.robot.v_sample, p.robot.v_transit)
-    v, t_s = local.speed_profile(P, v_max, p.robot)
-    d = np.gradient(P, axis=0)
-    yaw = np.arctan2(d[:, 1], d[:, 0])
-    kappa = local.curvature(P)
+    _, near = cKDTree(P0).query(P)
+    tr = _timed(P, np.concatenate(mode_parts)[near], np.concatenate(inst_parts)[near], p.robot)
     clearance = _clearance(pg, grid, P)
-    stats = trajectory_stats(P, v, t_s, mode_p, clearance, kappa, p.robot)
+    stats = trajectory_stats(P, tr.v, tr.t_s, tr.mode, clearance, tr.kappa, p.robot)
     stats.update({"planner": "astar-greedy", "targets": len(targets), "unreachable_corners": unreachable,
                   "turn_rounds_in_aisles": turn_rounds(gm, P),
-                  "timings": {"total_s": round(time.perf_counter() - t0, 4)}})
-    return Route(targets=targets, global_path=[], t_s=t_s, xy=P, yaw=yaw, v=v, mode=mode_p, instance=inst_p,
-                 viewpoints=np.zeros((0, 2)), stats=stats)
+                  "timings": {"total_s": clock.rounded()["total_s"]}})
+    return Route(targets=targets, global_path=[], t_s=tr.t_s, xy=P, yaw=tr.yaw, v=tr.v, mode=tr.mode,
+                 instance=tr.instance, viewpoints=np.zeros((0, 2)), stats=stats)

@@ -1,0 +1,120 @@
+"""Why a target cannot be planned: the corners the route cannot reach and what blocks each.
+
+A target is covered when the route passes all four of its corner view positions. A corner fails
+either because no free spot for the robot lies near it (its nearest obstacle is closer than half
+the width plus the margin, and snapping sideways found nothing), or because it is free but no
+drivable connection of the graph reaches it (the narrowest point of its connections names the
+obstacle). Each is an :class:`Unreachable`; :func:`summary` makes the one short line a log
+warning or an error carries, the first few reasons and a count.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.io.graph import GraphMap
+from phenocli.planning.global_path import FeasibleGraph
+from phenocli.planning.occupancy import PlanningGrid
+
+__all__ = ["Unreachable", "explain", "summary"]
+
+F64 = npt.NDArray[np.float64]
+SUMMARY_CHARS = 240
+"""A summary line stops adding reasons at about this length (an error line stays readable)."""
+SUMMARY_FIRST = 3
+"""... and after this many reasons."""
+SEGMENT_STEP = 0.05
+"""Spacing (m) of the points at which a corner's connections are probed for their narrowest point."""
+
+
+class Unreachable(NamedTuple):
+    """One corner of a target that the route cannot reach."""
+
+    instance: int
+    corner: str
+    """``left.0`` etc., the graph's side and corner number."""
+    xy: tuple[float, float]
+    blocked_at: tuple[float, float] | None
+    """Centre of the obstacle cell that blocks it (None when the grid has none nearby)."""
+    cause: str
+    """What that cell is: unobserved ground, a collision cell, or its slope and step."""
+    reason: str
+    """One short sentence."""
+
+    def to_json(self) -> dict[str, object]:
+        return {"instance": self.instance, "corner": self.corner, "xy": [round(v, 3) for v in self.xy],
+                "blocked_at": None if self.blocked_at is None else [round(v, 3) for v in self.blocked_at],
+                "cause": self.cause, "reason": self.reason}
+
+
+def _narrowest(pg: PlanningGrid, fg: FeasibleGraph, gm: GraphMap, k: int) -> F64:
+    """The point of node k's graph connections (straight, to each neighbour) nearest an obstacle."""
+    G = gm.graph
+    node = fg.ids[k]
+    nbrs = sorted(fg.index[n] for n in set(G.successors(node)) | set(G.predecessors(node)))
+    if not nbrs:
+        return fg.xy[k]
+    a, b = fg.xy[k], fg.xy[nbrs]
+    n = max(2, int(np.ceil(float(np.linalg.norm(b - a, axis=1).max()) / SEGMENT_STEP)) + 1)
+    s = np.linspace(0.0, 1.0, n)[1:]
+    pts = (a[None, None, :] + s[None, :, None] * (b - a)[:, None, :]).reshape(-1, 2)
+    return pts[int(np.argmin(pg.distance(pts)))]
+
+
+def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int], path: list[int]
+            ) -> dict[int, list[Unreachable]]:
+    """For each skipped target, its corners that the global path ``path`` (node indices) misses."""
+    on_path = {fg.corner_key[q] for q in path}
+    missing = [k for k, key in enumerate(fg.corner_key)
+               if key is not None and key[0] in set(skipped) and key not in on_path]
+    out: dict[int, list[Unreachable]] = {t: [] for t in skipped}
+    if not missing:
+        return out
+    blocked = [k for k in missing if not fg.feasible_node[k]]
+    probe = {k: fg.xy[k] for k in blocked}
+    probe.update({k: _narrowest(pg, fg, gm, k) for k in missing if fg.feasible_node[k]})
+    where, cause = pg.blockers(np.array([probe[k] for k in missing]))
+    need = pg.robot.radius
+    for k, w, c in zip(missing, where, cause, strict=True):
+        key = fg.corner_key[k]
+        assert key is not None
+        xy = (float(fg.xy[k, 0]), float(fg.xy[k, 1]))
+        at = None if not np.isfinite(w).all() else (float(w[0]), float(w[1]))
+        name = f"{key[1]}.{key[2]}"
+        there = f" at ({at[0]:.2f}, {at[1]:.2f})" if at is not None else ""
+        if not fg.feasible_node[k]:
+            d = max(float(pg.distance(fg.xy[k][None])[0]), 0.0)
+            reason = (f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) is {d:.2f} m from {c}{there}, "
+                      f"the robot needs {need:.2f} m")
+        else:
+            reason = f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) has no drivable connection: {c}{there}"
+        out[key[0]].append(Unreachable(key[0], name, xy, at, c, reason))
+    return out
+
+
+def target_reason(corners: list[Unreachable], fallback: str) -> str:
+    """One line for a target: its first unreachable corner and how many more."""
+    if not corners:
+        return fallback
+    more = f" (and {len(corners) - 1} more corner{'s' if len(corners) > 2 else ''})" if len(corners) > 1 else ""
+    return corners[0].reason + more
+
+
+def summary(reasons: dict[int, str], total: int) -> str:
+    """``N of M targets cannot be reached: id: why; id: why; ... and K more`` in one short line."""
+    head = f"{len(reasons)} of {total} target{'s' if total != 1 else ''} cannot be reached"
+    parts: list[str] = []
+    used = len(head)
+    for t, why in reasons.items():
+        item = f"{t}: {why}"
+        if parts and (len(parts) >= SUMMARY_FIRST or used + len(item) + 2 > SUMMARY_CHARS):
+            break
+        parts.append(item)
+        used += len(item) + 2
+    line = head + ": " + "; ".join(parts)
+    if len(parts) < len(reasons):
+        line += f"; and {len(reasons) - len(parts)} more"
+    return line
