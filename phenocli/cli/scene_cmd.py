@@ -2,28 +2,12 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from phenocli.cli.common import Config, Quiet, Seed, Verbose, start, write_settings
-
-
-def _plant_dirs(root: Path | None) -> dict[int, Path]:
-    if root is None:
-        return {}
-    from phenocli.errors import InputError
-
-    if not root.is_dir():
-        raise InputError("no such folder", root)
-    out = {}
-    for d in sorted(root.iterdir()):
-        m = re.fullmatch(r"plant_(\d+)", d.name)
-        if m and d.is_dir():
-            out[int(m.group(1))] = d
-    return out
 
 
 def scene_command(
@@ -33,7 +17,8 @@ def scene_command(
     instances: Annotated[Path, typer.Option(help="instances.json of the map.")],
     meshes: Annotated[Optional[Path], typer.Option(help="Folder of plant_<id>/ mesh folders.")] = None,
     nerfs: Annotated[Optional[Path], typer.Option(help="Folder of plant_<id>/ NeRF folders.")] = None,
-    terrain_resolution: Annotated[float, typer.Option(help="Terrain mesh cell (m).")] = 0.25,
+    terrain_resolution: Annotated[Optional[float], typer.Option(help="Terrain mesh cell (m; default "
+                                                                "0.25).")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Write the hierarchy map: structure level (map, terrain mesh, instances) and instance level
@@ -44,17 +29,20 @@ def scene_command(
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
     from phenocli.io.instances import read_instances
+    from phenocli.io.meshfolder import plant_folders
     from phenocli.io.pointcloud import read_cloud
     from phenocli.scene import SceneInputs, build_scene_folder
 
     inst = read_instances(instances)
-    mesh_dirs, nerf_dirs = _plant_dirs(meshes), _plant_dirs(nerfs)
+    mesh_dirs, nerf_dirs = plant_folders(meshes), plant_folders(nerfs)
     known = inst.by_id()
     unknown = sorted(set(mesh_dirs) - set(known))
     if unknown:
         raise InputError(f"mesh folders for plants not in {instances}: {unknown}", meshes)
-    manifest = build_scene_folder(SceneInputs(map_path, read_cloud(map_path), inst, instances, mesh_dirs,
-                                              nerf_dirs, terrain_resolution), output)
+    inputs = SceneInputs(map_path, read_cloud(map_path), inst, instances, mesh_dirs, nerf_dirs)
+    if terrain_resolution is not None:
+        inputs.terrain_resolution = terrain_resolution
+    manifest = build_scene_folder(inputs, output)
     write_settings(output, ctx)
     if not quiet:
         n_mesh = sum(1 for p in manifest["instances"] if "mesh" in p)

@@ -8,6 +8,7 @@ UTM-sized coordinates keep their millimetres.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,8 @@ from phenocli.errors import InputError
 from phenocli.io.artefact import check_schema, load_json, schema_tag
 from phenocli.io.atomic import atomic_dir
 
-__all__ = ["TRAITS_SCHEMA", "Z_UP_TO_Y_UP", "MeshArtefact", "read_traits", "write_mesh_folder"]
+__all__ = ["TRAITS_SCHEMA", "Z_UP_TO_Y_UP", "MeshArtefact", "plant_folders", "read_mesh", "read_traits",
+           "write_mesh_folder"]
 
 TRAITS_SCHEMA = schema_tag("traits", 1)
 # glTF is y-up: (x, y, z)_map -> (x, z, -y)
@@ -84,3 +86,32 @@ def read_traits(path: str | Path) -> dict[str, Any]:
     if "height_m" not in data:
         raise InputError("traits.json has no height_m", p)
     return dict(data)
+
+
+def read_mesh(path: str | Path) -> Any:
+    """The plant's mesh (a ``trimesh.Trimesh``, map frame) from its folder or its ``mesh.obj``."""
+    import trimesh
+
+    p = Path(path)
+    obj = p / "mesh.obj" if p.is_dir() else p
+    if not obj.is_file():
+        raise InputError("no mesh.obj in the mesh folder" if p.is_dir() else "no such mesh", p)
+    try:
+        return trimesh.load(obj, force="mesh", process=False)
+    except (ValueError, IndexError, KeyError) as exc:
+        raise InputError(f"not a readable OBJ mesh: {exc}", obj) from exc
+
+
+def plant_folders(root: str | Path | None) -> dict[int, Path]:
+    """The ``plant_<id>/`` folders under ``root`` (mesh or NeRF folders) by plant id; {} for None."""
+    if root is None:
+        return {}
+    r = Path(root)
+    if not r.is_dir():
+        raise InputError("no such folder", r)
+    out: dict[int, Path] = {}
+    for d in sorted(r.iterdir()):
+        m = re.fullmatch(r"plant_(\d+)", d.name)
+        if m and d.is_dir():
+            out[int(m.group(1))] = d
+    return out

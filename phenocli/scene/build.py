@@ -20,10 +20,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from phenocli.errors import InputError
 from phenocli.io.atomic import atomic_dir, write_json
 from phenocli.io.instances import InstanceSet
-from phenocli.io.meshfolder import Z_UP_TO_Y_UP, read_traits
+from phenocli.io.meshfolder import Z_UP_TO_Y_UP, read_mesh, read_traits
 from phenocli.io.pointcloud import Cloud
 from phenocli.log import get_logger
 
@@ -63,15 +62,6 @@ def terrain_mesh(cloud: Cloud, origin: npt.NDArray[np.float64], res: float) -> t
     return v, f
 
 
-def _load_mesh(folder: Path) -> Any:
-    import trimesh
-
-    obj = folder / "mesh.obj"
-    if not obj.is_file():
-        raise InputError("no mesh.obj in the mesh folder", folder)
-    return trimesh.load(obj, force="mesh", process=False)
-
-
 def build_scene_folder(inp: SceneInputs, out: Path) -> dict[str, Any]:
     """Write the scene folder atomically; return the manifest."""
     import trimesh
@@ -89,7 +79,7 @@ def build_scene_folder(inp: SceneInputs, out: Path) -> dict[str, Any]:
             md = inp.mesh_dirs[inst.id]
             entry["mesh"] = str(md / "mesh.obj")
             entry["traits"] = read_traits(md)
-            meshes[inst.id] = _load_mesh(md)
+            meshes[inst.id] = read_mesh(md)
         plants.append(entry)
     manifest: dict[str, Any] = {
         "schema": SCENE_SCHEMA, "frame": inp.instances.frame, "origin": origin.tolist(),
