@@ -10,7 +10,8 @@ import numpy as np
 
 from phenocli.io.instances import Instance, InstanceSet
 
-__all__ = ["box_size_error", "default_radius", "evaluate_detection", "match"]
+__all__ = ["agreement", "box_size_error", "default_radius", "evaluate_detection", "match", "segment_tops",
+           "tops_f1"]
 
 
 def default_radius(truth: InstanceSet) -> float:
@@ -93,3 +94,33 @@ def evaluate_detection(det: InstanceSet, truth: InstanceSet, radius: float | Non
         "false_positives": sorted(a.id for k, a in enumerate(det.instances) if k not in matched_det),
         "pairs": per,
     }
+
+
+def segment_tops(xyz: np.ndarray, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The highest point of each segment: (k, 3) points and (k,) segment ids, for a cloud
+    (n, 3) with a segment id per point (n,) such as a LAS file's ``treeID``."""
+    order = np.lexsort((xyz[:, 2], segment))
+    s = segment[order]
+    last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, dtype=bool)
+    return xyz[order[last]], s[last]
+
+
+def tops_f1(det: np.ndarray, truth: np.ndarray, radius: float) -> dict[str, float]:
+    """Recall, precision and F1 of (n, 2+) detected against (m, 2+) true tree positions,
+    matched one-to-one (Hungarian) within ``radius`` in plan."""
+    tp = len(match(det[:, :2], truth[:, :2], radius))
+    recall = tp / len(truth) if len(truth) else 0.0
+    precision = tp / len(det) if len(det) else 0.0
+    f1 = 2 * recall * precision / (recall + precision) if recall + precision else 0.0
+    return {"detected": len(det), "true": len(truth), "matched": tp, "recall": recall,
+            "precision": precision, "f1": f1}
+
+
+def agreement(a: np.ndarray, b: np.ndarray, radius: float) -> dict[str, float]:
+    """How two sets of tree positions (n, 2+) and (m, 2+) of one plot agree: the count
+    difference over the larger count, and the share of the larger set matched one-to-one
+    within ``radius`` (so every tree of both must find its partner)."""
+    n = max(len(a), len(b))
+    tp = len(match(a[:, :2], b[:, :2], radius))
+    return {"n_a": len(a), "n_b": len(b), "count_difference": abs(len(a) - len(b)) / n if n else 0.0,
+            "matched": tp, "matched_share": tp / n if n else 1.0}

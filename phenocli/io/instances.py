@@ -13,10 +13,16 @@ from phenocli.errors import InputError
 from phenocli.io.artefact import check_schema, load_json, require, schema_tag
 from phenocli.io.atomic import write_json
 
-__all__ = ["SCHEMA", "Instance", "InstanceSet", "read_instances", "write_geojson", "write_instances"]
+__all__ = ["DETECTORS", "SCHEMA", "Instance", "InstanceSet", "read_instances", "write_geojson",
+           "write_instances"]
 
 KIND, VERSION = "instances", 1
 SCHEMA = schema_tag(KIND, VERSION)
+DETECTORS = ("stems", "canopy", "learned", "fused")
+"""What made an ``instances.json`` (SPEC.md): the classical stem path, the canopy path, a
+learned detector, or several fused."""
+_LEGACY_DETECTORS = {"bev-classical": "stems"}
+"""Names written before the ``detector`` field had its values."""
 
 
 @dataclass
@@ -66,6 +72,9 @@ class InstanceSet:
     instances: list[Instance]
     frame: str = "map"
     meta: dict[str, Any] = field(default_factory=dict)
+    detector: str | None = None
+    """Which detector made them (one of ``DETECTORS``); None: not recorded (older files,
+    ground truth)."""
 
     def by_id(self) -> dict[int, Instance]:
         return {i.id: i for i in self.instances}
@@ -109,8 +118,12 @@ def read_instances(path: str | Path) -> InstanceSet:
                 extra={k2: v for k2, v in item.items() if k2 not in known},
             )
         )
-    meta = {k: v for k, v in data.items() if k not in ("schema", "frame", "instances")}
-    return InstanceSet(out, str(data.get("frame", "map")), meta)
+    meta = {k: v for k, v in data.items() if k not in ("schema", "frame", "instances", "detector")}
+    detector = data.get("detector")
+    if detector is not None and not isinstance(detector, str):
+        raise InputError("field 'detector' must be a string", p)
+    detector = _LEGACY_DETECTORS.get(detector, detector) if detector is not None else None
+    return InstanceSet(out, str(data.get("frame", "map")), meta, detector)
 
 
 def read_instance(path: str | Path, plant: int) -> Instance:
@@ -123,7 +136,9 @@ def read_instance(path: str | Path, plant: int) -> Instance:
 
 def write_instances(path: str | Path, inst: InstanceSet) -> None:
     data: dict[str, Any] = {"schema": SCHEMA, "frame": inst.frame}
-    data.update(inst.meta)
+    if inst.detector is not None:
+        data["detector"] = inst.detector
+    data.update({k: v for k, v in inst.meta.items() if k != "detector"})
     data["instances"] = [i.to_json() for i in inst.instances]
     write_json(path, data)
 

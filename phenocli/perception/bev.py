@@ -7,15 +7,20 @@ x0..x0+res, y0..y0+res, as in ``traverse.npz`` (SPEC.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Grid", "footprint_markers", "split_footprint"]
+__all__ = ["Grid", "dominant_direction", "footprint_markers", "split_footprint"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
+
+ROW_NEIGHBOUR_REACH = 1.5
+"""``dominant_direction`` takes a plant's neighbours up to this many times the median
+nearest-neighbour distance: its neighbours along the row, not the plants across the aisle."""
 
 
 @dataclass(frozen=True)
@@ -153,3 +158,21 @@ def split_footprint(occ: npt.NDArray[np.bool_], markers: F64, k: int = 6) -> npt
     ok = same[np.arange(len(iy)), first]
     out[iy[ok], ix[ok]] = j[np.arange(len(iy)), first][ok].astype(np.int32) + 1
     return out
+
+
+def dominant_direction(xy: F64) -> float:
+    """Direction (radians, modulo π) of the vectors to each point's nearest neighbours:
+    the row direction of a planted layout (plants stand closer along a row than across)."""
+    from scipy.spatial import cKDTree
+
+    if len(xy) < 3:
+        return 0.0
+    k = min(3, len(xy))
+    d, j = cKDTree(xy).query(xy, k=k)
+    d, j = d[:, 1:], j[:, 1:]
+    vec = xy[j] - xy[:, None, :]
+    ok = (d > 0) & (d <= ROW_NEIGHBOUR_REACH * np.median(d[:, 0]))
+    ang = 2.0 * np.arctan2(vec[..., 1], vec[..., 0])[ok]
+    if len(ang) == 0:
+        return 0.0
+    return float(0.5 * math.atan2(np.sin(ang).sum(), np.cos(ang).sum()))

@@ -15,16 +15,17 @@ import contextlib
 import os
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from phenocli.errors import DependencyError, InputError, RunError
 
-__all__ = ["CSFParams", "Terrain", "csf_cloth", "csf_ground", "ground_and_terrain", "low_outliers",
-           "terrain_from_ground"]
+__all__ = ["CSFParams", "GroundResult", "Terrain", "csf_cloth", "csf_ground", "detection_ground",
+           "flat_terrain", "ground_and_terrain", "ground_problem", "low_outliers", "terrain_from_ground"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -63,7 +64,7 @@ class CSFParams:
     cloth, much less work); every point is then classified against the terrain model."""
 
     @classmethod
-    def for_slopes(cls, **kw: float | int | bool | None) -> CSFParams:
+    def for_slopes(cls, **kw: Any) -> CSFParams:
         """Steep terrain: rigidness 1, slope smoothing and a time step of 1.0.
 
         The cloth's springs hold a free particle next to a settled one once their pull
@@ -74,10 +75,12 @@ class CSFParams:
         simulation with it hanging. On the ISPRS hills this
         is most of the ground called non-ground; a longer step lets the cloth drape further.
         """
-        p = cls(rigidness=1, slope_smooth=True, time_step=1.0)
-        for k, v in kw.items():
-            setattr(p, k, v)
-        return p
+        return replace(cls().sloped(), **kw)
+
+    def sloped(self) -> CSFParams:
+        """These settings with the slope preset's rigidness 1, slope smoothing and time step 1.0
+        (see ``for_slopes``)."""
+        return replace(self, rigidness=1, slope_smooth=True, time_step=1.0)
 
 
 @contextlib.contextmanager
@@ -330,3 +333,113 @@ def ground_and_terrain(xyz: F64, params: CSFParams | None = None,
         return ground, terrain
     ground = csf_ground(xyz, p)
     return ground, terrain_from_ground(xyz, ground, res)
+
+
+GroundKind = Literal["csf", "normalised", "lowest"]
+
+# What CSF calls ground in a cloud cropped above the ground (canopies only) is the lowest layer
+# of the vegetation: its points scatter about a terrain model that is jagged at the model's own
+# cell and smooth only at coarser cells. Real ground, however steep or sparsely seen, has about
+# the same slope at both scales (measured on the real clouds of ../shared/data: 0.2 to 2.6
+# degrees apart; the sample orchard cropped above 0.5 or 1 m: 15 to 26 degrees apart).
+ROUGH_GROUND = 0.04
+"""Median distance (m) of CSF's ground points from the terrain above which the ground may be
+no surface (sample farms: under 0.02 m; real forest floors 0.01-0.06 m; cropped clouds 0.08 m+)."""
+JAGGED_DEG = 8.0
+"""Degrees by which the median slope at the terrain cell may exceed the median slope at
+``COARSE_CELLS`` times that cell before the ground counts as jagged (no surface)."""
+COARSE_CELLS = 4
+"""The coarse terrain's cell, in terrain cells, of the jaggedness test."""
+GROUND_COVER_CELL = 2.0
+"""Cell (m) of the ground-coverage test: an airborne scan under a closed canopy still has a
+ground return every metre or two, a terrain model needs no more."""
+MIN_GROUND_COVER = 0.1
+"""Share of the cloud's ``GROUND_COVER_CELL`` cells that hold ground points, under which there
+is no ground to speak of."""
+NORMALISED_Z = 0.5
+"""A cloud without a ground surface whose lowest points (0.5th percentile) lie within this of
+z = 0 (m) is height-normalised or ground-removed: its z is the height above ground."""
+
+
+class GroundResult(NamedTuple):
+    ground: npt.NDArray[np.bool_]
+    """(n,) ground points (none when the terrain is flat: ``normalised`` or ``lowest``)."""
+    terrain: Terrain
+    kind: GroundKind
+    """``csf``: CSF found the ground; ``normalised``: no ground surface, the cloud's z is the
+    height; ``lowest``: no ground surface, heights from the cloud's lowest points."""
+    why: str
+    """One line on what was found (for the warning when ``kind`` is not ``csf``)."""
+    stats: dict[str, Any]
+
+
+def flat_terrain(xy: F64, z: float, res: float) -> Terrain:
+    """A terrain at height ``z`` under (n, 2) points (no cell seen)."""
+    lo = xy.min(axis=0) - res
+    nx, ny = (np.ceil((xy.max(axis=0) + res - lo) / res).astype(int) + 1).tolist()
+    return Terrain(np.full((ny, nx), float(z)), float(lo[0]), float(lo[1]), float(res),
+                   np.zeros((ny, nx), dtype=bool))
+
+
+def _median_slope(terrain: Terrain) -> float:
+    gy, gx = np.gradient(terrain.z, terrain.res)
+    s = np.degrees(np.arctan(np.hypot(gx, gy)))
+    if terrain.known is not None and terrain.known.sum() >= 10:
+        s = s[terrain.known]  # where the ground was seen, not filled
+    return float(np.median(s))
+
+
+def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
+                   stats: dict[str, Any]) -> str | None:
+    """Why CSF's ground is not a ground surface (None when it is); fills ``stats``."""
+    n_ground = int(ground.sum())
+    stats["ground_points"] = n_ground
+    cells = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / GROUND_COVER_CELL).astype(np.int64)
+    key = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    cover = len(np.unique(key[ground])) / max(len(np.unique(key)), 1)
+    stats["ground_cover"] = round(cover, 4)
+    if n_ground < 3 or cover < MIN_GROUND_COVER:
+        return (f"CSF put {n_ground} points on the ground, in {100 * cover:.0f} % of the "
+                f"cloud's {GROUND_COVER_CELL:g} m cells")
+    rough = float(np.median(np.abs(terrain.above(xyz[ground]))))
+    fine = _median_slope(terrain)
+    coarse = _median_slope(terrain_from_ground(xyz, ground, COARSE_CELLS * terrain.res))
+    stats["ground_roughness"] = round(rough, 4)
+    stats["terrain_slope_deg"] = [round(fine, 2), round(coarse, 2)]
+    if rough > ROUGH_GROUND and fine - coarse > JAGGED_DEG:
+        return (f"what CSF calls ground is rough ({rough:.3f} m median from the terrain) and "
+                f"jagged (median slope {fine:.0f} degrees at {terrain.res:g} m cells, "
+                f"{coarse:.0f} at {COARSE_CELLS * terrain.res:g} m)")
+    return None
+
+
+def detection_ground(xyz: F64, z_origin: float, params: CSFParams | None = None,
+                     res: float = 0.25) -> GroundResult:
+    """The ground under a cloud (local frame; ``z_origin`` is the map z of local z = 0).
+
+    CSF and its terrain model where they find a ground surface (``ground_problem``). Where
+    they do not, a flat terrain: at map z = 0 when the cloud's lowest points lie there (a
+    height-normalised or ground-removed cloud, z from 0), else at the cloud's lowest points.
+    """
+    stats: dict[str, Any] = {}
+    problem: str | None
+    try:
+        ground, terrain = ground_and_terrain(xyz, params, res)
+        problem = ground_problem(xyz, ground, terrain, stats)
+    except InputError as exc:  # CSF put (almost) nothing on the ground
+        if len(xyz) < 3 or "too large" in str(exc):
+            raise
+        ground, terrain, problem = np.zeros(len(xyz), dtype=bool), None, str(exc)
+    if problem is None and terrain is not None:
+        return GroundResult(ground, terrain, "csf", "ground found by CSF", stats)
+    z_low = float(np.percentile(xyz[:, 2], 0.5))
+    none = np.zeros(len(xyz), dtype=bool)
+    if abs(z_low + z_origin) <= NORMALISED_Z:
+        why = (f"no ground surface in the cloud ({problem}); its z starts at "
+               f"{z_low + z_origin:.2f} m, so it is taken as height-normalised (z is the height "
+               "above ground)")
+        return GroundResult(none, flat_terrain(xyz[:, :2], -z_origin, res), "normalised", why, stats)
+    why = (f"no ground found ({problem}); heights are measured from the cloud's lowest points "
+           f"(z = {z_low + z_origin:.2f} m), not from the ground: give a cloud with its ground, "
+           "or a height-normalised one (z from 0)")
+    return GroundResult(none, flat_terrain(xyz[:, :2], z_low, res), "lowest", why, stats)

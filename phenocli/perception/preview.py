@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -11,7 +11,10 @@ from phenocli.io.instances import Instance, InstanceSet
 from phenocli.io.pointcloud import Cloud
 from phenocli.viz import figure, render_cloud_top, save
 
-__all__ = ["box_corners", "render_instances"]
+if TYPE_CHECKING:
+    from phenocli.perception.detect import Detection
+
+__all__ = ["box_corners", "render_detection", "render_instances"]
 
 
 def box_corners(inst: Instance, margin: float = 0.0) -> np.ndarray:
@@ -35,4 +38,31 @@ def render_instances(cloud: Cloud, inst: InstanceSet, path: str | Path, title: s
     fig, ax = figure()
     render_cloud_top(cloud, path, title=title, ax=ax)
     draw_instances(ax, inst)
+    save(fig, path)
+
+
+def render_detection(det: Detection, path: str | Path, cloud: Cloud | None = None, title: str = "") -> None:
+    """The picture of a detection: with a height raster (the canopy path) the canopy height
+    model with each crown's outline, its tree top (+) and id; else the cloud's top view with
+    the boxes (``render_instances``; ``cloud`` needed)."""
+    if det.raster is None:
+        if cloud is None:
+            raise ValueError("render_detection needs the cloud when the detection has no raster")
+        render_instances(cloud, det.instances, path, title)
+        return
+    from skimage.segmentation import find_boundaries
+
+    g, o = det.grid, det.origin
+    fig, ax = figure()
+    ext = (g.x0 + o[0], g.x0 + o[0] + g.nx * g.res, g.y0 + o[1], g.y0 + o[1] + g.ny * g.res)
+    im = ax.imshow(det.raster, origin="lower", extent=ext, cmap="Greens", interpolation="nearest")
+    fig.colorbar(im, ax=ax, shrink=0.7, label="canopy height (m)")
+    edge = np.ma.masked_where(~find_boundaries(det.labels, mode="inner"), np.ones(g.shape))
+    ax.imshow(edge, origin="lower", extent=ext, cmap="autumn", interpolation="nearest", alpha=0.9)
+    c = det.instances.centers()
+    ax.plot(c[:, 0], c[:, 1], "+", color="blue", ms=6)
+    if len(c) <= 400:
+        for i in det.instances.instances:
+            ax.annotate(str(i.id), (i.center[0], i.center[1]), fontsize=5, color="navy")
+    ax.set_title(title or f"{len(c)} trees: canopy height, crowns, tree tops")
     save(fig, path)

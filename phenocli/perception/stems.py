@@ -1,0 +1,526 @@
+"""The stem path of ``pheno detect``: the classical BEV detector (paper III-A-1).
+
+1. Points lower than ``min_height`` above the terrain are ground, grass and litter.
+2. Stems: the height band where the vegetation's footprint is narrowest (trunks under crowns,
+   pots under canopies) is found from the data, and the stem zone around it where the
+   footprint stays under twice that; columns continuous from the ground to the zone's top
+   (not bushes of the understory, which end inside it), thinned to ``min_spacing``, seed the
+   plants, and the narrowest band's points give the stem position: the middle of the
+   column's points, then, where the band's points around it form a trunk's ring (thin,
+   hollow, upright), the centre of a robust circle fit (trunks wider than the search window,
+   pines, are otherwise placed off-centre); the fitted diameter is kept as ``stem_diameter``.
+3. The vegetation footprint (a BEV raster) is split by a watershed of its distance transform
+   from those seeds, plus one seed per crown where no stem is seen (a footprint peak with a
+   neck between it and every stem), so canopies that touch along a row part at their neck.
+4. Each region's points give the oriented box (along the row direction estimated from the
+   plant layout), the height (top minus ground under the centre) and a score. Posts (too thin),
+   grass (too low) and stray returns (too few points) are dropped.
+
+Every step is vectorised over points; loops run over plants only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.io.instances import Instance
+from phenocli.perception.bev import Grid, dominant_direction, footprint_markers, split_footprint
+from phenocli.perception.detect import DetectParams, MethodResult, Scene, timed
+
+__all__ = ["Circles", "StemBands", "Stems", "detect_stems", "fit_circles", "stem_band", "stem_bands"]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+STEM_CORE_GROWTH = 1.3
+"""The stem core grows around the narrowest slice while the footprint stays within 30 % of
+it: stem points only (``stem_bands``)."""
+STEM_ZONE_GROWTH = 2.0
+"""The stem zone grows while the footprint stays under twice the narrowest: crowns, bushes
+and grass at least double the footprint of the stems they stand among (``stem_bands``)."""
+CROWN_SEED_SEPARATION = 1.5
+"""A footprint peak farther from every stem than this many times its own radius is the crown
+of another plant whose stem is hidden."""
+HIDDEN_STEM_SCORE = 0.85
+"""Score factor of a plant found by its crown alone (no stem seen): less certain."""
+
+
+class StemBands(NamedTuple):
+    """Heights above ground (m): the *core* places stems, the *zone* tells them from bushes."""
+
+    core: tuple[float, float]
+    zone: tuple[float, float]
+
+
+class Groups(NamedTuple):
+    """Order that sorts by label, and the start and end of each label's run."""
+
+    order: I64
+    starts: I64
+    ends: I64
+
+
+class Circles(NamedTuple):
+    centres: F64
+    """(m, 2) circle centres."""
+    radii: F64
+    """(m,) radii."""
+    scales: F64
+    """(m,) robust residual scales."""
+    ok: npt.NDArray[np.bool_]
+    """(m,) the fit converged."""
+
+
+class Rings(NamedTuple):
+    centres: F64
+    """(k, 2)"""
+    radii: F64
+    """(k,) NaN where no ring."""
+    ring: npt.NDArray[np.bool_]
+    """(k,) a trunk's ring was fitted."""
+
+
+class Stems(NamedTuple):
+    positions: F64
+    """(k, 2) stem positions."""
+    seeds: F64
+    """(k, 2) the points on each stem's column it was found from."""
+    radii: F64
+    """(k,) stem radii (NaN where no circle was fitted)."""
+
+
+def _grow(area: F64, k: int, limit: float, cap: int) -> tuple[int, int]:
+    """Slices lo..hi grown around slice k, the lower neighbour first, while at most ``limit``
+    and at most ``cap`` slices."""
+    lo = hi = k
+    nb = len(area)
+    while hi - lo + 1 < cap:
+        left = area[lo - 1] if lo > 0 else np.inf
+        right = area[hi + 1] if hi + 1 < nb else np.inf
+        if min(left, right) > limit:
+            break
+        if left <= right:
+            lo -= 1
+        else:
+            hi += 1
+    return lo, hi
+
+
+def stem_bands(h: F64, xy: F64, res: float, min_height: float) -> StemBands:
+    """Heights above ground where stems stand: (core, zone).
+
+    Under a crown only stems (or pots) stand, so the occupied BEV area per 0.1 m slice has
+    its minimum there. The *core* is the narrowest part, grown around that slice while the
+    area stays within 30 % of it: only stem points, so it places the stems. The *zone* grows
+    on while the area stays under twice the minimum: crowns, bushes and grass at least double
+    the footprint of the stems they stand among, a branch or two does not. A stem must be
+    continuous up to the top of the zone, so a bush of the understory, which fills the core
+    but ends below the zone's top, is not taken for a trunk. Both are at most a fifth of the
+    plants' height (95th percentile) long.
+    """
+    veg = h > min_height
+    if veg.sum() < 10:
+        band = (min_height, min_height + 0.2)
+        return StemBands(band, band)
+    h95 = float(np.percentile(h[veg], 95))
+    top = max(min_height + 0.2, 0.5 * h95)
+    step = 0.1
+    nb = max(2, math.ceil((top - min_height) / step))
+    m = veg & (h < min_height + nb * step)
+    b = ((h[m] - min_height) / step).astype(np.int64)
+    cell = np.floor(xy[m] / res).astype(np.int64)
+    cell -= cell.min(axis=0)
+    ncx, ncy = int(cell[:, 0].max()) + 1, int(cell[:, 1].max()) + 1
+    key = np.unique(b * (ncx * ncy) + cell[:, 0] * ncy + cell[:, 1])
+    area = np.bincount(key // (ncx * ncy), minlength=nb).astype(float)[:nb]
+    k = int(np.argmin(area))
+    cap = max(2, round(0.2 * h95 / step))
+    least = max(area[k], 1.0)
+    bands = []
+    for factor in (STEM_CORE_GROWTH, STEM_ZONE_GROWTH):
+        lo, hi = _grow(area, k, factor * least, cap)
+        bands.append((min_height + lo * step, min_height + (hi + 1) * step))
+    return StemBands(bands[0], bands[1])
+
+
+def stem_band(h: F64, xy: F64, res: float, min_height: float) -> tuple[float, float]:
+    """Height band (above ground) where stems stand: the zone of ``stem_bands``."""
+    return stem_bands(h, xy, res, min_height).zone
+
+
+def _groups(labels: I64) -> Groups:
+    """Order that sorts by label, and the start and end of each label's run."""
+    order = np.argsort(labels, kind="stable")
+    ls = labels[order]
+    starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]]) if len(ls) else np.zeros(0, np.int64)
+    ends = np.r_[starts[1:], len(ls)]
+    return Groups(order, starts, ends)
+
+
+def _quantile_span(val: F64, lab: I64, starts: I64, counts: I64, q: float = 0.05) -> F64:
+    """Per group (runs of ``lab``, already sorted by label): the (1-q) minus q quantile of val."""
+    o = np.lexsort((val, lab))
+    sv = val[o]
+    lo = sv[starts + np.floor(q * (counts - 1)).astype(np.int64)]
+    hi = sv[starts + np.ceil((1 - q) * (counts - 1)).astype(np.int64)]
+    return np.asarray(hi - lo)
+
+
+def _slice_cover(flat: I64, sl: I64, n_sl: int, shape: tuple[int, int]) -> F64:
+    """(ny, nx) number of height slices occupied in each cell or its 8 neighbours.
+
+    The occupied slices of a cell are bits of uint64 words (one word per 64 slices); the
+    3 x 3 neighbourhood is an OR of nine shifted images and the count a popcount, so the
+    cost is a few passes over the grid whatever the number of slices.
+    """
+    ny, nx = shape
+    cover = np.zeros(shape, dtype=np.float64)
+    for w in range(0, n_sl, 64):  # loop over 64-slice words, not points
+        m = (sl >= w) & (sl < w + 64)
+        key = np.unique(flat[m] * 64 + (sl[m] - w))
+        cell, bit = key // 64, (key % 64).astype(np.uint64)
+        words = np.zeros(ny * nx, dtype=np.uint64)
+        starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]]) if len(cell) else cell
+        if len(cell):
+            words[cell[starts]] = np.bitwise_or.reduceat(np.left_shift(np.uint64(1), bit), starts)
+        img = words.reshape(shape)
+        pad = np.zeros((ny + 2, nx + 2), dtype=np.uint64)
+        pad[1:-1, 1:-1] = img
+        acc = img.copy()
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy != 1 or dx != 1:
+                    acc |= pad[dy:dy + ny, dx:dx + nx]
+        cover += np.bitwise_count(acc)
+    return cover
+
+
+def _group_sum(k: I64, n: int, *vals: F64) -> list[F64]:
+    """Per group 0..n-1 (labels ``k``) the sum of each of ``vals``."""
+    return [np.bincount(k, weights=v, minlength=n).astype(np.float64) for v in vals]
+
+
+def _solve3(a: F64, b: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Batched 3 x 3 solves (m, 3, 3) x = (m, 3); ok where the system is well-conditioned."""
+    ok = np.abs(np.linalg.det(a)) > 1e-12 * np.maximum(np.abs(a).max(axis=(1, 2)), 1e-30) ** 3
+    x = np.zeros_like(b)
+    if ok.any():
+        x[ok] = np.linalg.solve(a[ok], b[ok][..., None])[..., 0]
+    return x, ok
+
+
+def fit_circles(pts: F64, owner: I64, m: int, iterations: int = 10,
+                noise: float = 0.002) -> Circles:
+    """Robust circle fits for ``m`` groups of 2-D points at once.
+
+    pts : (n, 2) points (best relative to each group's rough centre); owner : (n,) group 0..m-1
+    Returns centres (m, 2), radii (m,), robust residual scales (m,) and ok (m,). From the
+    rough centre and the median distance to it, Gauss-Newton steps of the geometric fit
+    (distance to the circle: unlike the algebraic Kasa fit, not biased towards small radii on
+    a partial arc, nor pulled by far stray points), each step reweighting the points
+    with Tukey's biweight of their distance to the circle over 4.685 robust scales (the
+    median absolute residual x 1.4826 of the group, at least ``noise``), so branches and
+    understory points next to a trunk fall out. All sums are bincounts over the points.
+    """
+    x, y = pts[:, 0], pts[:, 1]
+    cnt = np.bincount(owner, minlength=m)
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    mid = np.clip(start + cnt // 2, 0, max(len(pts) - 1, 0))
+
+    def gmedian(v: F64) -> F64:  # per group, by one lexsort of group and value
+        return v[np.lexsort((v, owner))][mid] if len(v) else np.zeros(m)
+
+    # start from the rough centre (the origin of ``pts``) and the median distance to it
+    cx, cy = np.zeros(m), np.zeros(m)
+    r = gmedian(np.hypot(x, y))
+    ok = cnt >= 3
+    scale = np.full(m, np.inf)
+    for _ in range(iterations):
+        dx, dy = x - cx[owner], y - cy[owner]
+        rho = np.maximum(np.hypot(dx, dy), 1e-12)
+        e = rho - r[owner]
+        scale = np.where(cnt > 0, np.maximum(1.4826 * gmedian(np.abs(e)), noise), np.inf)
+        u = e / (4.685 * scale[owner])
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        # Jacobian of e in (cx, cy, r): (-dx / rho, -dy / rho, -1); normal equations
+        ux, uy = dx / rho, dy / rho
+        jxx, jxy, jyy, jx, jy, j11, gx, gy, g1 = _group_sum(
+            owner, m, w * ux * ux, w * ux * uy, w * uy * uy, w * ux, w * uy, w,
+            w * ux * e, w * uy * e, w * e)
+        a = np.stack([np.stack([jxx, jxy, jx], -1), np.stack([jxy, jyy, jy], -1),
+                      np.stack([jx, jy, j11], -1)], 1)
+        step, good = _solve3(a, np.stack([gx, gy, g1], -1))
+        ok &= good
+        cx, cy, r = cx + step[:, 0], cy + step[:, 1], r + step[:, 2]
+    ok &= np.isfinite(cx) & np.isfinite(cy) & np.isfinite(r) & (r > 0)
+    return Circles(np.column_stack([cx, cy]), r, scale, ok)
+
+
+def _ring_fit(rel: F64, owner: I64, m: int, upper: npt.NDArray[np.bool_],
+              noise: float) -> Rings:
+    """Circle fits of groups of points (``fit_circles``) and whether each is a trunk's ring.
+
+    A trunk's ring is thin (robust residual scale under a quarter of the radius); hollow, as
+    a trunk's surface is (at most a tenth as many points inside the ring, or within half its
+    radius, as on it); and upright through the band: its inliers (within 2.5 scales of the
+    circle, at least 10) lie in both the lower and the upper half of the band (``upper``:
+    the points in the upper half), at least a quarter of them in each, and in each half on
+    at least half the circle (4 of 8 sectors: both sides of the trunk, or the whole side
+    one scan position sees). The underside of a crown, also a hollow ring when sliced,
+    widens with height, so only one half holds its ring. Returns centres, radii, ring (m,).
+    """
+    c, r, sc, ok = fit_circles(rel, owner, m, noise=noise)
+    d = rel - c[owner]
+    e = np.hypot(d[:, 0], d[:, 1]) - r[owner]
+    inl = np.abs(e) < 2.5 * sc[owner]
+    inside = np.bincount(owner[(e <= -2.5 * sc[owner]) | (e < -0.5 * r[owner])], minlength=m)
+    n_in = np.bincount(owner[inl], minlength=m)
+    sector = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (np.pi / 4)).astype(np.int64) % 8
+    upright = n_in >= 10
+    for half in (~upper, upper):
+        sel = inl & half
+        n_half = np.bincount(owner[sel], minlength=m)
+        sectors = np.bincount(np.unique(owner[sel] * 8 + sector[sel]) // 8, minlength=m)
+        upright &= (n_half >= 0.25 * n_in) & (sectors >= 4)
+    with np.errstate(invalid="ignore"):
+        ring = ok & (sc < 0.25 * r) & (inside <= 0.1 * n_in) & upright
+    return Rings(c, r, ring)
+
+
+def _ring_centres(pts: F64, z: F64, seeds: F64, reach: float, noise: float) -> Rings:
+    """Stem centres from circle fits of the stem-band points around each seed.
+
+    pts : (n, 2) stem-band points, z : (n,) their heights; seeds : (k, 2) rough stem
+    positions; reach : how far from a seed its points are taken (m). Returns centres (k, 2),
+    radii (k,) and fitted (k,). Two passes: the fit around the seed, then again around the
+    fitted centre (a thick trunk's far side comes into reach). A fit is kept where it is a
+    trunk's ring (``_ring_fit``) with its centre and radius within ``reach`` of the seed;
+    elsewhere the seed stays.
+    """
+    from scipy.spatial import cKDTree
+
+    k = len(seeds)
+    centre, radius = seeds.copy(), np.full(k, np.nan)
+    fitted = np.zeros(k, dtype=bool)
+    if k == 0 or len(pts) < 3:
+        return Rings(centre, radius, fitted)
+    tree = cKDTree(pts)
+    zmid = 0.5 * (float(z.min()) + float(z.max()))
+    for _ in range(2):
+        lists = tree.query_ball_point(centre, reach)
+        cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=k)
+        if cnt.sum() == 0:
+            break
+        owner = np.repeat(np.arange(k), cnt)
+        idx = np.concatenate([np.asarray(q, dtype=np.int64) for q in lists])
+        rel = pts[idx] - centre[owner]
+        c, r, good = _ring_fit(rel, owner, k, z[idx] >= zmid, noise)
+        with np.errstate(invalid="ignore"):
+            good &= (r < reach) & (np.hypot(c[:, 0], c[:, 1]) < reach)
+        centre = np.where(good[:, None], centre + c, seeds)
+        radius = np.where(good, r, np.nan)
+        fitted = good
+    return Rings(centre, radius, fitted)
+
+
+def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: float,
+           locate: float | None = None, base: float = 0.05, slice_h: float = 0.05,
+           trim: float = 5.0,
+           ring: tuple[float, float] | None = None) -> Stems:
+    """(k, 2) stem positions, none closer than ``min_spacing``; (k, 2) the points on each
+    stem's column it was found from (inside the vegetation footprint, where a trunk cut by
+    the map's edge has its centre outside); (k,) stem radii (NaN where no circle was fitted).
+
+    A stem (trunk, or pot and stem) is a column that is occupied at most heights between
+    ``base`` and the top of the stem band; grass fills only the lowest slices, crown bottoms
+    only the highest, a bush only those up to its top. Per BEV cell (with its 8 neighbours)
+    the occupied 5 cm slices are counted; peaks covering at least half the column are stems,
+    placed at the middle of the extent of the column points (up to ``locate``, default the
+    band's top) around them (both sides of a stem are seen from the two aisles; the mean
+    would lean to the side with more returns). That middle is the centre of a thin stem but
+    not of a trunk wider than the window (half ``min_spacing``): with ``ring`` (a height band
+    of stem points only), each stem is then re-placed at the centre of a robust circle fit of
+    the band's points within ``min_spacing`` (``_ring_centres``) where such a fit holds.
+    """
+    from scipy import ndimage as ndi
+    from scipy.spatial import cKDTree
+
+    none = Stems(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+    col = (h >= base) & (h < band[1])
+    if col.sum() < 3:
+        return none
+    pc = xy[col]
+    pcol, hcol = pc, h[col]
+    grid = Grid.around(pc, res, pad=3)
+    n_sl = max(1, math.ceil((band[1] - base) / slice_h))
+    sl = np.clip(((h[col] - base) / slice_h).astype(np.int64), 0, n_sl - 1)
+    flat = grid.flat(pc)
+    cover = _slice_cover(flat, sl, n_sl, grid.shape)
+    dens = ndi.gaussian_filter(grid.count(pc).astype(np.float64), 1.0)
+    score = cover + dens / (dens.max() + 1e-9)  # density breaks ties between equal covers
+    win = max(3, round(min_spacing / res) | 1)
+    peak = (score == ndi.maximum_filter(score, size=win)) & (cover >= 0.5 * n_sl)
+    iy, ix = np.nonzero(peak)
+    if len(iy) == 0:
+        return none
+    c = grid.centers(iy, ix)
+    c = c[np.argsort(-score[iy, ix], kind="stable")]
+    if locate is not None and locate < band[1]:
+        pc = pc[h[col] < locate]
+        if len(pc) < 3:
+            return none
+    tree = cKDTree(pc)
+    out: list[F64] = []
+    for q0 in c:
+        q = q0
+        for _ in range(3):  # re-centre the window on the column it finds
+            near = pc[tree.query_ball_point(q, 0.5 * min_spacing)]
+            if len(near) < 3:
+                break
+            lo, hi = np.percentile(near, [trim, 100 - trim], axis=0)
+            q = 0.5 * (lo + hi)
+        if len(near) < 3:
+            continue
+        if not out or np.min(np.hypot(*(np.asarray(out) - q).T)) >= min_spacing:
+            out.append(q)
+    stems = np.asarray(out, dtype=np.float64).reshape(-1, 2)
+    radius = np.full(len(stems), np.nan)
+    if ring is None or len(stems) == 0:
+        return Stems(stems, stems.copy(), radius)
+    seeds = stems
+    in_ring = (hcol >= ring[0]) & (hcol < ring[1])
+    stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
+                                     noise=0.05 * res)
+    # two seeds on one thick trunk meet at its centre: keep the first (higher score)
+    keep: list[int] = []
+    for i in range(len(stems)):  # loop over stems
+        if not keep or np.min(np.hypot(*(stems[keep] - stems[i]).T)) >= min_spacing:
+            keep.append(i)
+    return Stems(stems[keep], seeds[keep], radius[keep])
+
+
+def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
+    """Plants from their stems and the vegetation footprint (the module's steps 1-4)."""
+    from scipy import ndimage as ndi
+
+    t = time.perf_counter()
+    xyz, h, terrain, origin = scene.xyz, scene.h, scene.terrain, scene.origin
+    veg = h > p.min_height
+    vxy, vh, vz = xyz[veg, :2], h[veg], xyz[veg, 2]
+    grid = Grid.around(xyz[:, :2], p.resolution)
+    none = MethodResult([], grid, np.zeros(grid.shape, np.int32), {})
+    if len(vxy) < p.min_points:
+        return none
+
+    if p.stem_band is None:
+        band_core, band = stem_bands(vh, vxy, p.resolution, p.min_height)
+    else:
+        band_core = band = p.stem_band
+    stats["stem_band"] = [round(band[0], 3), round(band[1], 3)]
+    stats["stem_core"] = [round(band_core[0], 3), round(band_core[1], 3)]
+    col = h > p.stem_floor
+    found = _stems(xyz[col, :2], h[col], band, p.resolution, p.min_spacing,
+                   locate=band_core[1], ring=band_core if p.stem_fit else None)
+    stems, stem_r = found.positions, found.radii
+    stats["stem_circles"] = int(np.isfinite(stem_r).sum())
+    stats["stem_candidates"] = len(stems)
+    t = timed(stats, "stems", t)
+
+    count = grid.count(vxy)
+    occ = count > 0
+    occ = ndi.binary_closing(occ, structure=np.ones((3, 3), bool)) | occ
+    occ = ndi.binary_fill_holes(occ)
+    comp, _ = ndi.label(occ, structure=np.ones((3, 3)))
+    siy, six = grid.index(found.seeds)  # the watershed seed lies on the stem's points
+    stem_pix = np.column_stack([siy, six]).astype(np.float64)
+    in_occ = occ[siy, six]
+    stem_pix, stems, stem_r = stem_pix[in_occ], stems[in_occ], stem_r[in_occ]
+    peaks, radius = footprint_markers(occ, comp, fixed=stem_pix,
+                                      min_depth_px=0.5 * p.min_crown / p.resolution)
+    if len(stem_pix) and len(peaks):
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(stem_pix).query(peaks)
+        peaks = peaks[dist > CROWN_SEED_SEPARATION * radius]
+    markers = np.vstack([stem_pix, peaks])
+    stats["crown_seeds"] = len(peaks)
+    t = timed(stats, "BEV rasters + seeds", t)
+    if len(markers) == 0:
+        return none
+    lab = split_footprint(occ, markers)
+    t = timed(stats, "watershed", t)
+    out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, terrain, origin, p, stats)
+    return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=stems)
+
+
+def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,
+               stem_r: F64, terrain: Any, origin: F64, p: DetectParams,
+               stats: dict[str, Any]) -> tuple[list[Instance], npt.NDArray[np.int32]]:
+    """Each watershed region's vegetation points: box, height, score; regions that are stray
+    returns, grass or posts dropped. Returns the instances and the relabelled raster."""
+    iy, ix = grid.index(vxy)
+    pl = lab[iy, ix].astype(np.int64)
+    sel = pl > 0
+    pl, pxy, pz, ph = pl[sel], vxy[sel], vz[sel], vh[sel]
+    order, starts, ends = _groups(pl)
+    ids = pl[order][starts]
+    counts = ends - starts
+    sx, sy, sz = pxy[order, 0], pxy[order, 1], pz[order]
+    mean = np.column_stack([np.add.reduceat(sx, starts), np.add.reduceat(sy, starts)]) / counts[:, None]
+    has_stem = ids <= len(stems)
+    center = mean.copy()
+    center[has_stem] = stems[ids[has_stem] - 1]
+    yaw = p.yaw if p.yaw is not None else dominant_direction(center[counts >= p.min_points])
+    cu, su = math.cos(yaw), math.sin(yaw)
+    u = sx * cu + sy * su
+    v = -sx * su + sy * cu
+    umin, umax = np.minimum.reduceat(u, starts), np.maximum.reduceat(u, starts)
+    vmin, vmax = np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+    top = np.maximum.reduceat(sz, starts)
+    hmax = np.maximum.reduceat(ph[order], starts)
+    # crown centre where no stem is seen: the middle of the box
+    bu, bv = 0.5 * (umin + umax), 0.5 * (vmin + vmax)
+    box_c = np.column_stack([bu * cu - bv * su, bu * su + bv * cu])
+    center[~has_stem] = box_c[~has_stem]
+    gz = terrain.height(center)
+    height = top - gz
+    size_u, size_v = umax - umin, vmax - vmin
+    # how thin an object is: its 5-95 % extent, which range noise hardly widens (a post's
+    # full extent grows by a few noise sigmas, its core does not)
+    lab_sorted = pl[order]
+    core = np.minimum(_quantile_span(u, lab_sorted, starts, counts),
+                      _quantile_span(v, lab_sorted, starts, counts))
+    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height) & (core >= p.min_crown))
+    stats["regions"] = len(ids)
+    stats["dropped"] = {
+        "few_points": int((counts < p.min_points).sum()),
+        "low": int(((counts >= p.min_points) & (hmax < p.min_plant_height)).sum()),
+        "thin": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
+                     & (core < p.min_crown)).sum()),
+    }
+    yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
+    score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, HIDDEN_STEM_SCORE)
+    # trunk diameter where a circle was fitted (None elsewhere)
+    sdiam: list[float | None] = [None] * len(ids)
+    for k in np.flatnonzero(has_stem):
+        rk = stem_r[ids[k] - 1]
+        sdiam[k] = round(float(2.0 * rk), 4) if np.isfinite(rk) else None
+    out: list[Instance] = []
+    remap = np.zeros(int(lab.max()) + 1, dtype=np.int32)
+    for new_id, k in enumerate(np.flatnonzero(keep)):
+        remap[ids[k]] = new_id + 1
+        c = center[k] + origin[:2]
+        out.append(Instance(
+            id=new_id,
+            center=(float(c[0]), float(c[1]), float(gz[k] + origin[2])),
+            size=(float(size_u[k]), float(size_v[k]), float(height[k])),
+            yaw=yaw_n, height=float(height[k]), score=round(float(score[k]), 4),
+            extra={"box_center": [float(box_c[k, 0] + origin[0]), float(box_c[k, 1] + origin[1])],
+                   "stem_visible": bool(has_stem[k]), "points": int(counts[k]),
+                   "stem_diameter": sdiam[k]}))
+    return out, remap[lab]
