@@ -16,6 +16,20 @@ class SceneKind(StrEnum):
     greenhouse = "greenhouse"
 
 
+class FarmKindOpt(StrEnum):
+    orchard = "orchard"
+    vineyard = "vineyard"
+    nursery = "nursery"
+    greenhouse = "greenhouse"
+    forest = "forest"
+    field = "field"
+
+
+class ViewOpt(StrEnum):
+    ground = "ground"
+    airborne = "airborne"
+
+
 class Format(StrEnum):
     rosbag1 = "rosbag1"
     mcap = "mcap"
@@ -54,12 +68,23 @@ def synth_command(
     blur_fraction: Annotated[float, typer.Option(help="Share of motion-blurred frames.")] = 0.08,
     sample_speed: Annotated[float, typer.Option(help="Speed while circling a plant (m/s).")] = 0.4,
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the images (1-100).")] = 88,
+    vary: Annotated[bool, typer.Option(
+        "--vary", help="Draw a farm from the space of farms (synth/variety.py) with --seed: terrain, cover, "
+        "clutter, plants, sensor and coordinates all drawn and recorded in truth.json ('farm', 'features') "
+        "with truth/terrain.npz (hazard, safe, slope_deg). --scene, --rows, --plants-per-row, --missing, "
+        "--row-yaw, --origin and the LiDAR and drive options are then not used.")] = False,
+    kind: Annotated[Optional[FarmKindOpt], typer.Option(help="With --vary: force the kind of farm.")] = None,
+    view: Annotated[Optional[ViewOpt], typer.Option(
+        help="With --vary: 'ground' (a survey bag) or 'airborne' (canopy-only points from above, written "
+        "as OUT/map.ply instead of a survey bag).")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static), phenotyping bag
     (JPEG camera round a few plants, CameraInfo, odometry, tf_static) and ground truth.
 
     Example: pheno synth farm/ --scene orchard --seed 1 --pheno-plants 6,11
+
+    Example: pheno synth farm/ --vary --seed 7 --kind vineyard --view ground --no-phenotyping
     """
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
@@ -74,6 +99,19 @@ def synth_command(
         raise InputError(f"--origin needs x,y,z, got {origin!r}") from exc
     if len(o) != 3:
         raise InputError(f"--origin needs x,y,z, got {origin!r}")
+    if vary:
+        from phenocli.synth.variety import draw_farm, sensor_models
+
+        spec = draw_farm(seed, kind.value if kind else None, view.value if view else None)  # type: ignore[arg-type]
+        v_lidar, v_drive = sensor_models(spec)
+        pheno_v = _pheno_params(pheno_plants, plan, camera_size, camera_rate, camera_fov, blur_fraction,
+                                sample_speed, jpeg_quality) if phenotyping else None
+        res = synthesize(out, spec.scene_params(), seed, v_lidar, v_drive, format.value, pheno_v)  # type: ignore[arg-type]
+        write_settings(out, ctx)
+        _report(res, quiet)
+        return
+    if kind is not None or view is not None:
+        raise InputError("--kind and --view go with --vary")
     params = SceneParams.defaults(scene.value)  # type: ignore[arg-type]
     for name, val in (("rows", rows), ("plants_per_row", plants_per_row), ("missing", missing),
                       ("yaw_deg", row_yaw)):
@@ -91,11 +129,20 @@ def synth_command(
                           sample_speed, jpeg_quality) if phenotyping else None
     res = synthesize(out, params, seed, lidar, drive, format.value, pheno)  # type: ignore[arg-type]
     write_settings(out, ctx)
-    if not quiet:
-        typer.echo(f"wrote {res.survey_bag} ({res.n_scans} scans) and {res.truth_json} "
-                   f"({len(res.scene.plants)} plants)", err=True)
-        if res.phenotyping_bag is not None:
-            typer.echo(f"wrote {res.phenotyping_bag} ({res.n_images} images)", err=True)
+    _report(res, quiet)
+
+
+def _report(res: object, quiet: bool) -> None:
+    from phenocli.synth import SynthResult
+
+    assert isinstance(res, SynthResult)
+    if quiet:
+        return
+    made = (f"{res.survey_bag} ({res.n_scans} scans)" if res.survey_bag is not None
+            else f"{res.map_file} ({res.n_points} points from above)")
+    typer.echo(f"wrote {made} and {res.truth_json} ({len(res.scene.plants)} plants)", err=True)
+    if res.phenotyping_bag is not None:
+        typer.echo(f"wrote {res.phenotyping_bag} ({res.n_images} images)", err=True)
 
 
 def _pheno_params(plants: str | None, plan: Path | None, size: str, rate: float, fov: float, blur: float,

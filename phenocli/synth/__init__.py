@@ -15,7 +15,7 @@ from phenocli.io.truth import Truth, write_truth
 from phenocli.ros.writer import BagFormat, bag_path_for
 from phenocli.synth.lidar import LidarModel
 from phenocli.synth.phenotyping import PhenoParams
-from phenocli.synth.scene import Part, Scene, SceneParams, build_scene
+from phenocli.synth.scene import COVER_MATERIALS, Part, Scene, SceneParams, build_scene
 from phenocli.synth.survey import DriveParams, plan_survey, write_survey_bag
 
 __all__ = ["SynthResult", "synthesize"]
@@ -24,12 +24,15 @@ __all__ = ["SynthResult", "synthesize"]
 @dataclass
 class SynthResult:
     scene: Scene
-    survey_bag: Path
+    survey_bag: Path | None
+    """None for the airborne view, which writes ``map_file`` instead."""
     truth_json: Path
     n_scans: int
     files: list[Path] = field(default_factory=list)
     phenotyping_bag: Path | None = None
     n_images: int = 0
+    map_file: Path | None = None
+    n_points: int = 0
 
 
 def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -47,6 +50,12 @@ def _merge(scene: Scene, parts: list[Part]) -> tuple[np.ndarray, np.ndarray]:
         faces.append(p.faces + off)
         off += len(p.vertices)
     return scene.to_map(np.vstack(verts)), np.vstack(faces)
+
+
+def _cover_and_structures(scene: Scene) -> tuple[list[Part], list[Part]]:
+    """(ground cover parts, the other non-plant parts past the terrain: posts, clutter)."""
+    rest = [p for p in scene.parts[1:] if p.plant < 0]
+    return [p for p in rest if p.material in COVER_MATERIALS], [p for p in rest if p.material not in COVER_MATERIALS]
 
 
 def _truth(scene: Scene, seed: int, out: Path) -> Truth:
@@ -69,12 +78,26 @@ def _truth(scene: Scene, seed: int, out: Path) -> Truth:
         ends = scene.to_map(np.array([[scene.row_u[0], v], [scene.row_u[1], v]]))
         rows.append({"id": r, "plants": [p.id for p in scene.plants if p.row == r],
                      "start": ends[0].tolist(), "end": ends[1].tolist()})
+    cover, _ = _cover_and_structures(scene)
     meta: dict[str, object] = {
         "T_map_local": scene.T_map_local().tolist(),
         "row_yaw": yaw, "slope_deg": scene.params.slope_deg,
-        "posts": scene.to_map(np.array(scene.posts_uv)).tolist(),
-        "other_meshes": ["structures.ply"] + (["grass.ply"] if any(p.material == "grass" for p in scene.parts) else []),
+        "posts": scene.to_map(np.array(scene.posts_uv).reshape(-1, 2)).tolist(),
+        "other_meshes": ["structures.ply"] + (["grass.ply"] if cover else []),
     }
+    if scene.params.farm is not None:
+        from phenocli.synth.variety import farm_record, features_map
+
+        feats = features_map(scene)
+        yard_kinds = {"platform", "ditch", "boulder", "hole", "wall", "crate", "fence"}
+        meta["farm"] = farm_record(scene.params.farm, [f["kind"] for f in feats if f["kind"] in yard_kinds])
+        meta["features"] = feats
+        meta["terrain_grid"] = "terrain.npz"
+        if scene.curve is not None:
+            for row, v_row in zip(rows, scene.row_v, strict=True):
+                u_line = np.linspace(scene.row_u[0], scene.row_u[1], 25)
+                line = np.column_stack([u_line, v_row + scene.row_offset(u_line)])
+                row["polyline"] = scene.to_map(line).tolist()
     if scene.ditch:
         d = scene.ditch
         u0, u1 = scene.terrain.u0, scene.terrain.u0 + scene.terrain.res * (scene.terrain.z.shape[1] - 1)
@@ -99,23 +122,39 @@ def synthesize(out: Path, params: SceneParams, seed: int, lidar: LidarModel, dri
     for pt in scene.plants:
         v, f = _merge(scene, [p for p in scene.parts if p.plant == pt.id])
         _write_mesh(tdir / "plants" / f"plant_{pt.id:04d}.ply", v, f)
-    v, f = _merge(scene, [p for p in scene.parts if p.material == "post"])
+    grass, structures = _cover_and_structures(scene)
+    v, f = _merge(scene, structures) if structures else (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     _write_mesh(tdir / "structures.ply", v, f)
-    grass = [p for p in scene.parts if p.material == "grass"]
     if grass:
         v, f = _merge(scene, grass)
         _write_mesh(tdir / "grass.ply", v, f)
-    drive_rng = np.random.default_rng(int(rng.integers(2**31)))
-    traj = plan_survey(scene, drive, drive_rng)
-    write_npz(tdir / "survey_trajectory.npz", {"stamps_ns": traj.stamps_ns,
-                                                "T_map_base": traj.T_map_base, "T_odom_base": traj.T_odom_base})
-    truth.meta["survey_trajectory"] = "survey_trajectory.npz"
+    if params.farm is not None:
+        from phenocli.synth.variety import terrain_truth
+
+        write_npz(tdir / "terrain.npz", terrain_truth(scene))
     truth_json = tdir / "truth.json"
-    write_truth(truth_json, truth)
-    bag = bag_path_for(out / "survey", fmt)
-    n = write_survey_bag(bag, fmt, scene, traj, lidar, drive, np.random.default_rng(int(rng.integers(2**31))))
-    files += [bag, truth_json]
-    res = SynthResult(scene, bag, truth_json, n, files)
+    drive_rng = np.random.default_rng(int(rng.integers(2**31)))
+    if params.farm is not None and params.farm.sensor.view == "airborne":
+        from phenocli.io.pointcloud import Cloud, write_cloud
+        from phenocli.synth.variety import airborne_points
+
+        xyz, inten = airborne_points(scene, params.farm.sensor, drive_rng)
+        map_file = out / "map.ply"
+        write_cloud(map_file, Cloud(xyz, inten.astype(np.float32)))
+        truth.meta["map"] = "../map.ply"
+        write_truth(truth_json, truth)
+        files += [map_file, truth_json]
+        res = SynthResult(scene, None, truth_json, 0, files, map_file=map_file, n_points=len(xyz))
+    else:
+        traj = plan_survey(scene, drive, drive_rng)
+        write_npz(tdir / "survey_trajectory.npz", {"stamps_ns": traj.stamps_ns,
+                                                    "T_map_base": traj.T_map_base, "T_odom_base": traj.T_odom_base})
+        truth.meta["survey_trajectory"] = "survey_trajectory.npz"
+        write_truth(truth_json, truth)
+        bag = bag_path_for(out / "survey", fmt)
+        n = write_survey_bag(bag, fmt, scene, traj, lidar, drive, np.random.default_rng(int(rng.integers(2**31))))
+        files += [bag, truth_json]
+        res = SynthResult(scene, bag, truth_json, n, files)
     if pheno is not None:
         # drawn after every earlier seed, so the survey bag and its truth stay byte-identical
         pheno_rng = np.random.default_rng(int(rng.integers(2**31)))

@@ -10,15 +10,20 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Part", "PlantTruth", "Scene", "SceneParams", "Terrain", "build_scene"]
+if TYPE_CHECKING:
+    from phenocli.synth.variety import FarmSpec
+
+__all__ = ["COVER_MATERIALS", "MATERIALS", "Part", "PlantTruth", "Scene", "SceneParams", "Terrain", "build_scene",
+           "plant_truth"]
 
 F64 = npt.NDArray[np.float64]
-SceneKind = Literal["orchard", "greenhouse"]
+SceneKind = Literal["orchard", "greenhouse", "vineyard", "nursery", "forest", "field"]
+"""The sample scenes are orchard and greenhouse; every kind can be drawn by ``variety.draw_farm``."""
 
 # Lidar reflectivity of each material (0..1) and its base colour for the camera (issue 5).
 MATERIALS: dict[str, tuple[float, tuple[int, int, int]]] = {
@@ -29,7 +34,17 @@ MATERIALS: dict[str, tuple[float, tuple[int, int, int]]] = {
     "leaf": (0.55, (60, 140, 55)),
     "post": (0.85, (180, 180, 175)),
     "pot": (0.6, (170, 80, 40)),
+    # the farm generator's (synth/variety.py) clutter and ground cover
+    "stone": (0.4, (130, 125, 118)),
+    "wood": (0.5, (150, 115, 75)),
+    "concrete": (0.6, (175, 172, 165)),
+    "metal": (0.8, (160, 165, 170)),
+    "pipe": (0.3, (40, 40, 45)),
+    "mulch": (0.2, (90, 60, 35)),
+    "residue": (0.5, (190, 170, 110)),
 }
+COVER_MATERIALS = frozenset({"grass", "mulch", "residue"})
+"""Ground cover a robot drives through or over (written to the truth's grass.ply)."""
 
 
 @dataclass
@@ -99,6 +114,8 @@ class SceneParams:
     """Ground slope along the rows (orchard)."""
     grass_density: float = 4.0
     """Grass tufts per square metre (orchard)."""
+    farm: FarmSpec | None = None
+    """A farm drawn by ``variety.draw_farm``: when set it, not the fields above, shapes the scene."""
 
     @classmethod
     def defaults(cls, kind: SceneKind) -> SceneParams:
@@ -119,6 +136,8 @@ class Scene:
     posts_uv: list[tuple[float, float]]
     ditch: dict[str, float] | None = None  # v_center, width, depth (orchard)
     extra: dict[str, object] = field(default_factory=dict)
+    curve: tuple[float, float, float] | None = None
+    """Curved rows: amplitude (m), period (m) and phase (rad) of the rows' offset across v."""
 
     @property
     def yaw(self) -> float:
@@ -141,6 +160,14 @@ class Scene:
         T[:2, :2] = [[c, -s], [s, c]]
         T[:3, 3] = self.params.origin
         return T
+
+    def row_offset(self, u: npt.ArrayLike) -> F64:
+        """Offset across the rows (v) of curved rows at ``u``; zeros for straight rows."""
+        uu = np.asarray(u, dtype=np.float64)
+        if self.curve is None:
+            return np.zeros_like(uu)
+        a, period, phase = self.curve
+        return np.asarray(a * np.sin(2 * np.pi * uu / period + phase))
 
     def aisles_v(self) -> list[float]:
         """Centre lines of the aisles: between rows and one beyond each outer row."""
@@ -299,10 +326,26 @@ def _potted(rng: np.random.Generator, u: float, v: float, g: float, pid: int, sp
             Part(cv + np.array([u, v, g]), cf, "leaf", pid)]
 
 
+def plant_truth(pid: int, row: int, slot: int, u: float, v: float, g: float, plant_parts: list[Part]) -> PlantTruth:
+    """A plant's truth from its meshes (the last part is the crown)."""
+    allv = np.vstack([pp.vertices for pp in plant_parts])
+    above = allv[allv[:, 2] >= g - 0.02]
+    crown = plant_parts[-1].vertices
+    return PlantTruth(
+        id=pid, row=row, slot=slot, stem_uv=(u, v), ground_z=g, top_z=float(allv[:, 2].max()),
+        extent_uv=(float(above[:, 0].min()), float(above[:, 0].max()),
+                   float(above[:, 1].min()), float(above[:, 1].max())),
+        crown_uv=(float(crown[:, 0].mean()), float(crown[:, 1].mean())))
+
+
 def build_scene(params: SceneParams, seed: int) -> Scene:
     """The farm for ``params`` and ``seed``: meshes, terrain and each plant's truth."""
     rng = np.random.default_rng(seed)
     p = params
+    if p.farm is not None:
+        from phenocli.synth.variety import build_farm_scene
+
+        return build_farm_scene(p, p.farm, rng)
     row_v, slots_u, missing = _layout(p, rng)
     orchard = p.kind == "orchard"
     ditch = ({"v_center": row_v[-1] + p.row_spacing * 1.25, "width": 0.9, "depth": 0.3}
@@ -319,14 +362,7 @@ def build_scene(params: SceneParams, seed: int) -> Scene:
             u, v = float(u_slot + jitter[0]), float(v_row + jitter[1])
             g = float(terrain.height(u, v))
             plant_parts = _tree(rng, u, v, g, pid) if orchard else _potted(rng, u, v, g, pid, p.spacing)
-            allv = np.vstack([pp.vertices for pp in plant_parts])
-            above = allv[allv[:, 2] >= g - 0.02]
-            crown = plant_parts[-1].vertices
-            plants.append(PlantTruth(
-                id=pid, row=r, slot=s, stem_uv=(u, v), ground_z=g, top_z=float(allv[:, 2].max()),
-                extent_uv=(float(above[:, 0].min()), float(above[:, 0].max()),
-                           float(above[:, 1].min()), float(above[:, 1].max())),
-                crown_uv=(float(crown[:, 0].mean()), float(crown[:, 1].mean()))))
+            plants.append(plant_truth(pid, r, s, u, v, g, plant_parts))
             parts.extend(plant_parts)
             pid += 1
     posts: list[tuple[float, float]] = []

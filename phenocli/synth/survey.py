@@ -62,7 +62,10 @@ def _serpentine(scene: Scene, margin: float) -> F64:
             th = np.linspace(-math.pi / 2, math.pi / 2, m)[1:-1]
             sign = 1.0 if k % 2 == 0 else -1.0
             pts.append(np.column_stack([c[0] + sign * r * np.cos(th), c[1] + r * np.sin(th)]))
-    return np.vstack(pts)
+    out = np.vstack(pts)
+    if scene.curve is not None:  # curved rows: the aisles follow them
+        out[:, 1] += scene.row_offset(out[:, 0])
+    return out
 
 
 def _pose_on_terrain(scene: Scene, uv: F64, yaw: F64) -> F64:

@@ -1,4 +1,6 @@
-"""Traversability against the synthetic farm's truth: ditch recall and slope error."""
+"""Traversability against the synthetic farm's truth: ditch recall and slope error; on a drawn
+farm (``pheno synth --vary``) also the ranking of hazard against safe cells by cost (AUC), the
+share of safe cells marked obstacle, and each ramp's slope error, from ``truth/terrain.npz``."""
 
 from __future__ import annotations
 
@@ -10,7 +12,11 @@ import numpy as np
 from phenocli.io.grid import TraverseGrid
 from phenocli.io.truth import Truth
 
-__all__ = ["evaluate_traverse", "truth_slope_grid"]
+__all__ = ["RAMP_EDGE", "evaluate_hazards", "evaluate_traverse", "ranking_auc", "truth_slope_grid"]
+
+RAMP_EDGE = 0.25
+"""A ramp's slope is scored this far inside its outline (m): at its foot, top and sides the plane
+fit sees the ground, the platform or the drop beside it."""
 
 
 def truth_slope_grid(grid: TraverseGrid, truth: Truth) -> np.ndarray:
@@ -78,4 +84,80 @@ def evaluate_traverse(grid: TraverseGrid, truth: Truth, margin: float = 1.0) -> 
     }
     out["known_fraction"] = float(grid.known.mean())
     out["obstacle_fraction"] = float(obst.mean())
+    hz = evaluate_hazards(grid, truth)
+    if hz is not None:
+        out["hazards"] = hz
+    return out
+
+
+def ranking_auc(positive: np.ndarray, negative: np.ndarray) -> float | None:
+    """P(a positive scores above a negative), ties counting half: the Mann-Whitney U over
+    n_pos * n_neg (the ROC AUC); None when either side is empty."""
+    from scipy.stats import rankdata
+
+    n_p, n_n = len(positive), len(negative)
+    if n_p == 0 or n_n == 0:
+        return None
+    ranks = rankdata(np.concatenate([positive, negative]).astype(np.float64))
+    u = float(ranks[:n_p].sum()) - n_p * (n_p + 1) / 2
+    return u / (n_p * n_n)
+
+
+def evaluate_hazards(grid: TraverseGrid, truth: Truth) -> dict[str, Any] | None:
+    """Hazard truth of a drawn farm against the grid; None when the truth has no terrain grid.
+
+    Every grid cell takes the truth cell under its centre. Hazard cells count whether the map saw
+    them or not (an unseen hole keeps the unknown cost); safe cells count where the map saw them
+    (``known``), since ground hidden behind a wall is no error of the grid.
+    """
+    import shapely
+
+    from phenocli.io.npz import read_npz
+
+    name = truth.meta.get("terrain_grid")
+    if not name:
+        return None
+    t = read_npz(truth.root / str(name), required=("hazard", "safe", "slope_deg", "origin", "resolution"))
+    ny, nx = grid.shape
+    iy, ix = np.mgrid[0:ny, 0:nx]
+    cen = grid.centers(iy.ravel(), ix.ravel())
+    o, r = t["origin"], float(t["resolution"])
+    ty = np.floor((cen[:, 1] - o[1]) / r).astype(np.intp)
+    tx = np.floor((cen[:, 0] - o[0]) / r).astype(np.intp)
+    th, tw = t["hazard"].shape
+    inside = (ty >= 0) & (ty < th) & (tx >= 0) & (tx < tw)
+    hazard = np.zeros(ny * nx, bool)
+    safe = np.zeros(ny * nx, bool)
+    hazard[inside] = t["hazard"][ty[inside], tx[inside]]
+    safe[inside] = t["safe"][ty[inside], tx[inside]]
+    cost = grid.cost.ravel().astype(np.float64)
+    known = grid.known.ravel()
+    safe_seen = safe & known
+    obst = cost >= grid.obstacle_threshold
+    out: dict[str, Any] = {
+        "hazard_cells": int(hazard.sum()), "safe_cells": int(safe_seen.sum()),
+        "safe_unseen_fraction": float((safe & ~known).sum() / max(int(safe.sum()), 1)),
+        "auc": ranking_auc(cost[hazard], cost[safe_seen]),
+        "safe_obstacle_fraction": float(obst[safe_seen].mean()) if safe_seen.any() else None,
+        "hazard_obstacle_fraction": float(obst[hazard].mean()) if hazard.any() else None,
+    }
+    by_kind: dict[str, list[int]] = {}
+    ramps = []
+    for f in truth.meta.get("features", []):
+        poly = shapely.Polygon(f["polygon"])
+        if f["kind"] == "ramp":
+            core = poly.buffer(-RAMP_EDGE)
+            m = shapely.contains_xy(core, cen[:, 0], cen[:, 1]) & known if not core.is_empty else np.zeros(0, bool)
+            est = np.degrees(grid.slope.ravel()[m]) if m.size else np.zeros(0)
+            ramps.append({"slope_deg": float(f["slope_deg"]), "cells": int(est.size),
+                          "est_median_deg": float(np.median(est)) if est.size else None,
+                          "abs_err_median_deg": float(np.median(np.abs(est - f["slope_deg"]))) if est.size else None,
+                          "obstacle_fraction": float(obst[m].mean()) if est.size else None})
+        elif f.get("hazard"):
+            m = shapely.contains_xy(poly.buffer(r / 2), cen[:, 0], cen[:, 1])
+            k = by_kind.setdefault(f["kind"], [0, 0])
+            k[0] += int(m.sum())
+            k[1] += int(obst[m].sum())
+    out["by_kind"] = {k: {"cells": c, "obstacle_fraction": n / c if c else None} for k, (c, n) in by_kind.items()}
+    out["ramps"] = ramps
     return out

@@ -1,0 +1,861 @@
+"""The space of farms ``pheno synth --vary`` draws from, and the builder of a drawn farm.
+
+Usage::
+
+    pheno synth farm/ --vary --seed 7 --no-phenotyping          # a farm drawn from seed 7
+    pheno synth farm/ --vary --seed 7 --kind vineyard            # force the kind, draw the rest
+    pheno synth farm/ --vary --seed 7 --view airborne            # canopy-only: writes farm/map.ply
+
+    from phenocli.synth.variety import draw_farm
+    spec = draw_farm(7, kind="orchard", view="ground")            # a FarmSpec (frozen dataclasses)
+
+A ground view writes ``survey.bag`` as the sample scenes do; the airborne view writes ``map.ply``
+(first returns of rays cast from above at ``sensor.airborne_density`` points per m², no survey
+bag), ready for ``pheno detect`` / ``pheno traverse``. The truth (``truth/truth.json``) holds the
+drawn ``farm`` record (every choice, ``dataclasses.asdict`` of the FarmSpec), the placed
+``features`` (kind, map-frame polygon, height, slope of ramps, hazard or not) and
+``truth/terrain.npz``: a map-frame 0.1 m grid of ``hazard`` (the robot must not enter), ``safe``
+(open, drivable ground: grass, mulch and residue included, ramps up to 20°), ``slope_deg`` of the
+true surface and ``origin`` / ``resolution`` (cell [0, 0] spans origin .. origin + res, indexed
+[iy, ix] as ``traverse.npz``). Cells that are neither (under canopies, wires and pipes, within
+``SAFE_MARGIN`` of a hazard, off the terrain) are left out of the scoring.
+
+The space (issue 12): terrain slope 0-12° in any direction, bumps, furrows, raised beds, terrace
+steps, a raised platform with a 10-20° ramp, ditches, holes without returns, boulders; ground
+cover none, grass and weeds up to 0.3 m, crop residue, mulch; posts, trellis wires, walls,
+fences, irrigation pipes, crates; trees with visible trunks, bushes that hide their stems, vines
+on a trellis, potted plants (on benches), row crops, touching canopies, missing plants, curved
+rows, uneven spacing, 2-15 rows at any angle; 16-128 beams, range noise, odometry drift, sparse
+or dense scans, or an airborne view; local or UTM-sized coordinates. The hazards sit in a yard
+beside the last row (the outer aisle's LiDAR sees it) and terrace steps run beside the rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal, get_args
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.synth.scene import (
+    Part,
+    PlantTruth,
+    Scene,
+    SceneKind,
+    SceneParams,
+    Terrain,
+    _blob,
+    _cylinder,
+    _potted,
+    _rotz,
+    plant_truth,
+)
+
+__all__ = ["FARM_KINDS", "ClutterSpec", "CoverSpec", "FarmKind", "FarmSpec", "LayoutSpec", "PlantSpec",
+           "SensorSpec", "TerrainSpec", "View", "YardItem", "airborne_points", "build_farm_scene",
+           "draw_farm", "farm_record", "features_map", "sensor_models", "terrain_truth"]
+
+if TYPE_CHECKING:
+    from phenocli.synth.lidar import LidarModel
+    from phenocli.synth.survey import DriveParams
+
+F64 = npt.NDArray[np.float64]
+I32 = npt.NDArray[np.int32]
+FarmKind = SceneKind
+View = Literal["ground", "airborne"]
+PlantForm = Literal["tree", "vine", "bush", "potted", "crop"]
+CoverKind = Literal["none", "grass", "residue", "mulch"]
+YardKind = Literal["platform", "ditch", "boulder", "hole", "wall", "crate", "fence"]
+FARM_KINDS: tuple[str, ...] = get_args(SceneKind)
+
+TERRAIN_RES = 0.1
+"""Heightfield spacing (m): a step or a platform edge is one cell wide, as sharp as the grid's cells."""
+TERRAIN_MARGIN = 6.0
+"""Terrain beyond the outer plants and posts (m): the headland the survey turns in, and more."""
+YARD_GAP = 1.0
+"""The yard starts this far past the outer aisle's centre line (m)."""
+MIN_YARD_LENGTH = 14.0
+"""The yard is at least this long (m), past the rows' ends when they are short, so its items fit."""
+FEATURE_GAP = 0.8
+"""Free ground between yard features (m), so each is seen on its own."""
+GRID_RES = 0.1
+"""Cell side of truth/terrain.npz (m), the traverse grid's default."""
+STEP_HAZARD = 0.15
+"""A height gap to a neighbour cell above this is a step the robot cannot drive (m)."""
+SLOPE_HAZARD_DEG = 20.0
+"""Steeper ground than this is a hazard (degrees); ramps are drawn up to it."""
+SAFE_MARGIN = 0.2
+"""Cells this close to a hazard or a left-out cell are neither safe nor hazard (m): voxels and
+cells blur an edge by a cell or two."""
+EXCLUDE_BUFFER = 0.1
+"""Plant crowns, wires and pipes are left out of the scoring with this buffer (m)."""
+MAX_PLANTS = 160
+"""At most this many plant slots (field crops: 1.5 times), so a farm synthesises in seconds."""
+MAX_ROW_LENGTH = 30.0
+"""Rows are at most this long (m)."""
+
+
+# -- the space ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LayoutSpec:
+    rows: int
+    plants_per_row: int
+    spacing: float
+    """Mean plant spacing along a row (m)."""
+    row_spacing: float
+    spacing_jitter: float
+    """Standard deviation of each gap along a row, as a fraction of ``spacing`` (uneven spacing)."""
+    position_jitter: float
+    """Standard deviation of each plant's position about its slot (m)."""
+    missing_fraction: float
+    """Share of inner slots left empty."""
+    curve_amplitude: float
+    """Curved rows: amplitude of their offset across (m); 0 for straight rows."""
+    curve_period: float
+    curve_phase: float
+    yaw_deg: float
+    """Direction of the rows in the map frame."""
+
+
+@dataclass(frozen=True)
+class StepSpec:
+    after_row: int
+    """The terrace step runs beside this row, a quarter of the row spacing towards the next."""
+    height: float
+
+
+@dataclass(frozen=True)
+class TerrainSpec:
+    slope_deg: float
+    slope_dir_deg: float
+    """Direction of steepest ascent in the farm frame (0: along the rows)."""
+    bump_amplitude: float
+    furrow_amplitude: float
+    furrow_period: float
+    bed_height: float
+    """Raised beds under the rows (m); 0 for none."""
+    bed_top_width: float
+    bed_side: float
+    steps: tuple[StepSpec, ...]
+
+
+@dataclass(frozen=True)
+class CoverSpec:
+    kind: CoverKind
+    density: float
+    """Grass tufts or residue pieces per m²."""
+    height_max: float
+    """Tallest grass (m)."""
+
+
+@dataclass(frozen=True)
+class YardItem:
+    kind: YardKind
+    length: float
+    width: float
+    height: float
+    """Platform or crate height, boulder height, ditch or hole depth (m)."""
+    angle_deg: float
+    ramp_deg: float = 0.0
+    """Platform only: the ramp's slope."""
+
+
+@dataclass(frozen=True)
+class ClutterSpec:
+    row_end_posts: bool
+    trellis: bool
+    trellis_every: int
+    """A trellis post after every this many plants."""
+    wire_heights: tuple[float, ...]
+    pipes: bool
+    benches: bool
+    bench_height: float
+    yard: tuple[YardItem, ...]
+    yard_width: float
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    form: PlantForm
+    height: tuple[float, float]
+    crown_radius: tuple[float, float]
+    crown_base: tuple[float, float]
+    """Height of the crown's bottom above the ground (m)."""
+    stem_radius: tuple[float, float]
+    touching: bool
+    """Canopies touch or interleave along the row (crown half-length from the spacing)."""
+    overlap: float
+    """Crown half-length along the row over half the spacing, when touching."""
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    view: View
+    beams: int
+    fov_deg: tuple[float, float]
+    columns: int
+    rate_hz: float
+    range_noise: float
+    max_range: float
+    drift: float
+    speed: float
+    airborne_density: float
+    """Points per m² of the airborne view."""
+    airborne_off_nadir_deg: float
+
+
+@dataclass(frozen=True)
+class FarmSpec:
+    seed: int
+    kind: FarmKind
+    layout: LayoutSpec
+    terrain: TerrainSpec
+    cover: CoverSpec
+    clutter: ClutterSpec
+    plants: PlantSpec
+    sensor: SensorSpec
+    origin: tuple[float, float, float]
+    utm: bool
+
+    def scene_params(self) -> SceneParams:
+        lay = self.layout
+        return SceneParams(kind=self.kind, rows=lay.rows, plants_per_row=lay.plants_per_row, spacing=lay.spacing,
+                           row_spacing=lay.row_spacing, missing=0, yaw_deg=lay.yaw_deg, origin=self.origin,
+                           slope_deg=self.terrain.slope_deg, grass_density=self.cover.density
+                           if self.cover.kind == "grass" else 0.0, farm=self)
+
+
+def farm_record(spec: FarmSpec, placed: list[str] | None = None) -> dict[str, Any]:
+    """Every choice of the farm, JSON-ready, plus a short list of its key features (``placed``:
+    the kinds of the yard items the builder found room for; all drawn ones when None)."""
+    rec = dataclasses.asdict(spec)
+    keys = [spec.kind, f"{spec.layout.rows} rows", spec.sensor.view]
+    t, c = spec.terrain, spec.clutter
+    keys += [k for k, on in (("slope", t.slope_deg > 0), ("bumps", t.bump_amplitude > 0),
+                             ("furrows", t.furrow_amplitude > 0), ("beds", t.bed_height > 0),
+                             ("terrace", bool(t.steps)), ("curved", spec.layout.curve_amplitude > 0),
+                             ("touching", spec.plants.touching), ("trellis", c.trellis), ("pipes", c.pipes),
+                             ("benches", c.benches), ("utm", spec.utm), ("drift", spec.sensor.drift > 0)) if on]
+    if spec.cover.kind != "none":
+        keys.append(spec.cover.kind)
+    keys += sorted(set(placed) if placed is not None else {y.kind for y in c.yard})
+    rec["key_features"] = keys
+    return rec
+
+
+# (rows, plants per row, spacing, row spacing, plant form) per kind
+_Range = tuple[float, float]
+_KIND_LAYOUT: dict[str, tuple[tuple[int, int], tuple[int, int], _Range, _Range, PlantForm]] = {
+    "orchard": ((2, 10), (5, 12), (1.6, 3.0), (3.5, 5.0), "tree"),
+    "vineyard": ((3, 15), (8, 16), (0.9, 1.5), (2.2, 3.0), "vine"),
+    "nursery": ((3, 10), (6, 14), (0.9, 1.5), (2.0, 2.8), "bush"),
+    "greenhouse": ((2, 8), (8, 16), (0.4, 0.6), (1.3, 1.8), "potted"),
+    "forest": ((3, 8), (4, 8), (3.0, 5.0), (4.0, 6.0), "tree"),
+    "field": ((2, 6), (15, 40), (0.2, 0.4), (0.6, 0.9), "crop"),
+}
+
+
+def _u(rng: np.random.Generator, lo: float, hi: float, nd: int = 3) -> float:
+    return round(float(rng.uniform(lo, hi)), nd)
+
+
+def _draw_plants(rng: np.random.Generator, form: PlantForm, kind: str) -> PlantSpec:
+    touching = bool(rng.random() < (0.8 if form in ("vine", "potted") else 0.3))
+    overlap = _u(rng, 0.9, 1.15)
+    if form == "tree" and kind == "forest":
+        return PlantSpec(form, (4.0, 9.0), (1.0, 1.8), (1.5, 3.0), (0.08, 0.16), touching, overlap)
+    table: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float], tuple[float, float]]] = {
+        "tree": ((1.8, 3.5), (0.45, 0.9), (0.5, 0.9), (0.04, 0.09)),
+        "vine": ((1.5, 2.0), (0.2, 0.35), (0.7, 1.0), (0.03, 0.05)),
+        "bush": ((0.5, 1.5), (0.3, 0.6), (0.02, 0.08), (0.015, 0.03)),
+        "potted": ((0.35, 0.6), (0.2, 0.3), (0.1, 0.25), (0.09, 0.125)),
+        "crop": ((0.4, 1.8), (0.1, 0.25), (0.1, 0.3), (0.008, 0.015)),
+    }
+    h, r, cb, sr = table[form]
+    return PlantSpec(form, h, r, cb, sr, touching, overlap)
+
+
+def _draw_yard(rng: np.random.Generator, kind: str) -> tuple[tuple[YardItem, ...], float]:
+    items: list[YardItem] = []
+    indoor = kind == "greenhouse"
+    if not indoor and rng.random() < 0.55:
+        items.append(YardItem("platform", _u(rng, 2.0, 3.5), _u(rng, 1.8, 3.0), _u(rng, 0.3, 0.7),
+                              _u(rng, 0, 360, 1), _u(rng, 10.0, 20.0, 2)))
+    if not indoor and rng.random() < 0.4:
+        items.append(YardItem("ditch", _u(rng, 3.0, 6.0), _u(rng, 0.6, 1.2), _u(rng, 0.2, 0.5), _u(rng, 0, 180, 1)))
+    for _ in range(int(rng.integers(0, 5)) if not indoor else 0):
+        items.append(YardItem("boulder", _u(rng, 0.4, 1.0), _u(rng, 0.35, 0.9), _u(rng, 0.2, 0.5), _u(rng, 0, 180, 1)))
+    for _ in range(int(rng.integers(0, 3)) if not indoor else 0):
+        d = _u(rng, 0.6, 1.2)
+        items.append(YardItem("hole", d, d, 0.0, 0.0))
+    if rng.random() < 0.35:
+        items.append(YardItem("wall", _u(rng, 3.0, 6.0), 0.2, _u(rng, 1.0, 2.0), _u(rng, 0, 180, 1)))
+    for _ in range(int(rng.integers(0, 3))):
+        items.append(YardItem("crate", _u(rng, 0.5, 0.7), _u(rng, 0.35, 0.5), _u(rng, 0.25, 0.4), _u(rng, 0, 180, 1)))
+    if not indoor and rng.random() < 0.3:
+        items.append(YardItem("fence", 0.0, 0.1, _u(rng, 0.9, 1.3), 0.0))
+    width = _u(rng, 5.0, 8.0) if items else 0.0
+    return tuple(items), width
+
+
+def draw_farm(seed: int, kind: FarmKind | None = None, view: View | None = None) -> FarmSpec:
+    """A farm drawn from the space, the same for the same arguments."""
+    rng = np.random.default_rng([seed, 12])
+    k: str = kind if kind is not None else str(rng.choice(FARM_KINDS))
+    (r_lo, r_hi), (p_lo, p_hi), sp, rsp, form = _KIND_LAYOUT[k]
+    rows = int(rng.integers(r_lo, r_hi + 1))
+    spacing, row_spacing = _u(rng, *sp), _u(rng, *rsp)
+    cap = int(MAX_PLANTS * (1.5 if form == "crop" else 1.0))
+    ppr = int(rng.integers(p_lo, p_hi + 1))
+    ppr = max(4, min(ppr, cap // rows, int(MAX_ROW_LENGTH / spacing) + 1))
+    benches = form == "potted" and bool(rng.random() < 0.6)
+    curved = form != "potted" and bool(rng.random() < 0.3)
+    amp = round(min(0.1 * row_spacing, 0.5) * _u(rng, 0.5, 1.0), 3) if curved else 0.0
+    layout = LayoutSpec(
+        rows=rows, plants_per_row=ppr, spacing=spacing, row_spacing=row_spacing,
+        spacing_jitter=_u(rng, 0.05, 0.2) if rng.random() < 0.4 else 0.0,
+        position_jitter=round(spacing * (_u(rng, 0.08, 0.15) if k == "forest" else _u(rng, 0.005, 0.02)), 4),
+        missing_fraction=_u(rng, 0.0, 0.15), curve_amplitude=amp,
+        curve_period=_u(rng, 15.0, 40.0), curve_phase=_u(rng, 0, 2 * math.pi),
+        yaw_deg=_u(rng, -180.0, 180.0, 2))
+    indoor = k == "greenhouse"
+    furrow = not indoor and rng.random() < 0.25
+    f_period = _u(rng, 0.6, 1.5)
+    beds = form in ("tree", "bush", "crop", "vine") and k != "forest" and rng.random() < 0.2
+    n_steps = int(rng.integers(1, 3)) if not indoor and rows >= 2 and rng.random() < 0.3 else 0
+    after = sorted(rng.choice(rows - 1, size=min(n_steps, rows - 1), replace=False).tolist()) if n_steps else []
+    terrain = TerrainSpec(
+        slope_deg=_u(rng, 0.0, 12.0, 2) if not indoor and rng.random() < 0.75 else 0.0,
+        slope_dir_deg=_u(rng, 0, 360, 1),
+        bump_amplitude=_u(rng, 0.01, 0.05) if not indoor and rng.random() < 0.5 else 0.0,
+        # furrows no steeper than 8°: a cosine's steepest slope is 2 pi A / period
+        furrow_amplitude=min(_u(rng, 0.01, 0.04), round(f_period * math.tan(math.radians(8)) / (2 * math.pi), 3))
+        if furrow else 0.0, furrow_period=f_period,
+        bed_height=_u(rng, 0.1, 0.25) if beds else 0.0,
+        bed_top_width=round(min(0.4 * row_spacing, _u(rng, 0.5, 1.2)), 3), bed_side=_u(rng, 0.15, 0.3),
+        steps=tuple(StepSpec(int(a), _u(rng, 0.1, 0.4)) for a in after))
+    if indoor:
+        cover = CoverSpec("none", 0.0, 0.0)
+    else:
+        ck: CoverKind = rng.choice(np.array(["none", "grass", "grass", "residue", "mulch"])).item()
+        density = _u(rng, 5.0, 60.0, 1) if ck == "grass" else _u(rng, 2.0, 8.0, 1) if ck == "residue" else 0.0
+        cover = CoverSpec(ck, density, _u(rng, 0.05, 0.3) if ck == "grass" else 0.0)
+    yard, yard_w = _draw_yard(rng, k)
+    trellis = form == "vine" or (form == "tree" and k == "orchard" and rng.random() < 0.3)
+    clutter = ClutterSpec(
+        row_end_posts=trellis or bool(rng.random() < 0.6), trellis=trellis, trellis_every=int(rng.integers(3, 7)),
+        wire_heights=(0.7, 1.1, 1.5) if form == "vine" else (0.9, 1.6), pipes=not indoor and bool(rng.random() < 0.3),
+        benches=benches, bench_height=_u(rng, 0.6, 0.9) if benches else 0.0, yard=yard, yard_width=yard_w)
+    plants = _draw_plants(rng, form, k)
+    v: str = view if view is not None else ("airborne" if rng.random() < (0.5 if k == "forest" else 0.15)
+                                             else "ground")
+    beams = int(rng.choice([16, 32, 64, 128]))
+    rays = _u(rng, 3000, 10000, 0)
+    fov = (-15.0, 15.0) if beams <= 32 else (-22.5, 22.5)
+    sensor = SensorSpec(
+        view=v, beams=beams, fov_deg=fov, columns=max(64, round(rays / beams)), rate_hz=2.0,  # type: ignore[arg-type]
+        range_noise=_u(rng, 0.005, 0.03), max_range=_u(rng, 20.0, 40.0, 1),
+        drift=_u(rng, 0.001, 0.004, 4) if rng.random() < 0.4 else 0.0, speed=_u(rng, 1.0, 2.0, 2),
+        airborne_density=_u(rng, 5.0, 30.0, 1), airborne_off_nadir_deg=_u(rng, 5.0, 15.0, 1))
+    utm = bool(rng.random() < 0.5)
+    origin = ((_u(rng, 3e5, 7e5), _u(rng, 4e6, 5.5e6), _u(rng, 0.0, 800.0)) if utm
+              else (_u(rng, -20.0, 20.0), _u(rng, -20.0, 20.0), 0.0))
+    return FarmSpec(seed, k, layout, terrain, cover, clutter, plants, sensor, origin, utm)  # type: ignore[arg-type]
+
+
+# -- mesh builders ----------------------------------------------------------------------------------
+def _unit_box() -> tuple[F64, I32]:
+    import trimesh
+
+    m = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    verts = np.asarray(m.vertices, dtype=np.float64) + np.array([0.0, 0.0, 0.5])
+    return verts, np.asarray(m.faces, dtype=np.int32)
+
+
+def boxes(base: F64, size: F64, angle: F64, material: str, plant: int = -1) -> Part:
+    """Oriented boxes as one part. base (n, 3): centre of each bottom face; size (n, 3): length
+    (along ``angle``), width, height; angle (n,) radians about z."""
+    base, size = np.atleast_2d(base), np.atleast_2d(size)
+    angle = np.atleast_1d(angle)
+    uv, uf = _unit_box()
+    v = uv[None] * size[:, None, :]
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    x, y = v[..., 0] * c - v[..., 1] * s, v[..., 0] * s + v[..., 1] * c
+    verts = np.stack([x, y, v[..., 2]], axis=-1) + base[:, None, :]
+    faces = (uf[None] + (np.arange(len(base)) * len(uv))[:, None, None]).reshape(-1, 3)
+    return Part(verts.reshape(-1, 3), faces.astype(np.int32), material, plant)
+
+
+def _segments(p0: F64, p1: F64, section: float, material: str) -> Part:
+    """Thin boxes from p0 to p1 (n, 3 each): wires, rails and pipes."""
+    d = p1 - p0
+    length = np.hypot(d[:, 0], d[:, 1])
+    base = (p0 + p1) / 2 - [0.0, 0.0, section / 2]
+    size = np.column_stack([length, np.full(len(d), section), np.full(len(d), section)])
+    return boxes(base, size, np.arctan2(d[:, 1], d[:, 0]), material)
+
+
+def _rect(cu: float, cv: float, length: float, width: float, angle: float) -> F64:
+    """(4, 2) corners of an oriented rectangle."""
+    c, s = math.cos(angle), math.sin(angle)
+    a = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * [length / 2, width / 2]
+    return np.column_stack([cu + a[:, 0] * c - a[:, 1] * s, cv + a[:, 0] * s + a[:, 1] * c])
+
+
+@dataclass
+class _Build:
+    """What the builder gathers: parts, features (local frame) and the plants' stems."""
+
+    parts: list[Part] = field(default_factory=list)
+    features: list[dict[str, Any]] = field(default_factory=list)
+    stems: list[tuple[float, float, float]] = field(default_factory=list)
+    excluded: list[F64] = field(default_factory=list)
+    holes: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def feature(self, kind: str, poly: F64, hazard: bool, **extra: Any) -> None:
+        self.features.append({"kind": kind, "polygon_uv": np.asarray(poly, dtype=np.float64), "hazard": hazard,
+                              **extra})
+
+
+def _layout(spec: FarmSpec, rng: np.random.Generator) -> tuple[list[float], list[F64], set[tuple[int, int]]]:
+    lay = spec.layout
+    row_v = [r * lay.row_spacing for r in range(lay.rows)]
+    slots = []
+    for _ in range(lay.rows):
+        gaps = lay.spacing * np.clip(1 + lay.spacing_jitter * rng.normal(size=lay.plants_per_row - 1), 0.6, 1.4)
+        slots.append(np.concatenate([[0.0], np.cumsum(gaps)]))
+    inner = [(r, s) for r in range(lay.rows) for s in range(1, lay.plants_per_row - 1)]
+    pick = rng.random(len(inner)) < lay.missing_fraction
+    return row_v, slots, {inner[k] for k in np.flatnonzero(pick)}
+
+
+def _yard_layout(spec: FarmSpec, rng: np.random.Generator, u_lo: float, u_hi: float,
+                 v_lo: float) -> list[tuple[YardItem, float, float]]:
+    """Centres of the yard items, apart from each other (fences run along the far edge)."""
+    placed: list[tuple[YardItem, float, float]] = []
+    circles: list[tuple[float, float, float]] = []
+    w = spec.clutter.yard_width
+    for item in spec.clutter.yard:
+        if item.kind == "fence":
+            placed.append((item, (u_lo + u_hi) / 2, v_lo + w - 0.3))
+            continue
+        r = math.hypot(item.length, item.width) / 2 + (item.width if item.kind == "crate" else 0.0)
+        if item.ramp_deg:  # the ramp hangs off one end
+            r = math.hypot(item.length / 2 + item.height / math.tan(math.radians(item.ramp_deg)), item.width / 2)
+        for _ in range(40):
+            cu = float(rng.uniform(u_lo + r, max(u_lo + r, u_hi - r)))
+            cv = float(rng.uniform(v_lo + min(r, w / 2), v_lo + max(w - r, w / 2)))
+            if all(math.hypot(cu - a, cv - b) > r + ra + FEATURE_GAP for a, b, ra in circles):
+                circles.append((cu, cv, r))
+                placed.append((item, cu, cv))
+                break
+    return placed
+
+
+def _local(uu: F64, vv: F64, cu: float, cv: float, angle_deg: float) -> tuple[F64, F64]:
+    a = math.radians(angle_deg)
+    du, dv = uu - cu, vv - cv
+    return du * math.cos(a) + dv * math.sin(a), -du * math.sin(a) + dv * math.cos(a)
+
+
+def _terrain(spec: FarmSpec, rng: np.random.Generator, bounds: tuple[float, float, float, float],
+             row_v: list[float], curve: tuple[float, float, float] | None,
+             yard: list[tuple[YardItem, float, float]], b: _Build) -> Terrain:
+    t, lay = spec.terrain, spec.layout
+    u0, u1, v0, v1 = bounds
+    res = TERRAIN_RES
+    nu, nv = math.ceil((u1 - u0) / res) + 1, math.ceil((v1 - v0) / res) + 1
+    uu, vv = np.meshgrid(u0 + res * np.arange(nu), v0 + res * np.arange(nv))
+    d = math.radians(t.slope_dir_deg)
+    z = math.tan(math.radians(t.slope_deg)) * (math.cos(d) * uu + math.sin(d) * vv)
+    if t.bump_amplitude > 0:
+        for _ in range(4):  # bumps: a few crossing waves of 2-6 m
+            k = rng.normal(size=2)
+            k *= 2 * np.pi / rng.uniform(2.0, 6.0) / np.linalg.norm(k)
+            z += t.bump_amplitude / 2 * np.sin(k[0] * uu + k[1] * vv + rng.uniform(0, 2 * np.pi))
+    if t.furrow_amplitude > 0:
+        z += t.furrow_amplitude * np.cos(2 * np.pi * vv / t.furrow_period)
+    off = np.zeros_like(uu) if curve is None else curve[0] * np.sin(2 * np.pi * uu / curve[1] + curve[2])
+    if t.bed_height > 0:
+        dist = np.min(np.abs(vv[..., None] - off[..., None] - np.asarray(row_v)), axis=-1)
+        z += t.bed_height * np.clip((t.bed_top_width / 2 + t.bed_side - dist) / t.bed_side, 0.0, 1.0)
+        for r in row_v:
+            poly = np.array([[u0, r - t.bed_top_width / 2], [u1, r - t.bed_top_width / 2],
+                             [u1, r + t.bed_top_width / 2], [u0, r + t.bed_top_width / 2]])
+            b.feature("bed", poly, False, height=t.bed_height)
+    for st in t.steps:
+        v_step = row_v[st.after_row] + lay.row_spacing / 4
+        z += st.height * (vv - off > v_step)
+        b.feature("step", np.array([[u0, v_step - 0.05], [u1, v_step - 0.05], [u1, v_step + 0.05],
+                                    [u0, v_step + 0.05]]), True, height=st.height)
+    for item, cu, cv in yard:
+        if item.kind == "platform":
+            a, c = _local(uu, vv, cu, cv, item.angle_deg)
+            ramp_len = item.height / math.tan(math.radians(item.ramp_deg))
+            top = (np.abs(a) <= item.length / 2) & (np.abs(c) <= item.width / 2)
+            on_ramp = (a > item.length / 2) & (a <= item.length / 2 + ramp_len) & (np.abs(c) <= item.width / 2)
+            rise = np.where(top, item.height, 0.0)
+            rise = np.where(on_ramp, item.height * (1 - (a - item.length / 2) / ramp_len), rise)
+            z += rise
+            ang = math.radians(item.angle_deg)
+            b.feature("platform", _rect(cu, cv, item.length, item.width, ang), False, height=item.height)
+            shift = (item.length + ramp_len) / 2
+            b.feature("ramp", _rect(cu + shift * math.cos(ang), cv + shift * math.sin(ang), ramp_len, item.width, ang),
+                      False, slope_deg=item.ramp_deg, height=item.height, length=round(ramp_len, 4))
+        elif item.kind == "ditch":
+            a, c = _local(uu, vv, cu, cv, item.angle_deg)
+            half, bottom = item.width / 2, item.width / 5
+            prof = np.where(np.abs(c) <= bottom, 1.0, np.clip((half - np.abs(c)) / (half - bottom), 0, 1))
+            prof = prof * np.clip((item.length / 2 - np.abs(a)) / 0.3, 0, 1)
+            z -= item.height * prof
+            b.feature("ditch", _rect(cu, cv, item.length, item.width, math.radians(item.angle_deg)), True,
+                      depth=item.height, width=item.width)
+    return Terrain(u0, v0, res, z)
+
+
+def _terrain_part(terrain: Terrain, material: str, holes: list[tuple[float, float, float]]) -> Part:
+    part = terrain.mesh(material)
+    if holes:  # no faces there: rays pass into nothing, as into a shaft the sensor cannot see
+        cen = part.vertices[part.faces].mean(axis=1)
+        keep = np.ones(len(cen), bool)
+        for hu, hv, r in holes:
+            keep &= np.hypot(cen[:, 0] - hu, cen[:, 1] - hv) > r
+        part.faces = part.faces[keep]
+    return part
+
+
+def _yard_parts(spec: FarmSpec, rng: np.random.Generator, terrain: Terrain,
+                yard: list[tuple[YardItem, float, float]], u_lo: float, u_hi: float, b: _Build) -> None:
+    for item, cu, cv in yard:
+        ang = math.radians(item.angle_deg)
+        if item.kind == "boulder":
+            bv, bf = _blob(rng, (item.length / 2, item.width / 2, item.height * 0.65), "ellipsoid", subdivisions=2)
+            bv = _rotz(bv, -ang)
+            g = float(terrain.height(cu, cv))
+            bv += [cu, cv, g + item.height * 0.35]  # sunk a third into the ground
+            b.parts.append(Part(bv, bf, "stone"))
+            b.feature("boulder", _rect(cu, cv, item.length, item.width, ang), True, height=item.height)
+        elif item.kind == "hole":
+            b.holes.append((cu, cv, item.length / 2))
+            a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+            b.feature("hole", np.column_stack([cu + item.length / 2 * np.cos(a), cv + item.length / 2 * np.sin(a)]),
+                      True, diameter=item.length)
+        elif item.kind in ("wall", "crate"):
+            corners = _rect(cu, cv, item.length, item.width, ang)
+            g = float(terrain.height(corners[:, 0], corners[:, 1]).min()) - 0.05
+            n = 1 if item.kind == "wall" else int(rng.integers(1, 3))  # crates: stacks of one or two
+            base = np.array([[cu, cv, g + k * item.height] for k in range(n)])
+            size = np.tile([item.length, item.width, item.height + (0.05 if n == 1 else 0.0)], (n, 1))
+            size[0, 2] = item.height + 0.05
+            b.parts.append(boxes(base, size, np.full(n, ang), "concrete" if item.kind == "wall" else "wood"))
+            b.feature(item.kind, corners, True, height=round(item.height * n, 4))
+        elif item.kind == "fence":
+            us = np.arange(u_lo, u_hi + 1e-9, 2.5)
+            gf = terrain.height(us, np.full(len(us), cv))
+            posts = np.column_stack([us, np.full(len(us), cv), gf - 0.2])
+            size = np.tile([0.1, 0.1, item.height + 0.2], (len(us), 1))
+            b.parts.append(boxes(posts, size, np.zeros(len(us)), "wood"))
+            for h in (0.4, item.height - 0.1):
+                p = np.column_stack([us, np.full(len(us), cv), gf + h])
+                b.parts.append(_segments(p[:-1], p[1:], 0.05, "wood"))
+            b.feature("fence", np.array([[u_lo, cv - 0.06], [u_hi, cv - 0.06], [u_hi, cv + 0.06], [u_lo, cv + 0.06]]),
+                      True, height=item.height)
+
+
+def _plant(rng: np.random.Generator, ps: PlantSpec, u: float, v: float, g: float, pid: int,
+           spacing: float) -> tuple[list[Part], float]:
+    """The plant's parts (the crown last) and its stem radius."""
+    height = float(rng.uniform(*ps.height))
+    r = float(rng.uniform(*ps.crown_radius))
+    ra = spacing / 2 * ps.overlap if ps.touching else min(r, 0.6 * spacing)
+    sr = float(rng.uniform(*ps.stem_radius))
+    at = np.array([u, v, g])
+    if ps.form == "potted":
+        parts = _potted(rng, u, v, g, pid, spacing)
+        return parts, 0.125
+    if ps.form == "crop":
+        sv, sf = _cylinder(sr, -0.05, height, sections=8)
+        leaves_v, leaves_f, off = [], [], 0
+        for k in range(int(rng.integers(3, 6))):
+            lv, lf = _blob(rng, (float(rng.uniform(0.6, 1.0)) * max(r, 0.1), 0.04, 0.012), "ellipsoid", 1)
+            lv = _rotz(lv + np.array([lv[:, 0].max() * 0.9, 0.0, 0.0]), float(rng.uniform(0, 2 * np.pi)))
+            lv += [0.0, 0.0, height * (0.3 + 0.6 * k / 5)]
+            leaves_v.append(lv)
+            leaves_f.append(lf + off)
+            off += len(lv)
+        return [Part(sv + at, sf, "bark", pid), Part(np.vstack(leaves_v) + at, np.vstack(leaves_f), "leaf", pid)], sr
+    base = float(rng.uniform(*ps.crown_base))
+    rz = (height - base) / 2
+    shape = "ellipsoid" if ps.form in ("vine", "bush") else str(rng.choice(["ellipsoid", "cone", "vase"]))
+    rb = r if ps.form != "vine" else float(rng.uniform(0.2, 0.35))
+    cv, cf = _blob(rng, (ra, rb, rz), shape)
+    if ps.form == "tree":
+        cv = _rotz(cv, rng.uniform(0, np.pi))
+    cv += [*rng.normal(0, 0.03, 2), base + rz]
+    top = cv[:, 2].max()
+    cv[:, 2] = base + (cv[:, 2] - base) * (height - base) / (top - base)
+    stem_top = base + rz * (0.6 if ps.form == "tree" else 0.3)
+    tv, tf = _cylinder(sr, -0.1, stem_top, sections=10)
+    return [Part(tv + at, tf, "bark", pid), Part(cv + at, cf, "leaf", pid)], sr
+
+
+def _clutter(spec: FarmSpec, terrain: Terrain, scene_rows: list[tuple[float, F64]], probe: Scene,
+             u_lo: float, u_hi: float, b: _Build) -> list[tuple[float, float]]:
+    """Row-end and trellis posts, wires, pipes and benches; returns the posts (u, v)."""
+    c = spec.clutter
+    posts: list[tuple[float, float]] = []
+    gap = max(0.6, 0.5 * spec.layout.spacing)
+    for v_row, us in scene_rows:
+        pu: list[float] = []
+        if c.row_end_posts:
+            pu += [float(us[0] - gap), float(us[-1] + gap)]
+        if c.trellis:
+            k = np.arange(c.trellis_every, len(us) - 1, c.trellis_every)
+            pu += ((us[k - 1] + us[k]) / 2).tolist()
+        pu = sorted(pu)
+        if pu:
+            pv = v_row + probe.row_offset(np.asarray(pu))
+            g = terrain.height(np.asarray(pu), pv)
+            top = max(c.wire_heights) + 0.2 if c.trellis else 1.8
+            b.parts.append(boxes(np.column_stack([pu, pv, g - 0.2]), np.tile([0.08, 0.08, top + 0.2], (len(pu), 1)),
+                                 np.zeros(len(pu)), "post"))
+            for u, v in zip(pu, pv, strict=True):
+                posts.append((u, float(v)))
+                b.feature("post", _rect(u, float(v), 0.08, 0.08, 0.0), True, height=top)
+        if c.trellis and len(pu) >= 2:
+            wu = np.arange(pu[0], pu[-1] + 1e-9, 1.0)
+            wu[-1] = pu[-1]
+            wv = v_row + probe.row_offset(wu)
+            wg = terrain.height(wu, wv)
+            for h in c.wire_heights:
+                p = np.column_stack([wu, wv, wg + h])
+                b.parts.append(_segments(p[:-1], p[1:], 0.006, "metal"))
+            b.excluded.append(np.column_stack([wu, wv]))
+        if c.pipes:
+            pu2 = np.arange(us[0] - 0.5, us[-1] + 0.5 + 1e-9, 1.0)
+            pv2 = v_row + 0.2 + probe.row_offset(pu2)
+            p = np.column_stack([pu2, pv2, terrain.height(pu2, pv2) + 0.03])
+            b.parts.append(_segments(p[:-1], p[1:], 0.03, "pipe"))
+            b.excluded.append(np.column_stack([pu2, pv2]))
+        if c.benches:
+            length, width = float(us[-1] - us[0]) + 0.6, 0.8
+            cu = float(us[0] + us[-1]) / 2
+            gb = float(terrain.height(cu, v_row))
+            slab = np.array([[cu, v_row, gb + c.bench_height - 0.04]])
+            b.parts.append(boxes(slab, np.array([[length, width, 0.04]]), np.zeros(1), "metal"))
+            lu = np.linspace(us[0] - 0.25, us[-1] + 0.25, max(2, math.ceil(length / 1.5) + 1))
+            legs = np.vstack([np.column_stack([lu, np.full(len(lu), v_row + s * 0.35), np.full(len(lu), gb)])
+                              for s in (-1, 1)])
+            b.parts.append(boxes(legs, np.tile([0.05, 0.05, c.bench_height - 0.04], (len(legs), 1)),
+                                 np.zeros(len(legs)), "metal"))
+            b.feature("bench", _rect(cu, v_row, length, width, 0.0), True, height=c.bench_height)
+    if c.pipes:  # a header pipe across the headland at the row starts
+        hu = u_lo + 0.5 * (min(us[0] for _, us in scene_rows) - u_lo)
+        hv = np.arange(scene_rows[0][0] - spec.layout.row_spacing / 2, scene_rows[-1][0] + spec.layout.row_spacing / 2
+                       + 1e-9, 1.0)
+        p = np.column_stack([np.full(len(hv), hu), hv, terrain.height(np.full(len(hv), hu), hv) + 0.04])
+        b.parts.append(_segments(p[:-1], p[1:], 0.08, "pipe"))
+        b.excluded.append(np.column_stack([np.full(len(hv), hu), hv]))
+    return posts
+
+
+def _cover(spec: FarmSpec, rng: np.random.Generator, terrain: Terrain, bounds: tuple[float, float, float, float],
+           b: _Build) -> None:
+    cv = spec.cover
+    if cv.kind == "none":
+        return
+    u0, u1, v0, v1 = bounds
+    import shapely
+
+    drop = [shapely.Polygon(f["polygon_uv"]) for f in b.features if f["kind"] in ("ditch", "hole")]
+    avoid = shapely.union_all(drop) if drop else None
+    if cv.kind == "mulch":
+        nu, nv = math.ceil((u1 - u0) / 0.25) + 1, math.ceil((v1 - v0) / 0.25) + 1
+        sub = Terrain(u0, v0, 0.25, np.zeros((nv, nu)))
+        part = sub.mesh("mulch")
+        part.vertices[:, 2] = terrain.height(part.vertices[:, 0], part.vertices[:, 1]) + 0.03 \
+            + rng.normal(0, 0.008, len(part.vertices))
+        if avoid is not None:
+            cen = part.vertices[part.faces].mean(axis=1)
+            part.faces = part.faces[~shapely.contains_xy(avoid.buffer(0.3), cen[:, 0], cen[:, 1])]
+        b.parts.append(part)
+        return
+    n = int(cv.density * (u1 - u0) * (v1 - v0))
+    u, v = rng.uniform(u0, u1, n), rng.uniform(v0, v1, n)
+    if avoid is not None:
+        keep = ~shapely.contains_xy(avoid, u, v)
+        u, v = u[keep], v[keep]
+        n = len(u)
+    g = terrain.height(u, v)
+    a = rng.uniform(0, 2 * np.pi, n)
+    if cv.kind == "residue":  # straw and stalks lying flat
+        size = np.column_stack([rng.uniform(0.15, 0.5, n), rng.uniform(0.02, 0.04, n), rng.uniform(0.01, 0.03, n)])
+        b.parts.append(boxes(np.column_stack([u, v, g - 0.005]), size, a, "residue"))
+        return
+    h = rng.uniform(0.3 * cv.height_max, cv.height_max, n)
+    r = rng.uniform(0.04, 0.09, n)
+    verts = np.empty((n, 4, 3))
+    for k in range(3):  # each tuft a pyramid: three base points and an apex (as the sample orchard's)
+        ang = a + k * 2 * np.pi / 3
+        verts[:, k] = np.column_stack([u + r * np.cos(ang), v + r * np.sin(ang), g - 0.01])
+    verts[:, 3] = np.column_stack([u + rng.normal(0, 0.02, n), v + rng.normal(0, 0.02, n), g + h])
+    faces = ((np.arange(n) * 4)[:, None, None] + np.array([[0, 1, 3], [1, 2, 3], [2, 0, 3]])[None]).reshape(-1, 3)
+    b.parts.append(Part(verts.reshape(-1, 3), faces.astype(np.int32), "grass"))
+
+
+def build_farm_scene(params: SceneParams, spec: FarmSpec, rng: np.random.Generator) -> Scene:
+    """The scene of a drawn farm (``build_scene`` calls this when ``params.farm`` is set)."""
+    lay, b = spec.layout, _Build()
+    row_v, slots, missing = _layout(spec, rng)
+    curve = (lay.curve_amplitude, lay.curve_period, lay.curve_phase) if lay.curve_amplitude > 0 else None
+    u_min = min(float(s[0]) for s in slots) - 1.5
+    u_max = max(float(s[-1]) for s in slots) + 1.5
+    v_yard = row_v[-1] + lay.row_spacing / 2 + YARD_GAP
+    grow = max(0.0, MIN_YARD_LENGTH - (u_max - u_min)) / 2
+    y_lo, y_hi = u_min - grow, u_max + grow
+    bounds = (y_lo - TERRAIN_MARGIN + 1.5, y_hi + TERRAIN_MARGIN - 1.5, row_v[0] - TERRAIN_MARGIN,
+              max(row_v[-1] + TERRAIN_MARGIN, v_yard + spec.clutter.yard_width + 2.0))
+    yard = _yard_layout(spec, rng, y_lo, y_hi, v_yard)
+    terrain = _terrain(spec, rng, bounds, row_v, curve, yard, b)
+    probe = Scene(params, [], [], terrain, row_v, (u_min + 1.5, u_max - 1.5), [], curve=curve)
+    _yard_parts(spec, rng, terrain, yard, y_lo, y_hi, b)
+    plants: list[PlantTruth] = []
+    rows_uv: list[tuple[float, F64]] = []
+    pid = 0
+    for r, (v_row, us) in enumerate(zip(row_v, slots, strict=True)):
+        rows_uv.append((v_row, us))
+        for s, u_slot in enumerate(us):
+            if (r, s) in missing:
+                continue
+            jit = rng.normal(0, lay.position_jitter, 2) if lay.position_jitter > 0 else np.zeros(2)
+            u = float(u_slot + jit[0])
+            v = float(v_row + float(probe.row_offset(u)) + jit[1])
+            g = float(terrain.height(u, v)) + spec.clutter.bench_height
+            parts, stem_r = _plant(rng, spec.plants, u, v, g, pid, lay.spacing)
+            plants.append(plant_truth(pid, r, s, u, v, g, parts))
+            b.stems.append((u, v, stem_r))
+            b.parts.extend(parts)
+            pid += 1
+    posts = _clutter(spec, terrain, rows_uv, probe, u_min, u_max, b)
+    _cover(spec, rng, terrain, bounds, b)
+    ground = _terrain_part(terrain, "floor" if spec.kind == "greenhouse" else "ground", b.holes)
+    parts = [ground, *[p for p in b.parts if p.plant >= 0], *[p for p in b.parts if p.plant < 0]]
+    extra: dict[str, object] = {"features": b.features, "stems": np.array(b.stems).reshape(-1, 3),
+                                "excluded_lines": b.excluded, "farm": spec}
+    return Scene(params, parts, plants, terrain, row_v, (float(min(s[0] for s in slots)),
+                                                        float(max(s[-1] for s in slots))),
+                 posts, None, extra, curve)
+
+
+# -- truth grid and the airborne view ---------------------------------------------------------------
+def _neighbour_gap(z: F64) -> F64:
+    ny, nx = z.shape
+    p = np.pad(z, 1, mode="edge")
+    best = np.zeros_like(z)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                best = np.maximum(best, np.abs(z - p[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx]))
+    return best
+
+
+def terrain_truth(scene: Scene, res: float = GRID_RES) -> dict[str, Any]:
+    """The hazard / safe / slope grid of a drawn farm in the map frame (truth/terrain.npz)."""
+    import shapely
+    from scipy.ndimage import distance_transform_edt
+
+    t = scene.terrain
+    nv, nu = t.z.shape
+    u1, v1 = t.u0 + t.res * (nu - 1), t.v0 + t.res * (nv - 1)
+    corners = scene.to_map(np.array([[t.u0, t.v0], [u1, t.v0], [u1, v1], [t.u0, v1]]))
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    x0, y0 = np.floor(lo / res) * res
+    nx, ny = (np.ceil((hi - [x0, y0]) / res)).astype(int)
+    xs, ys = x0 + (np.arange(nx) + 0.5) * res, y0 + (np.arange(ny) + 0.5) * res
+    X, Y = np.meshgrid(xs, ys)
+    c, s = math.cos(scene.yaw), math.sin(scene.yaw)
+    dx, dy = X - scene.params.origin[0], Y - scene.params.origin[1]
+    U, V = c * dx + s * dy, -s * dx + c * dy
+    on = (t.u0 <= U) & (u1 >= U) & (t.v0 <= V) & (v1 >= V)
+    z = t.height(U.ravel(), V.ravel()).reshape(ny, nx)
+    gy, gx = np.gradient(z, res)
+    slope_deg = np.degrees(np.arctan(np.hypot(gx, gy)))
+    hazard = (_neighbour_gap(z) > STEP_HAZARD) | (slope_deg > SLOPE_HAZARD_DEG)
+    uu, vv = U.ravel(), V.ravel()
+    feats = scene.extra.get("features", [])
+    assert isinstance(feats, list)
+    polys = [shapely.Polygon(f["polygon_uv"]) for f in feats if f["hazard"] and f["kind"] != "step"]
+    stems = np.asarray(scene.extra.get("stems", np.zeros((0, 3))))
+    if len(stems):
+        polys += list(shapely.buffer(shapely.points(stems[:, :2]), np.maximum(stems[:, 2], res / 2)))
+    if polys:
+        hazard |= shapely.contains_xy(shapely.union_all(polys), uu, vv).reshape(ny, nx)
+    excl = [shapely.box(p.extent_uv[0], p.extent_uv[2], p.extent_uv[1], p.extent_uv[3]).buffer(EXCLUDE_BUFFER)
+            for p in scene.plants]
+    lines = scene.extra.get("excluded_lines", [])
+    assert isinstance(lines, list)
+    excl += [shapely.LineString(ln).buffer(EXCLUDE_BUFFER) for ln in lines if len(ln) >= 2]
+    excluded = ~on
+    if excl:
+        excluded |= shapely.contains_xy(shapely.union_all(excl), uu, vv).reshape(ny, nx)
+    hazard &= on
+    far = distance_transform_edt(~(hazard | excluded)) * res > SAFE_MARGIN
+    safe = far & ~hazard & ~excluded
+    return {"hazard": hazard, "safe": safe, "slope_deg": slope_deg.astype(np.float32),
+            "origin": np.array([x0, y0], dtype=np.float64), "resolution": np.float64(res)}
+
+
+def features_map(scene: Scene) -> list[dict[str, Any]]:
+    """The placed features with map-frame polygons (for truth.json)."""
+    out = []
+    feats = scene.extra.get("features", [])
+    assert isinstance(feats, list)
+    for f in feats:
+        rec = {k: v for k, v in f.items() if k != "polygon_uv"}
+        rec["polygon"] = np.round(scene.to_map(f["polygon_uv"]), 4).tolist()
+        out.append(rec)
+    return out
+
+
+def airborne_points(scene: Scene, sensor: SensorSpec, rng: np.random.Generator) -> tuple[F64, F64]:
+    """Canopy-only view: first returns of rays from high above, ``sensor.airborne_density`` per m²
+    over the terrain, off nadir up to ``sensor.airborne_off_nadir_deg``. Returns map-frame points
+    (n, 3) and intensities (n,)."""
+    from phenocli.synth.lidar import Raycaster
+
+    t = scene.terrain
+    nv, nu = t.z.shape
+    u1, v1 = t.u0 + t.res * (nu - 1), t.v0 + t.res * (nv - 1)
+    n = int(sensor.airborne_density * (u1 - t.u0) * (v1 - t.v0))
+    tgt = np.column_stack([rng.uniform(t.u0, u1, n), rng.uniform(t.v0, v1, n)])
+    theta = np.radians(rng.uniform(0, sensor.airborne_off_nadir_deg, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    d = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)])
+    alt = float(t.z.max()) + 100.0  # flying height above the highest ground
+    ground = t.height(tgt[:, 0], tgt[:, 1])
+    s = (alt - ground) / np.cos(theta)
+    o = np.column_stack([tgt, ground]) - d * s[:, None]
+    caster = Raycaster(scene)
+    dist, gid, nrm = caster.cast(o, d)
+    hit = gid >= 0
+    dist, gid, nrm, o, d = dist[hit], gid[hit], nrm[hit], o[hit], d[hit]
+    r = dist + rng.normal(0, sensor.range_noise, len(dist))
+    pts = o + d * r[:, None]
+    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, d))
+    inten = np.clip(255 * caster.reflectivity[gid] * (0.3 + 0.7 * cos_inc) + rng.normal(0, 2.0, len(r)), 0, 255)
+    return scene.to_map(pts), inten
+
+
+def sensor_models(spec: FarmSpec) -> tuple[LidarModel, DriveParams]:
+    """The LiDAR and the survey drive of a drawn farm's ground view."""
+    from phenocli.synth.lidar import LidarModel
+    from phenocli.synth.survey import DriveParams
+
+    s = spec.sensor
+    lidar = LidarModel(beams=s.beams, fov_min_deg=s.fov_deg[0], fov_max_deg=s.fov_deg[1], columns=s.columns,
+                       rate_hz=s.rate_hz, range_noise=s.range_noise, max_range=s.max_range)
+    return lidar, DriveParams(speed=s.speed, drift=s.drift)
+
