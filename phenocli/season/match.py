@@ -1,0 +1,178 @@
+"""Plant identity across visits: a visit's instances get the farm-wide ids of the registry.
+
+The visit is aligned to the registry (``season.register``), its plants are carried into the
+registry's frame and assigned to the registry's plants by the Hungarian method on their distances,
+pairs farther apart than the gate left unassigned. A visit plant left over is new (a fresh
+``farm_id``), a registry plant left over is missing this visit. The registry is extended: each
+matched plant's position becomes the mean over the visits that saw it, new plants are added, and
+the visit's transform is recorded. Without a registry the visit starts one, in its own frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from phenocli.errors import InputError
+from phenocli.io.instances import InstanceSet
+from phenocli.io.registry import Matched, MatchedInstance, RegisteredPlant, Registry, VisitRecord
+from phenocli.log import get_logger
+from phenocli.season.register import Alignment, AlignParams, align_layouts, refine_with_maps
+
+__all__ = ["MatchParams", "match_files", "match_visit"]
+
+F64 = npt.NDArray[np.float64]
+log = get_logger(__name__)
+UNASSIGNABLE = 1e9
+"""Cost of a pair beyond the gate in the assignment (never chosen over a pair within it)."""
+
+
+@dataclass
+class MatchParams:
+    """Settings of ``pheno match`` (``[match]`` and ``[match.align]`` of --config)."""
+
+    align: AlignParams = field(default_factory=AlignParams)
+    assign_gate: float | None = None
+    """Farthest a visit plant may be from a registry plant, after alignment, to take its id (m);
+    default the alignment's gate."""
+
+    def __post_init__(self) -> None:
+        if self.assign_gate is not None and self.assign_gate <= 0:
+            raise InputError(f"assign_gate must be > 0, got {self.assign_gate}")
+
+
+def _apply(T: F64, xyz: F64) -> F64:
+    return np.asarray(xyz @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
+
+
+def _crowns(inst: InstanceSet) -> F64:
+    return np.array([(i.size[0] + i.size[1]) / 2 for i in inst.instances], dtype=np.float64)
+
+
+def _heights(inst: InstanceSet) -> F64:
+    return np.array([i.height for i in inst.instances], dtype=np.float64)
+
+
+def _start(visit: InstanceSet, name: str, date: str | None, map_path: str | None) -> tuple[Matched, Registry]:
+    inst = sorted(visit.instances, key=lambda i: i.id)
+    plants = [RegisteredPlant(k, i.center, name, name, 1, i.height, (i.size[0] + i.size[1]) / 2)
+              for k, i in enumerate(inst)]
+    T = np.eye(4)
+    reg = Registry(plants, [VisitRecord(name, date, T, None, map_path)], visit.frame, map_path)
+    matched = Matched(name, date, [MatchedInstance(i, k, "new") for k, i in enumerate(inst)], [], T, visit.frame,
+                      alignment={"method": "reference", "note": "the first visit: it defines the registry's frame"})
+    return matched, reg
+
+
+def match_visit(visit: InstanceSet, registry: Registry | None, name: str, params: MatchParams,
+                date: str | None = None, visit_map: F64 | None = None, ref_map: F64 | None = None,
+                map_path: str | None = None) -> tuple[Matched, Registry]:
+    """Match a visit's instances to ``registry`` (None: the visit starts it).
+
+    ``visit_map`` / ``ref_map``: (k, 3) map points of the visit and of the registry's reference, in
+    their own frames, for the fine alignment (ICP); both or neither. Returns the visit's matched
+    instances and the extended registry (a new object; ``registry`` is not changed).
+    """
+    if not visit.instances:
+        raise InputError("the visit has no instances to match")
+    if registry is None or not registry.plants:
+        return _start(visit, name, date, map_path)
+    if name in registry.visit_names():
+        raise InputError(f"visit {name!r} is already in the registry (visits: {', '.join(registry.visit_names())}); "
+                         "give the visit another name, or match it against the registry from before it")
+    P = visit.centers()
+    Q = registry.positions()
+    al, hyps, p_shift, origin = align_layouts(P, Q, params.align, _heights(visit), registry.heights(),
+                                              _crowns(visit), registry.crowns())
+    if visit_map is not None and ref_map is not None:
+        al = refine_with_maps(al, hyps, p_shift, origin, visit_map, ref_map, P, params.align)
+    elif al.runner_up > al.score * (1 - params.align.ambiguity):
+        log.warning("the plant layout alone barely tells two alignments apart (scores %.1f and %.1f): "
+                    "give the maps (--map, --registry-map) to decide by ICP", al.score, al.runner_up)
+    return _assign(visit, registry, name, date, al, params, map_path)
+
+
+def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None, al: Alignment,
+            params: MatchParams, map_path: str | None) -> tuple[Matched, Registry]:
+    gate = params.assign_gate or al.gate
+    X = _apply(al.T, visit.centers())
+    Q = registry.positions()
+    D = cdist(X[:, :2], Q[:, :2])
+    cost = np.where(gate >= D, D, UNASSIGNABLE)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] < UNASSIGNABLE
+    pair = dict(zip(rows[ok].tolist(), cols[ok].tolist(), strict=True))
+    next_id = registry.next_id()
+    out: list[MatchedInstance] = []
+    plants = {p.farm_id: RegisteredPlant(p.farm_id, p.position, p.first_visit, p.last_visit, p.n_seen, p.height,
+                                         p.crown) for p in registry.plants}
+    order = np.argsort([i.id for i in visit.instances], kind="stable")
+    for k in order.tolist():
+        inst = visit.instances[k]
+        crown = (inst.size[0] + inst.size[1]) / 2
+        if k in pair:
+            rp = plants[registry.plants[pair[k]].farm_id]
+            w = 1.0 / (rp.n_seen + 1)
+            rp.position = tuple((np.asarray(rp.position) * (1 - w) + X[k] * w).tolist())  # type: ignore[assignment]
+            rp.n_seen += 1
+            rp.last_visit, rp.height, rp.crown = name, inst.height, crown
+            out.append(MatchedInstance(inst, rp.farm_id, "matched", float(D[k, pair[k]])))
+        else:
+            plants[next_id] = RegisteredPlant(next_id, tuple(X[k].tolist()), name, name, 1,  # type: ignore[arg-type]
+                                              inst.height, crown)
+            out.append(MatchedInstance(inst, next_id, "new"))
+            next_id += 1
+    seen = set(pair.values())
+    missing = [registry.plants[j] for j in range(len(registry.plants)) if j not in seen]
+    reg = Registry(sorted(plants.values(), key=lambda p: p.farm_id),
+                   [*registry.visits, VisitRecord(name, date, al.T, None, map_path)], registry.frame,
+                   registry.reference_map)
+    align = al.to_json()
+    align["assign_gate_m"] = gate
+    matched = Matched(name, date, out, missing, al.T, visit.frame, alignment=align)
+    return matched, reg
+
+
+def match_files(instances: Path, registry: Path, output: Path, params: MatchParams, *,
+                registry_out: Path | None = None, visit_map: Path | None = None, registry_map: Path | None = None,
+                name: str | None = None, date: str | None = None) -> tuple[Matched, Registry]:
+    """``pheno match``: read the visit's instances (and maps) and the registry when it exists, match,
+    and write ``output`` (matched instances) and the extended registry (``registry_out``, default
+    ``registry`` itself). The registry's reference map is the one recorded in it unless
+    ``registry_map`` is given. The visit's name defaults to the instances' folder name."""
+    from phenocli.io.instances import read_instances
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.registry import read_registry, write_matched, write_registry
+
+    inst = read_instances(instances)
+    reg = read_registry(registry) if registry.exists() else None
+    vname = name or instances.resolve().parent.name
+    if reg is not None and reg.plants and visit_map is not None and registry_map is None and reg.reference_map:
+        cand = Path(reg.reference_map)
+        registry_map = cand if cand.is_absolute() else (registry.parent / cand)
+        if not registry_map.exists():
+            raise InputError(f"the registry's reference map {reg.reference_map} is not there; give --registry-map",
+                             registry)
+    if (visit_map is None) != (registry_map is None) and reg is not None and reg.plants:
+        raise InputError("--map and --registry-map go together (the registry records no reference map)")
+    vm = read_cloud(visit_map).xyz if visit_map is not None and reg is not None and reg.plants else None
+    rm = read_cloud(registry_map).xyz if registry_map is not None and vm is not None else None
+    map_rel = None
+    if visit_map is not None:
+        out_reg = registry_out or registry
+        try:
+            map_rel = str(visit_map.resolve().relative_to(out_reg.resolve().parent))
+        except ValueError:
+            map_rel = str(visit_map.resolve())
+    matched, new_reg = match_visit(inst, reg, vname, params, date, vm, rm, map_rel)
+    matched.registry = str(registry_out or registry)
+    matched.meta["instances"] = str(instances)
+    new_reg.visits[-1].matched = str(output)
+    write_matched(output, matched)
+    write_registry(registry_out or registry, new_reg)
+    return matched, new_reg
