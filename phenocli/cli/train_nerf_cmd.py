@@ -26,7 +26,8 @@ def train_nerf_command(
     minutes: Annotated[Optional[float], typer.Option(help="Training time limit; with --steps, whichever "
                                                      "comes first.")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu, cuda, cuda:N or auto (the default).")] = None,
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default 0: the idle cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default 0: the cores this "
+                                             "process may run on).")] = None,
     downscale: Annotated[Optional[float], typer.Option(help="Divide the image size by this (default 1).")] = None,
     holdout: Annotated[Optional[int], typer.Option(help="Hold out every N-th frame for evaluation "
                                                    "(default 8; 0: none).")] = None,
@@ -77,7 +78,8 @@ def train_nerf_command(
     s = trainer.settings
     log.info(f"{transforms}: {len(trainer.train_views)} training and {len(trainer.test_views)} held-out views "
              f"at {trainer.train_views[0].K.w}x{trainer.train_views[0].K.h}, preset {s.preset}, space {s.space}, "
-             f"device {trainer.device}, {s.model.n_levels}x{s.model.n_features} levels of 2^{s.model.log2_table}")
+             f"device {trainer.device} ({trainer.threads} threads), "
+             f"{s.model.n_levels}x{s.model.n_features} levels of 2^{s.model.log2_table}")
     _train(trainer, quiet, log)
     metrics = trainer.write_outputs()
     if not quiet:

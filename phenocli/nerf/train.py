@@ -109,7 +109,7 @@ class NerfSettings:
     device: str = "auto"
     """cpu, cuda, cuda:N or auto."""
     threads: int = 0
-    """CPU threads for torch (0: the cores not busy with other work)."""
+    """CPU threads for torch (0: the cores this process may run on, os.sched_getaffinity)."""
     model: FieldConfig = field(default_factory=FieldConfig)
     """Model sizes (a preset fills them unless set)."""
 
@@ -215,14 +215,13 @@ def resolve(settings: NerfSettings, device: torch.device, user_model: set[str] |
 
 
 def default_threads() -> int:
-    """Cores not already busy (1-minute load average): torch's threads spin-wait badly when
-    they share a core with other work, so a loaded 2-core machine is faster with one thread."""
+    """The cores this process may run on (``os.sched_getaffinity``: a batch job's cgroup or
+    ``taskset`` share, not the whole machine's). Not the load average: a run must not get fewer
+    threads because of what else ran a minute ago (issue 14); ``--threads`` sets it."""
     try:
-        cores = len(os.sched_getaffinity(0))
+        return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    free = cores - os.getloadavg()[0]
-    return max(1, min(cores, round(free)))
+        return max(1, os.cpu_count() or 1)
 
 
 @dataclass
@@ -266,7 +265,9 @@ class Trainer:
         if ck is not None:  # the stored model sizes stand
             user_model = {f.name for f in fields(FieldConfig)}
         self.settings = s = resolve(settings, self.device, user_model)
-        torch.set_num_threads(s.threads if s.threads > 0 else default_threads())
+        self.threads = s.threads if s.threads > 0 else default_threads()
+        """The torch threads this run uses (written to metrics.json and config.json)."""
+        torch.set_num_threads(self.threads)
         views = load_views(self.transforms, s.downscale)
         train_idx, test_idx = split(len(views), s.holdout)
         if not train_idx:
@@ -447,15 +448,15 @@ class Trainer:
                 _write_png(tmp / f"{stem}_vs_truth.png", np.concatenate([truth, rgb], 1))
         s = self.settings
         config = {"schema": CONFIG_SCHEMA, "transforms": str(self.transforms), "settings": s.to_dict(),
-                  "box": self.box.to_dict(), "device": str(self.device), "threads": torch.get_num_threads(),
+                  "box": self.box.to_dict(), "device": str(self.device), "threads": self.threads,
                   "n_train": len(self.train_views), "n_test": len(self.test_views),
                   "image_size": [self.train_views[0].K.w, self.train_views[0].K.h]}
         write_json(self.out / "config.json", config)
         metrics = {"schema": METRICS_SCHEMA, "psnr_test": ev["psnr_test"], "ssim_test": ev["ssim_test"],
                    "steps": self.step, "train_seconds": self.train_seconds,
                    "train_cpu_seconds": self.train_cpu_seconds, "eval_seconds": eval_seconds,
-                   "device": str(self.device), "threads": torch.get_num_threads(),
-                   "test_frames": [v.name for v in self.test_views],
+                   "device": str(self.device), "threads": self.threads,
+                   "threads_given": s.threads > 0, "test_frames": [v.name for v in self.test_views],
                    "train_frames": len(self.train_views), "per_frame": ev["per_frame"], **self.throughput()}
         write_json(self.out / "metrics.json", _finite(metrics))
         (self.out / PARTIAL_NAME).unlink(missing_ok=True)

@@ -391,6 +391,32 @@ def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
     assert json.loads((out / "metrics.json").read_text())["steps"] == 9
 
 
+def test_threads_default_to_the_cores_this_process_may_use_not_the_load(
+        sphere: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 14: by default the run takes the cores of its affinity mask, whatever the load average
+    says, and metrics.json / config.json record the threads used; --threads still sets them."""
+    import os
+
+    from phenocli.nerf import train
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (7.9, 7.9, 7.9))  # a busy machine: must not matter
+    assert train.default_threads() == 3
+    before = torch.get_num_threads()
+    try:
+        tr = train.Trainer(sphere, tmp_path / "a", _settings(steps=1, threads=0))
+        assert tr.threads == 3 and torch.get_num_threads() == 3
+        tr.out.mkdir()
+        tr.run()
+        m = tr.write_outputs()
+        assert m["threads"] == 3 and m["threads_given"] is False
+        assert json.loads((tr.out / "config.json").read_text())["threads"] == 3
+        tr = train.Trainer(sphere, tmp_path / "b", _settings(steps=1, threads=2))
+        assert tr.threads == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def _assert_input_error(proc, *needles: str) -> None:  # type: ignore[no-untyped-def]
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
