@@ -1,0 +1,239 @@
+"""The farm matrix: seeded farms from ``pheno synth --vary``, each run through the chain as a user
+runs it, scored against its truth with the project's own ``pheno eval`` commands.
+
+    python bench/bench_farms.py                      # 30 farms (seeds 0-29) in a temporary folder
+    python bench/bench_farms.py --farms 40 --work /tmp/farms --json farms.json
+    python bench/bench_farms.py --seeds 3,7,11       # these seeds only
+    python bench/bench_farms.py --quick              # 3 farms
+
+Per farm: ``synth --vary`` -> ``map`` (the airborne view writes map.ply itself) -> ``detect`` ->
+``eval detect`` -> ``graph`` -> ``traverse`` -> ``eval traverse`` -> ``plan --all``. A stage that
+fails is a row entry (its exit code and last error line), never the end of the benchmark; later
+stages that need its output are skipped. Pass marks:
+
+- detect: recall and precision >= 0.95 and mean position error <= 0.06 m;
+- traverse: hazard-vs-safe ranking AUC of the cost >= 0.99 (farms with hazards), every ramp's
+  median slope error <= 2°;
+- plan: every target that the planner did not skip as unreachable is covered, no turn-round in
+  an aisle, clearance kept (the share of all targets covered is reported beside it); scored
+  only on farms whose aisles leave room for the robot (row spacing less the crowns' width
+  across, 90th percentile, at least the robot's width plus its margins), the rest are "n/a".
+
+Prints one row per farm and the pass rate per stage, and writes every row as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from phenocli.synth.variety import draw_farm, farm_record  # noqa: E402
+
+QUICK_SEEDS = (31, 152, 26)
+"""An orchard with a platform, terrace and boulders (ground, UTM), a curved vineyard, an airborne orchard."""
+STAGE_TIMEOUT_S = 1200
+"""A stage running longer than this counts as failed (s)."""
+
+
+@dataclass(frozen=True)
+class Marks:
+    """The issue's goals."""
+
+    recall: float = 0.95
+    precision: float = 0.95
+    position_error: float = 0.06
+    auc: float = 0.99
+    ramp_error_deg: float = 2.0
+    robot_width: float = 0.6
+    robot_margin: float = 0.1
+    """Plan's RobotParams defaults (the greenhouse recipe's for greenhouses)."""
+
+
+def _pheno(args: list[str], log: Path) -> tuple[int, float, str]:
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "phenocli.cli.main", *args], capture_output=True, text=True,
+                              cwd=ROOT, timeout=STAGE_TIMEOUT_S)
+        rc, err = proc.returncode, proc.stderr
+    except subprocess.TimeoutExpired:
+        rc, err = 124, f"timed out after {STAGE_TIMEOUT_S} s"
+    dt = time.perf_counter() - t0
+    with log.open("a") as f:
+        f.write(f"$ pheno {' '.join(args)}\n(rc {rc}, {dt:.1f} s)\n{err}\n")
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    errs = [ln for ln in lines if ln.startswith("error")]
+    last = (errs[-1] if errs else lines[-1] if lines else "")[:300]
+    return rc, dt, last
+
+
+def _aisle_room(truth_json: Path, robot_width: float, margin: float) -> tuple[float, bool]:
+    d = json.loads(truth_json.read_text())
+    rs = float(d["farm"]["layout"]["row_spacing"])
+    across = [float(p["size"][1]) for p in d["plants"]]
+    free = rs - (float(np.percentile(across, 90)) if across else 0.0)
+    return round(free, 3), free >= robot_width + 2 * margin
+
+
+def run_farm(seed: int, work: Path, marks: Marks) -> dict[str, Any]:
+    spec = draw_farm(seed)
+    rec = farm_record(spec)
+    d = work / f"farm_{seed:03d}"
+    d.mkdir(parents=True, exist_ok=True)
+    log = d / "chain.log"
+    log.write_text("")
+    row: dict[str, Any] = {"seed": seed, "kind": spec.kind, "view": spec.sensor.view, "rows": spec.layout.rows,
+                           "features": rec["key_features"][3:], "stages": {}}
+    st = row["stages"]
+
+    def stage(name: str, args: list[str]) -> bool:
+        rc, dt, err = _pheno(args, log)
+        st[name] = {"rc": rc, "s": round(dt, 1)} | ({"error": err} if rc else {})
+        return rc == 0
+
+    ok = stage("synth", ["synth", str(d), "--vary", "--seed", str(seed), "--no-phenotyping", "-q"])
+    if not ok:
+        return row
+    truth_json = d / "truth" / "truth.json"
+    row["plants"] = len(json.loads(truth_json.read_text())["plants"])
+    placed = json.loads(truth_json.read_text())["farm"]["key_features"]
+    row["features"] = placed[3:]
+    m = d / "map.ply"
+    map_ok = spec.sensor.view == "airborne" or stage("map", ["map", str(d / "survey.bag"), "-o", str(m), "-q"])
+    if map_ok and stage("detect", ["detect", str(m), "-o", str(d / "instances.json"), "-q"]):
+        if stage("eval_detect", ["eval", "detect", str(d / "instances.json"), "--truth", str(d),
+                                 "-o", str(d / "detect_eval.json"), "-q"]):
+            e = json.loads((d / "detect_eval.json").read_text())
+            row["detect"] = {"recall": e["recall"], "precision": e["precision"],
+                             "position_error": e["mean_position_error"], "true": e["true"], "detected": e["detected"]}
+            row["detect"]["pass"] = bool(e["recall"] >= marks.recall and e["precision"] >= marks.precision
+                                         and e["mean_position_error"] is not None
+                                         and e["mean_position_error"] <= marks.position_error)
+        stage("graph", ["graph", str(d / "instances.json"), "-o", str(d / "graph.json"), "-q"])
+    if map_ok and stage("traverse", ["traverse", str(m), "-o", str(d / "traverse.npz"), "-q"]) and stage(
+            "eval_traverse", ["eval", "traverse", str(d / "traverse.npz"), "--truth", str(d),
+                              "-o", str(d / "traverse_eval.json"), "-q"]):
+        hz = json.loads((d / "traverse_eval.json").read_text()).get("hazards", {})
+        ramps = [r["abs_err_median_deg"] for r in hz.get("ramps", []) if r["abs_err_median_deg"] is not None]
+        row["traverse"] = {"auc": hz.get("auc"), "safe_obstacle_fraction": hz.get("safe_obstacle_fraction"),
+                           "hazard_obstacle_fraction": hz.get("hazard_obstacle_fraction"),
+                           "ramp_err_deg": ramps, "hazard_cells": hz.get("hazard_cells"),
+                           "by_kind": {k: v["obstacle_fraction"] for k, v in hz.get("by_kind", {}).items()}}
+        auc_ok = hz.get("auc") is None or hz["auc"] >= marks.auc
+        row["traverse"]["pass"] = bool(auc_ok and all(r <= marks.ramp_error_deg for r in ramps))
+    if (d / "graph.json").is_file() and (d / "traverse.npz").is_file():
+        gh = spec.kind == "greenhouse"
+        site = ["--config", str(ROOT / "recipes" / "greenhouse.toml")] if gh else []
+        width, margin = (0.3, 0.06) if gh else (marks.robot_width, marks.robot_margin)
+        free, roomy = _aisle_room(truth_json, width, margin)
+        ok = stage("plan", ["plan", str(d / "graph.json"), "--traverse", str(d / "traverse.npz"), "--all",
+                            "-o", str(d / "plan.json"), *site, "-q"])
+        row["plan"] = {"aisle_free_m": free, "roomy": roomy}
+        if ok:
+            s = json.loads((d / "plan.json").read_text()).get("stats", {})
+            skipped = int(s.get("skipped", 0))  # targets the planner named unreachable, with their reasons
+            reachable = int(s.get("targets", 0)) - skipped
+            row["plan"].update({
+                "targets": s.get("targets"), "covered": s.get("covered"), "skipped": skipped,
+                "coverage": (s.get("covered", 0) / s["targets"]) if s.get("targets") else None,
+                "coverage_of_reachable": (s.get("covered", 0) / reachable) if reachable > 0 else None,
+                "min_clearance_m": s.get("min_clearance_m"), "required_clearance_m": s.get("required_clearance_m"),
+                "turn_rounds_in_aisles": s.get("turn_rounds_in_aisles")})
+            p = row["plan"]
+            complete = (p["coverage_of_reachable"] == 1.0 and p["turn_rounds_in_aisles"] == 0
+                        and p["min_clearance_m"] is not None and p["required_clearance_m"] is not None
+                        and p["min_clearance_m"] >= p["required_clearance_m"] - 1e-3)
+            p["pass"] = bool(complete) if roomy else None
+        else:
+            row["plan"]["pass"] = False if roomy else None
+    return row
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def _mark(ok: bool | None) -> str:
+    return "n/a" if ok is None else ("ok" if ok else "FAIL")
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    head = (f"{'seed':>4} {'kind':<10} {'view':<8} {'rows':>4} {'R':>5} {'P':>5} {'pos':>6} {'det':>4} "
+            f"{'AUC':>6} {'safe-ob':>7} {'ramp°':>6} {'trv':>4} {'cov':>5} {'turn':>4} {'plan':>4} {'skip':>4}  "
+            "failed / features")
+    print(head)
+    for r in rows:
+        dt, tr, pl = r.get("detect", {}), r.get("traverse", {}), r.get("plan", {})
+        failed = [f"{k}: {v.get('error', '')[:90]}" for k, v in r["stages"].items() if v["rc"]]
+        ramp = max(tr.get("ramp_err_deg") or [float("nan")]) if tr.get("ramp_err_deg") else None
+        print(f"{r['seed']:>4} {r['kind']:<10} {r['view']:<8} {r['rows']:>4} {_fmt(dt.get('recall')):>5} "
+              f"{_fmt(dt.get('precision')):>5} {_fmt(dt.get('position_error'), 3):>6} "
+              f"{_mark(dt.get('pass')) if dt else '-':>4} {_fmt(tr.get('auc'), 3):>6} "
+              f"{_fmt(tr.get('safe_obstacle_fraction'), 3):>7} {_fmt(ramp, 1):>6} "
+              f"{_mark(tr.get('pass')) if tr else '-':>4} {_fmt(pl.get('coverage_of_reachable')):>5} "
+              f"{_fmt(pl.get('turn_rounds_in_aisles')):>4} {_mark(pl.get('pass')) if pl else '-':>4} "
+              f"{_fmt(pl.get('skipped')):>4}  "
+              f"{'; '.join(failed) if failed else ' '.join(r.get('features', []))}")
+
+
+def pass_rates(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"farms": len(rows)}
+    for stage in ("synth", "map", "detect", "graph", "traverse", "plan"):
+        ran = [r for r in rows if stage in r["stages"]]
+        out[f"{stage}_ran_ok"] = f"{sum(r['stages'][stage]['rc'] == 0 for r in ran)}/{len(ran)}"
+    for key in ("detect", "traverse", "plan"):
+        scored = [r[key]["pass"] for r in rows if key in r and r[key].get("pass") is not None]
+        out[f"{key}_pass"] = f"{sum(scored)}/{len(scored)}" + (f" ({100 * sum(scored) / len(scored):.0f} %)"
+                                                                 if scored else "")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, help="Folder for the farms (default: a temporary one, removed after).")
+    ap.add_argument("--farms", type=int, default=30, help="Number of farms, seeds 0..N-1.")
+    ap.add_argument("--seeds", help="Comma-separated seeds instead of --farms.")
+    ap.add_argument("--quick", action="store_true", help=f"Three farms (seeds {QUICK_SEEDS}).")
+    ap.add_argument("--json", type=Path, help="Write every row here (default WORK/farms.json).")
+    a = ap.parse_args()
+    seeds = list(QUICK_SEEDS) if a.quick else ([int(s) for s in a.seeds.split(",")] if a.seeds
+                                               else list(range(a.farms)))
+    tmp = None if a.work else tempfile.TemporaryDirectory(prefix="farms-")
+    work = a.work or Path(tmp.name)  # type: ignore[union-attr]
+    work.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    out = a.json or work / "farms.json"
+    for k, seed in enumerate(seeds):
+        row = run_farm(seed, work, Marks())
+        rows.append(row)
+        print(f"[{k + 1}/{len(seeds)}] seed {seed} {row['kind']} done, {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr, flush=True)
+        out.write_text(json.dumps({"rows": rows, "pass_rates": pass_rates(rows)}, indent=1))
+    print_table(rows)
+    rates = pass_rates(rows)
+    print("\npass rates: " + ", ".join(f"{k} {v}" for k, v in rates.items()))
+    print(f"total {time.perf_counter() - t0:.0f} s; rows in {out}")
+    if tmp is not None and a.json is None:
+        print("(the temporary work folder is removed; pass --work or --json to keep the rows)")
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
