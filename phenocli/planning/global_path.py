@@ -31,6 +31,8 @@ __all__ = ["FeasibleGraph", "GlobalPlan", "plan_global"]
 F64 = npt.NDArray[np.float64]
 log = get_logger("plan")
 MAX_TURN = math.pi / 3
+DETOUR_FACTOR, DETOUR_EXTRA = 1.5, 2.0
+"""A connection that needs A* is kept when its path is at most factor x straight + extra (m) long."""
 
 
 def _wrap(a: float | F64) -> Any:
@@ -108,6 +110,7 @@ def build_feasible_graph(gm: GraphMap, pg: PlanningGrid, snap: float = 0.5) -> F
     feasible_node = np.isfinite(moved)
     rejected = {"nodes_in_obstacles": int((~feasible_node).sum()), "orientation": 0, "traversability": 0}
     e_list = [(index[a], index[b]) for a, b in G.edges()]
+    e_list += _bypasses(e_list, feasible_node)
     ea = np.array([e[0] for e in e_list], dtype=np.int64)
     eb = np.array([e[1] for e in e_list], dtype=np.int64)
     both_corner = ~is_access[ea] & ~is_access[eb]
@@ -128,7 +131,7 @@ def build_feasible_graph(gm: GraphMap, pg: PlanningGrid, snap: float = 0.5) -> F
         else:
             poly = pg.astar(new_xy[a], new_xy[b])  # type: ignore[assignment]
             d = float(np.linalg.norm(new_xy[b] - new_xy[a]))
-            if poly is None or _length(poly) > 1.5 * d + 2.0:
+            if poly is None or _length(poly) > DETOUR_FACTOR * d + DETOUR_EXTRA:
                 rejected["traversability"] += 1
                 continue
         edges[(a, b)] = poly
@@ -138,6 +141,33 @@ def build_feasible_graph(gm: GraphMap, pg: PlanningGrid, snap: float = 0.5) -> F
     n = len(ids)
     M = sp.csr_matrix((lengths, (rows, cols)), shape=(n, n))
     return FeasibleGraph(ids, index, new_xy, heading, kind, inst, ckey, feasible_node, edges, M, moved, rejected)
+
+
+def _bypasses(e_list: list[tuple[int, int]], feasible: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Connections past the nodes that lie in obstacles: from each free node, through the chain of
+    blocked nodes that follows it, to the free nodes beyond (a blocked plant's corners would
+    otherwise cut the aisle, and every plant along it, off the route). They are checked like
+    the graph's own connections (orientation, a drivable path not much longer)."""
+    if feasible.all():
+        return []
+    succ: dict[int, list[int]] = {}
+    for a, b in e_list:
+        succ.setdefault(a, []).append(b)
+    have = set(e_list)
+    out: list[tuple[int, int]] = []
+    for a in sorted({a for a, b in e_list if feasible[a] and not feasible[b]}):
+        stack = [b for b in succ.get(a, []) if not feasible[b]]
+        seen = set(stack)
+        ends: set[int] = set()
+        while stack:
+            for c in succ.get(stack.pop(), []):
+                if feasible[c]:
+                    ends.add(c)
+                elif c not in seen:
+                    seen.add(c)
+                    stack.append(c)
+        out += [(a, c) for c in sorted(ends) if c != a and (a, c) not in have]
+    return out
 
 
 def _length(poly: F64) -> float:

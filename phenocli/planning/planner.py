@@ -22,6 +22,7 @@ import numpy.typing as npt
 from phenocli.errors import InputError, RunError
 from phenocli.io.graph import GraphMap
 from phenocli.io.grid import TraverseGrid
+from phenocli.io.plan import PlanRecord
 from phenocli.log import get_logger
 from phenocli.planning import local, reachability
 from phenocli.planning.global_path import FeasibleGraph, GlobalPlan, build_feasible_graph, plan_global
@@ -98,6 +99,16 @@ class Route:
     """Target id -> why it was skipped (what blocks it)."""
     unreachable: list[Unreachable] = field(default_factory=list)
     """The corners of the skipped targets that the route cannot reach, and what blocks each."""
+
+    def record(self, frame: str, robot: RobotParams) -> PlanRecord:
+        """The route as the ``plan.json`` record (times in integer nanoseconds)."""
+        from dataclasses import asdict
+
+        return PlanRecord(
+            targets=self.targets, global_path=self.global_path,
+            t_ns=np.asarray(np.round(self.t_s * 1e9), dtype=np.int64), x=self.xy[:, 0], y=self.xy[:, 1],
+            yaw=self.yaw, v=self.v, mode=[str(m) for m in self.mode], instance=self.instance, stats=self.stats,
+            skipped=self.skipped, viewpoints=self.viewpoints.tolist(), robot=asdict(robot), frame=frame)
 
 
 def check_inputs(gm: GraphMap, grid: TraverseGrid) -> list[str]:
@@ -460,8 +471,9 @@ def _no_start(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, targets: list[i
     where, why = pg.blockers(fg.xy[acc[:1]]) if acc else (np.zeros((0, 2)), [])
     first = (f"; e.g. {fg.ids[acc[0]]} ({fg.xy[acc[0], 0]:.2f}, {fg.xy[acc[0], 1]:.2f}) is blocked by "
              f"{why[0]} at ({where[0, 0]:.2f}, {where[0, 1]:.2f})") if acc and np.isfinite(where).all() else ""
-    return RunError(f"no target can be planned: none of the graph's {len(acc)} access nodes is in free space for "
-                    f"this robot (clearance {pg.robot.radius:.2f} m){first}; {len(targets)} targets not planned")
+    return RunError(f"no target can be planned: none of the graph's {len(acc)} access nodes is in free space "
+                    f"for this robot (it needs {pg.robot.radius:.2f} m of clearance){first}; "
+                    f"{len(targets)} targets not planned")
 
 
 def _initial_path(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, gp: GlobalPlan, s_node: int,
@@ -646,6 +658,8 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
     clock = _Timer()
     with clock.stage("grid", since_start=True):
         warnings = check_inputs(gm, grid)
+        for w in warnings:
+            log.warning(w)
         targets = _resolve_targets(gm, targets)
         pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
     with clock.stage("feasibility"):

@@ -1,4 +1,5 @@
-"""Preview of a plan: the risk grid, the graph, the trajectory by mode and the viewpoints."""
+"""Preview of a plan: the risk grid, the graph, the trajectory by mode and the viewpoints; the
+corners it cannot reach, each joined to the obstacle cell that blocks it."""
 
 from __future__ import annotations
 
@@ -43,9 +44,7 @@ def render_plan(grid: TraverseGrid, gm: GraphMap, route: Any, path: str | Path, 
     ax.quiver(xy[::step, 0], xy[::step, 1], np.cos(route.yaw[::step]), np.sin(route.yaw[::step]),
               color="tab:blue", scale=40, width=0.002)
     cx = [i for i in route.targets if i not in route.skipped]
-    for _, d in G.nodes(data=True):
-        if d["kind"] == "corner" and int(d["instance"]) in route.skipped:
-            ax.plot(*d["xy"], "s", color="red", ms=5)
+    _mark_unreachable(ax, route)
     ax.set_xlim(ext[0], ext[1])
     ax.set_ylim(ext[2], ext[3])
     ax.legend(loc="upper left", fontsize=8)
@@ -53,3 +52,26 @@ def render_plan(grid: TraverseGrid, gm: GraphMap, route: Any, path: str | Path, 
     ax.set_title(title or f"{len(cx)} targets covered, {st['length_m']:.0f} m, {st['duration_s']:.0f} s, "
                  f"min clearance {st['min_clearance_m']:.2f} m")
     save(fig, path)
+
+
+def _mark_unreachable(ax: Any, route: Any) -> None:
+    """Red squares on the corners the route cannot reach, a cross on what blocks each, a line
+    between, and the skipped targets' ids."""
+    un = list(getattr(route, "unreachable", []))
+    if not un:
+        return
+    xy = np.array([u.xy for u in un])
+    ax.plot(xy[:, 0], xy[:, 1], "s", color="red", ms=6, mfc="none", mew=1.5,
+            label=f"unreachable corners ({len(un)}, {len({u.instance for u in un})} targets skipped)")
+    blocked = [u for u in un if u.blocked_at is not None]
+    if blocked:
+        b = np.array([u.blocked_at for u in blocked])
+        c = np.array([u.xy for u in blocked])
+        for (x0, y0), (x1, y1) in zip(c, b, strict=True):
+            ax.plot([x0, x1], [y0, y1], "--", color="red", lw=0.8)
+        ax.plot(b[:, 0], b[:, 1], "x", color="darkred", ms=7, mew=2, label="what blocks them")
+    seen: set[int] = set()
+    for u in un:
+        if u.instance not in seen:
+            seen.add(u.instance)
+            ax.annotate(str(u.instance), u.xy, xytext=(4, 4), textcoords="offset points", color="red", fontsize=8)

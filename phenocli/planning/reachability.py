@@ -68,8 +68,12 @@ def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int
             ) -> dict[int, list[Unreachable]]:
     """For each skipped target, its corners that the global path ``path`` (node indices) misses."""
     on_path = {fg.corner_key[q] for q in path}
-    missing = [k for k, key in enumerate(fg.corner_key)
-               if key is not None and key[0] in set(skipped) and key not in on_path]
+    wanted = set(skipped)
+    first: dict[tuple[int, str, int], int] = {}  # a corner has a node per heading: the first of them
+    for k, key in enumerate(fg.corner_key):
+        if key is not None and key[0] in wanted and key not in on_path:
+            first.setdefault(key, k)
+    missing = list(first.values())
     out: dict[int, list[Unreachable]] = {t: [] for t in skipped}
     if not missing:
         return out

@@ -251,3 +251,93 @@ def test_aisle_pass_is_smooth_and_centred_in_a_narrow_diagonal_aisle() -> None:
     mid = (ap.line - np.array([x0 + 1.0, y0 + 2.0])) @ nrm
     assert np.abs(mid).max() < 0.05  # pulled to the middle, where the clearance is largest
     assert ((ap.line @ u)[1:] > (ap.line @ u)[:-1]).all()  # forward only
+
+
+# -- targets that cannot be reached (issue 12 item 5) --------------------------------------------
+
+OFFSET = np.array([500_000.0, 4_000_000.0])  # UTM-sized coordinates
+YAW = math.radians(23.0)  # rows along no axis
+
+
+def rotated_farm(rows: int = 2, per_row: int = 4, spacing: float = 2.0, row_gap: float = 3.0, size: float = 0.8,
+                 walled: tuple[int, ...] = ()) -> tuple[InstanceSet, TraverseGrid, np.ndarray]:
+    """Plants on rows at 23 degrees far from the origin, their boxes the only obstacles, and a
+    ring of wall (1.0-1.2 m from the centre: inside the robot's reach of every corner) round
+    each plant in ``walled``. Returns the instances, the grid and the walled plants' centres."""
+    u = np.array([math.cos(YAW), math.sin(YAW)])
+    n = np.array([-u[1], u[0]])
+    local = np.array([(s * spacing, r * row_gap) for r in range(rows) for s in range(per_row)])
+    xy = OFFSET + local[:, :1] * u + local[:, 1:] * n
+    inst = [Instance(k, (float(p[0]), float(p[1]), 0.0), (size, size, 1.5), YAW, 1.5) for k, p in enumerate(xy)]
+    res = 0.1
+    lo, hi = xy.min(0) - 6.0, xy.max(0) + 6.0
+    nx, ny = int((hi[0] - lo[0]) / res), int((hi[1] - lo[1]) / res)
+    iy, ix = np.mgrid[0:ny, 0:nx]
+    c = np.stack([lo[0] + (ix + 0.5) * res, lo[1] + (iy + 0.5) * res], axis=-1)
+    theta = np.zeros((ny, nx), np.float32)
+    for k, p in enumerate(xy):
+        d = c - p
+        a, b = d @ u, d @ n
+        theta[(np.abs(a) <= size / 2) & (np.abs(b) <= size / 2)] = 1.0
+        if k in walled:
+            theta[(np.hypot(a, b) >= 1.0) & (np.hypot(a, b) <= 1.2)] = 1.0
+    z = np.zeros((ny, nx), np.float32)
+    grid = TraverseGrid(cost=theta.copy(), collision=theta, slope=z, step=z.copy(), known=np.ones((ny, nx), bool),
+                        origin=(float(lo[0]), float(lo[1])), resolution=res, params={"obstacle": 1.0})
+    return InstanceSet(inst), grid, xy[list(walled)]
+
+
+def test_walled_in_plant_is_skipped_with_what_blocks_it(tmp_path: Path) -> None:
+    inst, grid, walled_xy = rotated_farm(walled=(3,))
+    gm = build_graph(inst, clearance=0.45)
+    r = plan_route(gm, grid, None)
+    assert set(r.skipped) == {3}
+    assert r.stats["covered"] == r.stats["fully_covered_by_trajectory"] == len(inst.instances) - 1
+    assert r.skipped[3].startswith("corner ") and "collision cell" in r.skipped[3]
+    # every unreachable corner is the walled plant's, and what blocks it is its wall
+    assert r.unreachable and {u.instance for u in r.unreachable} == {3}
+    for u in r.unreachable:
+        assert u.blocked_at is not None
+        assert 0.95 <= float(np.linalg.norm(np.array(u.blocked_at) - walled_xy[0])) <= 1.25
+    # the command: plan.json keeps the reason, one warning names the count, the preview is drawn
+    write_graph(tmp_path / "graph.json", gm)
+    write_grid(tmp_path / "t.npz", grid)
+    out = tmp_path / "plan.json"
+    res = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--all", "-o", out)
+    assert res.returncode == 0, res.stderr
+    p = read_plan(out)
+    assert p.skipped == {3: r.skipped[3]} and 3 not in set(p.instance.tolist())
+    assert [ln for ln in res.stderr.splitlines() if ln.startswith("warning:")] == [
+        f"warning: 1 of {len(inst.instances)} targets cannot be reached: 3: {r.skipped[3]} "
+        "(skipped; plan.json lists every reason)"]
+    assert len(p.stats["unreachable"]) == len(r.unreachable)
+    assert (tmp_path / "plan.png").stat().st_size > 10_000
+
+
+def test_nothing_reachable_is_one_short_error(tmp_path: Path) -> None:
+    from phenocli.errors import RunError
+
+    inst, grid, _ = rotated_farm(rows=3, per_row=6, walled=tuple(range(18)))
+    gm = build_graph(inst, clearance=0.45)
+    with pytest.raises(RunError, match=r"no target can be planned: 18 of 18 targets cannot be reached: \d+: ") as e:
+        plan_route(gm, grid, None)
+    assert len(str(e.value)) < 300 and str(e.value).endswith("more")
+    # the floor all blocked (grass taken for obstacles): not even an access node is free
+    grid.cost[:] = grid.collision[:] = 1.0
+    write_graph(tmp_path / "graph.json", gm)
+    write_grid(tmp_path / "t.npz", grid)
+    res = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--all",
+                    "-o", tmp_path / "plan.json")
+    assert res.returncode == 1 and res.stderr.count("\n") == 1 and len(res.stderr) < 300, res.stderr
+    assert res.stderr.startswith("error: no target can be planned: none of the graph's")
+    assert "collision cell" in res.stderr and not (tmp_path / "plan.json").exists()
+
+
+def test_summary_stays_short() -> None:
+    from phenocli.planning.reachability import summary
+
+    reasons = {t: f"corner left.0 ({512_000 + t:.2f}, {4_100_000 + t:.2f}) is 0.05 m from a collision cell"
+               for t in range(200)}
+    line = summary(reasons, 250)
+    assert line.startswith("200 of 250 targets cannot be reached: 0: corner left.0") and line.endswith("and 198 more")
+    assert len(line) < 300
