@@ -2,13 +2,35 @@
 
 from __future__ import annotations
 
-import math
+import ast
+from functools import cache
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from phenocli.cli.common import Config, Quiet, Seed, Verbose, check_suffix, start, write_settings
+import phenocli
+from phenocli.cli.common import Config, Quiet, Seed, Verbose, build_params, check_suffix, start, write_settings
+
+
+@cache
+def _field_help() -> dict[str, str]:
+    """TraverseParams' field docstrings, read from its source (the one home of the help text)
+    without importing numpy for ``--help``."""
+    src = Path(phenocli.__file__).parent / "traverse" / "risk.py"
+    cls = next(n for n in ast.parse(src.read_text(encoding="utf-8")).body
+               if isinstance(n, ast.ClassDef) and n.name == "TraverseParams")
+    out: dict[str, str] = {}
+    for a, b in zip(cls.body, cls.body[1:], strict=False):
+        if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+                and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+            default = f" \\[default: {ast.unparse(a.value)}]" if a.value is not None else ""
+            out[a.target.id] = " ".join(b.value.value.split()) + default
+    return out
+
+
+def _help(name: str) -> str:
+    return _field_help()[name]
 
 
 def traverse_command(
@@ -16,31 +38,27 @@ def traverse_command(
     map_file: Annotated[Path, typer.Argument(metavar="MAP", help="Point-cloud map (.ply, .pcd, .las, .laz).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="traverse.npz to write.")],
     obstacles: Annotated[Optional[Path], typer.Option(help="Also write the obstacle polygons (GeoJSON).")] = None,
-    preview: Annotated[Optional[Path], typer.Option(help="PNG of the layers (Υ, θ, slope, step, known).")] = None,
-    resolution: Annotated[float, typer.Option(help="Grid cell side (m).")] = 0.1,
-    clearance: Annotated[float, typer.Option(help="Robot ground clearance (m): θ = 1 at this height.")] = 0.2,
-    robot_height: Annotated[float, typer.Option(help="Points higher above ground cannot hit the robot (m).")] = 1.5,
-    slope_cube: Annotated[float, typer.Option(help="l_s: cube side of the slope plane fit (m).")] = 0.8,
-    s_crit: Annotated[float, typer.Option(help="Critical slope s_crit (degrees).")] = 20.0,
-    step_crit: Annotated[float, typer.Option(help="Critical step λ_crit (m).")] = 0.15,
-    alpha_s: Annotated[float, typer.Option(help="α_s, weight of the slope term.")] = 1.0,
-    alpha_step: Annotated[float, typer.Option(help="α_λ, weight of the step term.")] = 1.0,
-    obstacle: Annotated[float, typer.Option(help="Υ at or above this is an obstacle.")] = 1.0,
-    unknown_cost: Annotated[float, typer.Option(help="Υ of cells without points (negative obstacles).")] = 2.0,
-    fill_holes: Annotated[int, typer.Option(help="Empty gaps up to 2x this many cells between observed "
-                                            "cells count as observed; 0: every empty cell is unknown.")] = 1,
-    slope: Annotated[bool, typer.Option(help="Sloped terrain: CSF rigidness 1 with slope smoothing.")] = False,
-    cloth_resolution: Annotated[float, typer.Option(help="CSF cloth grid spacing (m).")] = 0.5,
-    class_threshold: Annotated[float, typer.Option(help="CSF: distance to the cloth that is ground (m).")] = 0.15,
+    preview: Annotated[Optional[Path], typer.Option(help="PNG of the layers (Υ, θ, slope, step, surface, "
+                                                    "ground cover, known).")] = None,
+    resolution: Annotated[Optional[float], typer.Option(help=_help("resolution"))] = None,
+    clearance: Annotated[Optional[float], typer.Option(help=_help("clearance"))] = None,
     drop_nan: Annotated[bool, typer.Option(help="Drop NaN points instead of refusing the input.")] = False,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
-    """Traversability: per cell collision risk θ (CSF), slope (SVD plane in a cube of side l_s),
-    step height, unknown cells as negative obstacles, and Υ = θ + α_s s/s_crit + α_λ λ/λ_crit.
+    """Traversability: per cell the surface the wheels touch (from the points: platforms, ramps
+    and terraces included), the collision risk θ above it (ground cover up to
+    max_vegetation_height and lone returns do not count), slope (SVD plane in a window of side
+    l_s), step height, unknown cells as negative obstacles, and Υ = θ + α_s s/s_crit + α_λ λ/λ_crit.
+
+    Every other setting of phenocli.traverse.TraverseParams (robot_height, max_vegetation_height,
+    s_crit_deg, step_crit, slope_cube, obstacle, unknown_cost, fill_holes, csf_*, ...) is set in
+    the \\[traverse] table of --config.
 
     Example: pheno traverse map.ply -o traverse.npz --obstacles obstacles.geojson --preview traverse.png
     """
     start(ctx, verbose, quiet, seed)
+    from dataclasses import asdict
+
     from phenocli.io.grid import write_grid
     from phenocli.io.pointcloud import read_cloud
     from phenocli.log import get_logger
@@ -50,12 +68,7 @@ def traverse_command(
     check_suffix(output, "output", ".npz")
     check_suffix(preview, "preview", ".png")
     check_suffix(obstacles, "obstacles", ".geojson", ".json")
-    params = TraverseParams(
-        resolution=resolution, clearance=clearance, robot_height=robot_height, slope_cube=slope_cube,
-        s_crit=math.radians(s_crit), step_crit=step_crit, alpha_s=alpha_s, alpha_step=alpha_step,
-        obstacle=obstacle, unknown_cost=unknown_cost, fill_holes=fill_holes,
-        csf_resolution=cloth_resolution, csf_threshold=class_threshold,
-        csf_rigidness=1 if slope else 3, csf_slope_smooth=slope)
+    params = build_params(TraverseParams, ctx, config, resolution=resolution, clearance=clearance)
     cloud = read_cloud(map_file, allow_nan=drop_nan)
     grid, stats = compute_traverse(cloud.xyz, params)
     grid.frame = cloud.frame
@@ -68,7 +81,7 @@ def traverse_command(
     if obstacles is not None and polys is not None:
         write_obstacles_geojson(obstacles, polys, grid.frame,
                                 props={"source": str(map_file), "threshold": grid.obstacle_threshold})
-    write_settings(output, ctx, {"report": stats})
+    write_settings(output, ctx, {"params": asdict(params), "report": stats})
     if preview is not None:
         from phenocli.traverse.preview import render_traverse
 

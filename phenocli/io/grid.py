@@ -4,6 +4,10 @@ float32 grids ``cost`` (the combined risk Υ), ``collision`` (θ), ``slope`` (ra
 (metres), boolean ``known``, plus ``origin`` (x0, y0), ``resolution``, the ``schema`` tag and
 ``bounds`` / ``n_points`` of the map it was made from (so a planner can tell a grid of another
 map). Grids are indexed ``[iy, ix]``; cell ``[0, 0]`` spans x0..x0+res, y0..y0+res.
+
+Optional float32 layers (written when present; files without them still read):
+``surface``, the map-frame height (m) of the surface the wheels touch, NaN where none was
+seen; ``vegetation``, the height (m) of the ground cover above it, 0 where none.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ __all__ = ["SCHEMA", "TraverseGrid", "read_grid", "write_grid"]
 KIND, VERSION = "traverse", 1
 SCHEMA = schema_tag(KIND, VERSION)
 LAYERS = ("cost", "collision", "slope", "step")
+OPTIONAL_LAYERS = ("surface", "vegetation")
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -52,6 +57,10 @@ class TraverseGrid:
     frame: str = "map"
     params: dict[str, Any] = field(default_factory=dict)
     """The settings that made it (thresholds the planner reuses: ``obstacle``, ...)."""
+    surface: F32 | None = None
+    """map-frame height (m) of the surface the wheels touch; NaN where none was seen"""
+    vegetation: F32 | None = None
+    """height (m) of the ground cover above the surface; 0 where none"""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -79,6 +88,14 @@ class TraverseGrid:
     def obstacle_threshold(self) -> float:
         return float(self.params.get("obstacle", 1.0))
 
+    @property
+    def s_crit_deg(self) -> float:
+        """The critical slope (degrees) of the settings that made the grid; grids written
+        before ``s_crit_deg`` carry ``s_crit`` in radians."""
+        if "s_crit_deg" in self.params:
+            return float(self.params["s_crit_deg"])
+        return math.degrees(float(self.params.get("s_crit", math.radians(20.0))))
+
     def obstacles(self, threshold: float | None = None) -> npt.NDArray[np.bool_]:
         """(ny, nx) bool: cells at or above the obstacle threshold, unknown cells included."""
         t = self.obstacle_threshold if threshold is None else threshold
@@ -90,6 +107,11 @@ def write_grid(path: str | Path, g: TraverseGrid) -> None:
     for name in LAYERS:
         if getattr(g, name).shape != (ny, nx):
             raise ValueError(f"layer {name} has shape {getattr(g, name).shape}, expected {(ny, nx)}")
+    extra = {name: np.asarray(getattr(g, name), dtype=np.float32) for name in OPTIONAL_LAYERS
+             if getattr(g, name) is not None}
+    for name, a in extra.items():
+        if a.shape != (ny, nx):
+            raise ValueError(f"layer {name} has shape {a.shape}, expected {(ny, nx)}")
     write_npz(path, {
         "schema": np.array(SCHEMA),
         "cost": g.cost.astype(np.float32), "collision": g.collision.astype(np.float32),
@@ -99,6 +121,7 @@ def write_grid(path: str | Path, g: TraverseGrid) -> None:
         "bounds": np.asarray(g.bounds, dtype=np.float64), "n_points": np.int64(g.n_points),
         "frame": np.array(g.frame),
         "params": np.array(json.dumps(g.params, sort_keys=True, default=str)),
+        **extra,
     })
 
 
@@ -124,6 +147,12 @@ def read_grid(path: str | Path) -> TraverseGrid:
     for name in LAYERS:
         if not np.isfinite(z[name]).all():
             raise InputError(f"'{name}' has non-finite values", p)
+    extra: dict[str, Any] = {}
+    for name in OPTIONAL_LAYERS:
+        if name in z:
+            if z[name].shape != cost.shape:
+                raise InputError(f"'{name}' has shape {z[name].shape}, 'cost' has {cost.shape}", p)
+            extra[name] = z[name].astype(np.float32)
     origin = np.asarray(z["origin"], dtype=np.float64).reshape(-1)
     res = float(z["resolution"])
     if origin.shape != (2,) or not np.isfinite(origin).all():
@@ -140,4 +169,4 @@ def read_grid(path: str | Path) -> TraverseGrid:
         slope=z["slope"].astype(np.float32), step=z["step"].astype(np.float32),
         known=z["known"].astype(bool), origin=(float(origin[0]), float(origin[1])), resolution=res,
         bounds=bounds,  # type: ignore[arg-type]
-        n_points=int(z.get("n_points", 0)), frame=str(z.get("frame", "map")), params=params)
+        n_points=int(z.get("n_points", 0)), frame=str(z.get("frame", "map")), params=params, **extra)

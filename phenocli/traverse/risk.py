@@ -1,17 +1,28 @@
 """Per-cell traversability risk of a point-cloud map (paper III-B-3, "Feasibility checking").
 
-- θ, collision risk: CSF separates ground from the rest (``perception.ground``); the highest
-  non-ground point of a cell above the terrain model, relative to the robot's clearance, clipped
-  to [0, 1]. Points higher than the robot (overhanging canopy) do not count.
-- s, slope: an SVD plane fit to the map points in a cube of side l_s around each cell (points
-  within l_s/2 of the terrain vertically, cells within l_s/2 horizontally); the angle between
-  the plane normal and e_z. Computed for every cell at once from box-summed moments.
-- λ, step: the largest height gap between a cell's surface height and its 8 neighbours'.
-- unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``.
-- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit.
+The surface the wheels would touch comes from the points themselves (``traverse.surface``): per
+cell the lowest consistent surface, robust to speckle below the ground, so a platform, a
+terrace top or a ramp that CSF's cloth does not touch gets its own slope and step. CSF's
+terrain only tells overhang (a canopy higher than the robot) from a surface.
 
-Everything runs in a local frame (the map's lower-left corner subtracted), vectorised over points
-and cells.
+- θ, collision risk: the highest return above the surface and below the robot's top, relative
+  to the robot's clearance, clipped to [0, 1]. Ground cover does not count: returns up to
+  ``max_vegetation_height`` in a cell where the sensor sees the ground below them, or that
+  stand alone where it does not (grass, weeds). A solid top with nothing seen below it (a
+  stone, a crate) counts. A cell needs ``obstacle_min_points`` such returns around it, so a
+  single stray return is no obstacle.
+- s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
+  cell, leaving out the window's cells across a step (another surface); the angle between the
+  plane normal and e_z. Computed for every cell at once from per-cell moments.
+- λ, step: the largest gap between a cell's surface and its 8 neighbours' beyond what the
+  fitted plane predicts (a ramp's own rise is no step).
+- unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``.
+- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit; a drivable patch smaller than ``min_patch_area``,
+  walled in by obstacles and unknown cells (a crate's or a boulder's top), costs as much as an
+  unknown cell: no robot stands there.
+
+Everything runs in a local frame (the map's lower-left corner and median height subtracted),
+vectorised over points and cells.
 """
 
 from __future__ import annotations
@@ -19,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -27,162 +38,244 @@ import numpy.typing as npt
 from phenocli.errors import InputError
 from phenocli.io.grid import TraverseGrid
 from phenocli.log import get_logger
+from phenocli.traverse.surface import NEIGHBOURS_8, CellPoints, Surface, shifted, sort_points, wheel_surface
 
 __all__ = ["TraverseParams", "compute_traverse"]
 
 F64 = npt.NDArray[np.float64]
 log = get_logger("traverse")
 
+MAX_CELLS = 50_000_000
+"""Largest grid (cells): ten float layers of it are a few GB."""
+FIT_MAX_SLOPE_DEG = 40.0
+"""A window cell whose surface rises faster than this from the centre's (plus the surface
+band) is across a step, another surface: left out of the centre's plane fit. Steeper than any
+slope a field robot drives, so ramps and ditch walls are fitted whole."""
+FIT_BEND_DEG = 10.0
+"""The l_s window keeps the cells within the surface band plus this much rise per metre of
+the centre's first (3 x 3) plane: bumps, furrows and a ramp's kink stay in, the other side of
+a step leaves."""
+PLANE_MIN_NZ = 0.02
+"""A plane whose normal is this close to horizontal (a wall, 89°) has no gradient to give."""
+PLANE_MIN_SPREAD = 1e-6
+"""Second-smallest eigenvalue (m²) of the window's scatter below which its points lie on a
+line, not a plane (a 1 mm spread): no slope is measured there."""
+SUPPORT_CELLS = 3
+"""Side (cells) of the square in which a cell's obstacle returns need company."""
+
 
 @dataclass
 class TraverseParams:
+    """Settings of ``pheno traverse`` (set in the ``[traverse]`` table of ``--config``).
+
+    Each field's docstring is its help text; defaults suit a field robot about 0.2 m off the
+    ground and 1.5 m tall on grid cells of 0.1 m.
+    """
+
     resolution: float = 0.1
     """Grid cell side (m)."""
     clearance: float = 0.2
-    """Ground clearance of the robot (m): a non-ground point this high makes θ = 1."""
+    """Ground clearance of the robot (m): a return this high above the surface makes θ = 1."""
     robot_height: float = 1.5
-    """Points higher than this above the ground cannot hit the robot (overhang)."""
+    """Returns higher than this above the surface cannot hit the robot (overhang, m)."""
+    max_vegetation_height: float = 0.3
+    """Ground cover (grass, weeds) the robot drives through: returns up to this high above the
+    surface (m) where the sensor sees the ground below them in the same cell, or that stand
+    alone where it does not, are not obstacles. A solid top (a stone) is."""
+    surface_band: float = 0.05
+    """Returns this close above a cell's lowest one are its surface (m): the ground's noise and
+    the rise across a cell of a 25° slope."""
+    surface_min_width: float = 0.3
+    """The surface the wheels touch is at least this wide (m): a platform, a terrace or a ramp
+    is; a narrower rise (a stone, a tuft, a post's cap) is an object on the surface."""
+    solid_min_points: int = 3
+    """A raised cell with this many returns on its top (or a raised neighbour at its height)
+    is a solid object; a raised cell with fewer, alone, is a blade of ground cover."""
+    speckle_gap: float = 0.1
+    """A cell's lowest return more than this (m) below every other return of its 3 x 3 cells is
+    speckle (a single noisy return), not a pit, and is dropped."""
+    obstacle_min_points: int = 2
+    """Returns above the ground cover needed in a cell's 3 x 3 cells for it to have a collision
+    risk: a single stray return is no obstacle, a post or a stone has many."""
     slope_cube: float = 0.8
-    """l_s: side of the cube the slope plane is fitted in (m); about the robot's length (smaller
-    cubes let single grass tufts tilt the plane)."""
+    """l_s: side of the window the slope plane is fitted in (m); about the robot's length."""
     slope_min_points: int = 8
-    slope_ground_only: bool = True
-    """Fit the plane to CSF ground points (and points below the terrain: a ditch's floor) only,
-    so grass and stems inside the cube do not tilt it."""
-    s_crit: float = math.radians(20.0)
-    """Largest slope the robot drives (radians)."""
+    """Surface returns a window needs for a plane fit (fewer: slope 0)."""
+    s_crit_deg: float = 20.0
+    """s_crit: largest slope the robot drives (degrees)."""
     step_crit: float = 0.15
     """λ_crit: largest height gap the robot drives over (m)."""
     alpha_s: float = 1.0
+    """α_s: weight of the slope term."""
     alpha_step: float = 1.0
+    """α_λ: weight of the step term."""
     obstacle: float = 1.0
     """Υ at or above this is an obstacle (polygons, planning)."""
     unknown_cost: float = 2.0
     """Υ of cells without points (negative obstacles); at least ``obstacle``."""
+    min_patch_area: float = 0.5
+    """Drivable patches smaller than this (m²), walled in by obstacles and unknown cells (a
+    crate's top, a boulder's crown), cost ``unknown_cost``: no robot stands there (about a small
+    robot's footprint). 0: off."""
     fill_holes: int = 1
     """Unknown gaps up to 2 x this many cells wide between observed cells count as known
     (a morphological closing): sparse scans leave single empty cells on open ground that are
     no ditch. 0 keeps every empty cell a negative obstacle."""
     csf_resolution: float = 0.5
+    """CSF cloth grid spacing (m) of the terrain that tells overhang."""
     csf_threshold: float = 0.15
+    """CSF: distance to the cloth that is ground (m)."""
     csf_rigidness: int = 3
+    """CSF rigidness: 1 steep slopes, 2 terraces and relief, 3 flat ground."""
     csf_slope_smooth: bool = False
+    """CSF's slope post-processing (with rigidness 1 for sloped terrain)."""
     terrain_resolution: float = 0.25
+    """Cell side (m) of the CSF terrain model."""
 
-    def check(self) -> None:
-        for name in ("resolution", "clearance", "robot_height", "slope_cube", "s_crit", "step_crit",
+    def __post_init__(self) -> None:
+        for name in ("resolution", "clearance", "robot_height", "max_vegetation_height", "surface_band",
+                     "surface_min_width", "speckle_gap", "slope_cube", "s_crit_deg", "step_crit",
                      "csf_resolution", "csf_threshold", "terrain_resolution"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise InputError(f"{name.replace('_', '-')} must be positive, got {v}")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"traverse: {name} must be a positive number, got {v!r}")
+        for name in ("alpha_s", "alpha_step", "obstacle", "unknown_cost", "min_patch_area"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"traverse: {name} must be a number >= 0, got {v!r}")
+        for name in ("solid_min_points", "obstacle_min_points", "slope_min_points"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"traverse: {name} must be at least 1, got {getattr(self, name)!r}")
+        if self.s_crit_deg >= 90:
+            raise InputError(f"traverse: s_crit_deg must be below 90 degrees, got {self.s_crit_deg}")
         if self.unknown_cost < self.obstacle:
-            raise InputError(f"unknown-cost ({self.unknown_cost}) must be at least obstacle ({self.obstacle})")
+            raise InputError(f"traverse: unknown_cost ({self.unknown_cost}) must be at least obstacle "
+                             f"({self.obstacle})")
+        if self.robot_height <= self.clearance:
+            raise InputError(f"traverse: robot_height ({self.robot_height}) must exceed clearance "
+                             f"({self.clearance})")
         if self.csf_rigidness not in (1, 2, 3):
-            raise InputError(f"csf-rigidness must be 1, 2 or 3, got {self.csf_rigidness}")
+            raise InputError(f"traverse: csf_rigidness must be 1, 2 or 3, got {self.csf_rigidness}")
         if self.fill_holes < 0:
-            raise InputError(f"fill-holes must be >= 0, got {self.fill_holes}")
+            raise InputError(f"traverse: fill_holes must be >= 0, got {self.fill_holes}")
+
+    @property
+    def s_crit(self) -> float:
+        """s_crit in radians."""
+        return math.radians(self.s_crit_deg)
 
 
-def _box_sum(a: F64, k: int) -> F64:
-    """Sum of ``a`` (ny, nx, ...) over k x k windows centred on each cell (zero outside)."""
-    h = k // 2
-    pad = [(h + 1, h), (h + 1, h)] + [(0, 0)] * (a.ndim - 2)
-    c = np.pad(a, pad).cumsum(axis=0).cumsum(axis=1)
-    return np.asarray(c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k])
+def _odd_cells(width: float, res: float, least: int = 3) -> int:
+    """The odd number of cells (at least ``least``) that spans ``width`` metres."""
+    return max(least, 2 * round(width / (2 * res)) + 1)
 
 
-def _neighbour_gap(z: F64) -> F64:
-    """(ny, nx) largest |z - z_neighbour| over the 8 neighbours, NaN-aware (0 when none)."""
-    ny, nx = z.shape
-    p = np.pad(z, 1, constant_values=np.nan)
-    best = np.zeros_like(z)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dy == 0 and dx == 0:
-                continue
-            nb = p[1 + dy:1 + dy + ny, 1 + dx:1 + dx + nx]
-            d = np.abs(z - nb)
-            best = np.fmax(best, np.where(np.isfinite(d), d, 0.0))
-    return best
+class _Frame(NamedTuple):
+    """The grid over a map in its local frame."""
+
+    xyz: F64
+    """(n, 3) points, local frame"""
+    x0: float
+    y0: float
+    z_ref: float
+    shape: tuple[int, int]
+    cell: npt.NDArray[np.int64]
+    """(n,) iy * nx + ix of each point"""
 
 
-def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
-                     ground_mask: npt.NDArray[np.bool_] | None = None) -> tuple[TraverseGrid, dict[str, Any]]:
-    """The traversability grid of a map.
-
-    xyz_map : (n, 3) float64, map frame (metres, z up)
-    ground_mask : (n,) bool, CSF ground when already known; computed otherwise
-    Returns the grid and timings/statistics.
-    """
-    from phenocli.perception.ground import CSFParams, ground_and_terrain
-
-    p = params or TraverseParams()
-    p.check()
-    xyz_map = np.asarray(xyz_map, dtype=np.float64).reshape(-1, 3)
-    if len(xyz_map) < 3:
-        raise InputError(f"the map has {len(xyz_map)} points; traversability needs at least 3")
-    if not np.isfinite(xyz_map).all():
-        raise InputError("the map has non-finite coordinates")
-    stats: dict[str, Any] = {"points": len(xyz_map)}
-    t0 = time.perf_counter()
+def _local_grid(xyz_map: F64, res: float) -> _Frame:
     lo = xyz_map[:, :2].min(axis=0)
     hi = xyz_map[:, :2].max(axis=0)
-    res = p.resolution
     x0, y0 = (np.floor(lo / res) * res).tolist()
     nx, ny = (np.floor((hi - [x0, y0]) / res).astype(int) + 1).tolist()
-    if nx * ny > 50_000_000:
-        raise InputError(f"a grid of {nx} x {ny} cells at {res} m is too large; raise --resolution")
+    if nx * ny > MAX_CELLS:
+        raise InputError(f"a grid of {nx} x {ny} cells at {res} m is too large; raise resolution")
     z_ref = float(np.median(xyz_map[:, 2]))
     xyz = xyz_map - np.array([x0, y0, z_ref])
+    ix = np.minimum((xyz[:, 0] / res).astype(np.int64), nx - 1)
+    iy = np.minimum((xyz[:, 1] / res).astype(np.int64), ny - 1)
+    return _Frame(xyz, float(x0), float(y0), z_ref, (int(ny), int(nx)), iy * nx + ix)
 
-    csf = CSFParams(cloth_resolution=p.csf_resolution, class_threshold=p.csf_threshold,
-                    rigidness=p.csf_rigidness, slope_smooth=p.csf_slope_smooth)
-    ground, terrain = ground_and_terrain(xyz, csf, res=p.terrain_resolution)
+
+def _terrain_at_cells(fr: _Frame, p: TraverseParams, ground_mask: npt.NDArray[np.bool_] | None,
+                      stats: dict[str, Any]) -> F64:
+    """(ny, nx) CSF terrain height at the cell centres (local frame)."""
+    from phenocli.perception.ground import CSFParams, ground_and_terrain, terrain_from_ground
+
     if ground_mask is not None:
         ground = np.asarray(ground_mask, dtype=bool)
+        terrain = terrain_from_ground(fr.xyz, ground, p.terrain_resolution)
+    else:
+        csf = CSFParams(cloth_resolution=p.csf_resolution, class_threshold=p.csf_threshold,
+                        rigidness=p.csf_rigidness, slope_smooth=p.csf_slope_smooth)
+        ground, terrain = ground_and_terrain(fr.xyz, csf, res=p.terrain_resolution)
     stats["ground_fraction"] = float(ground.mean())
-    t1 = time.perf_counter()
-    stats["csf_s"] = t1 - t0
+    ny, nx = fr.shape
+    iy, ix = np.mgrid[0:ny, 0:nx]
+    c = np.column_stack([(ix.ravel() + 0.5) * p.resolution, (iy.ravel() + 0.5) * p.resolution])
+    return terrain.height(c).reshape(ny, nx)
 
-    h = terrain.above(xyz)
-    ix = np.minimum((xyz[:, 0] / res).astype(np.intp), nx - 1)
-    iy = np.minimum((xyz[:, 1] / res).astype(np.intp), ny - 1)
-    cell = iy * nx + ix
-    n_cells = nx * ny
-    count = np.bincount(cell, minlength=n_cells)
-    known = (count > 0).reshape(ny, nx)
-    if p.fill_holes > 0:
-        from scipy.ndimage import binary_closing
 
-        k = 2 * p.fill_holes + 1
-        known = known | binary_closing(known, structure=np.ones((k, k), bool), border_value=0)
+def _collision(cp: CellPoints, surf: Surface, terrain_z: F64, p: TraverseParams,
+               stats: dict[str, Any]) -> tuple[F64, F64]:
+    """θ (ny, nx) and the height of the ground cover above the surface (ny, nx, m)."""
+    from scipy.ndimage import uniform_filter
 
-    # θ: the highest non-ground point below the robot's top, relative to the clearance
-    ng = ~ground & (h > 0) & (h <= p.robot_height)
-    hmax = np.zeros(n_cells)
-    np.maximum.at(hmax, cell[ng], h[ng])
-    theta = np.clip(hmax / p.clearance, 0.0, 1.0).reshape(ny, nx)
+    ny, nx = cp.shape
+    base = np.where(np.isfinite(surf.z), surf.z, terrain_z).ravel()
+    h = cp.z - base[cp.cell]
+    keep = ~surf.speckle[cp.order]
+    cover = keep & (h > p.surface_band) & (h <= p.max_vegetation_height) & ~surf.solid.ravel()[cp.cell]
+    obst = keep & (h > p.surface_band) & (h <= p.robot_height) & ~cover
+    n_obst = np.bincount(cp.cell[obst], minlength=cp.n_cells).reshape(ny, nx)
+    k = SUPPORT_CELLS
+    company = uniform_filter(n_obst.astype(np.float64), size=k, mode="constant") * k * k
+    hmax = np.zeros(cp.n_cells)
+    co, ho = cp.cell[obst], h[obst]
+    if len(co):  # points are sorted by height within a cell: a cell's last one is its highest
+        last = np.r_[co[1:] != co[:-1], True]
+        hmax[co[last]] = ho[last]
+    theta = np.clip(hmax.reshape(ny, nx) / p.clearance, 0.0, 1.0)
+    theta[company < p.obstacle_min_points - 0.5] = 0.0
+    veg = np.zeros(cp.n_cells)
+    cc, hc = cp.cell[cover], h[cover]
+    if len(cc):
+        last = np.r_[cc[1:] != cc[:-1], True]
+        veg[cc[last]] = hc[last]
+    stats.update(cover_points=int(cover.sum()), obstacle_points=int(obst.sum()),
+                 lone_obstacle_cells=int(((hmax.reshape(ny, nx) > 0) & (theta == 0)).sum()))
+    return theta, veg.reshape(ny, nx)
 
-    # slope: plane fit in the cube of side l_s (points near the terrain; cells within l_s/2)
-    near = np.abs(h) <= p.slope_cube / 2
-    # the surface height of a cell (for steps): every point near the terrain, low obstacles too
-    n_near = np.bincount(cell[near], minlength=n_cells).astype(np.float64)
-    z_sum = np.bincount(cell[near], weights=xyz[near, 2], minlength=n_cells)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z_surface = np.where(n_near > 0, z_sum / n_near, np.nan).reshape(ny, nx)
-    if p.slope_ground_only:
-        near &= ground | (h < 0)
-    c_near = cell[near]
-    # moments per cell, box-summed over the cube's cells: mean and scatter of its points (float64
-    # in the local frame keeps the E[x²] - E[x]² cancellation far below a millimetre)
-    gx, gy, gz = xyz[near, 0], xyz[near, 1], xyz[near, 2]
-    cols = [np.ones_like(gx), gx, gy, gz, gx * gx, gx * gy, gx * gz, gy * gy, gy * gz, gz * gz]
-    M = np.stack([np.bincount(c_near, weights=c, minlength=n_cells) for c in cols], axis=1)
-    k = max(3, 2 * round(p.slope_cube / (2 * res)) + 1)
-    S = _box_sum(M.reshape(ny, nx, 10).astype(np.float64), k).reshape(-1, 10)
-    n = S[:, 0]
-    ok = n >= p.slope_min_points
+
+def _window_moments(M: F64, z: F64, r: int, gate: float, bend: float, gx: F64, gy: F64, res: float) -> F64:
+    """Per-cell moments (10, ny, nx) summed over the (2r+1)² window around each cell, over the
+    window cells on the centre's surface: within ``gate`` + ``bend`` per metre of the plane
+    through the centre's surface with gradient (gx, gy). A cell without a surface of its own
+    (a filled gap, overhang) takes its whole window."""
+    ny, nx = z.shape
+    Mp = np.pad(M, ((0, 0), (r, r), (r, r)))
+    zp = np.pad(z, r, constant_values=np.nan)
+    no_own = ~np.isfinite(z)
+    S = np.zeros_like(M)
+    with np.errstate(invalid="ignore"):
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                nb = zp[r + dy:r + dy + ny, r + dx:r + dx + nx]
+                off = np.abs(nb - z - (gx * dx + gy * dy) * res)
+                same = (off <= gate + bend * res * math.hypot(dy, dx)) | no_own
+                S += np.where(same, Mp[:, r + dy:r + dy + ny, r + dx:r + dx + nx], 0.0)
+    return S
+
+
+def _fit_planes(S: F64, min_points: int) -> tuple[F64, F64, F64]:
+    """Slope (radians) and gradient dz/dx, dz/dy of the SVD plane of each cell's summed moments
+    S (10, ny, nx); 0 where fewer than ``min_points`` or the points lie on a line."""
+    shape = S.shape[1:]
+    S = S.reshape(10, -1).T
+    n_cells = len(S)
+    ok = S[:, 0] >= min_points
     slope = np.zeros(n_cells)
+    grad = np.zeros((n_cells, 2))
     if ok.any():
         Sk = S[ok]
         m = Sk[:, 1:4] / Sk[:, :1]
@@ -197,24 +290,122 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
         # eigenvector of the smallest eigenvalue of their scatter matrix
         w, V = np.linalg.eigh(C)
         normal = V[:, :, 0]
-        good = w[:, 1] > 1e-6  # points spread in two directions: a plane is defined
-        s = np.arccos(np.clip(np.abs(normal[:, 2]), 0.0, 1.0))
-        slope[np.flatnonzero(ok)[good]] = s[good]
-    slope = slope.reshape(ny, nx)
-    t2 = time.perf_counter()
+        good = w[:, 1] > PLANE_MIN_SPREAD
+        nz = normal[:, 2]
+        idx = np.flatnonzero(ok)
+        slope[idx[good]] = np.arccos(np.clip(np.abs(nz[good]), 0.0, 1.0))
+        tilt = good & (np.abs(nz) > PLANE_MIN_NZ)
+        grad[idx[tilt]] = -normal[tilt, :2] / nz[tilt, None]
+    return slope.reshape(shape), grad[:, 0].reshape(shape), grad[:, 1].reshape(shape)
 
-    # step: the largest height gap to the 8 neighbours' surface heights
-    step = _neighbour_gap(z_surface)
+
+def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[F64, F64, F64]:
+    """Slope (radians) and the fitted plane's gradient dz/dx, dz/dy, each (ny, nx).
+
+    xy : (n, 2) the points' plan coordinates in sorted order (local frame)
+
+    Two passes: a 3 x 3 fit whose window leaves out cells that rise faster than
+    FIT_MAX_SLOPE_DEG (across a step) gives each cell a first plane; the l_s window then keeps
+    the cells near that plane, so a step 0.4 m away does not tilt it either.
+    """
+    ny, nx = cp.shape
+    e = surf.z.ravel()
+    keep = ~surf.speckle[cp.order]
+    with np.errstate(invalid="ignore"):
+        on = keep & (np.abs(cp.z - e[cp.cell]) <= p.surface_band)
+    c = cp.cell[on]
+    gx, gy, gz = xy[on, 0], xy[on, 1], cp.z[on]
+    cols = [np.ones_like(gx), gx, gy, gz, gx * gx, gx * gy, gx * gz, gy * gy, gy * gz, gz * gz]
+    M = np.stack([np.bincount(c, weights=w, minlength=cp.n_cells).reshape(ny, nx) for w in cols]).astype(np.float64)
+    flat = np.zeros((ny, nx))
+    S1 = _window_moments(M, surf.z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat,
+                         p.resolution)
+    _, g1x, g1y = _fit_planes(S1, p.slope_min_points)
+    r = _odd_cells(p.slope_cube, p.resolution) // 2
+    S = _window_moments(M, surf.z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y,
+                        p.resolution)
+    return _fit_planes(S, p.slope_min_points)
+
+
+def _step(z: F64, gx: F64, gy: F64, res: float) -> F64:
+    """(ny, nx) largest gap between a cell's surface and its 8 neighbours' beyond the rise of
+    the cell's fitted plane; NaN-aware (0 where no neighbour has a surface)."""
+    best = np.zeros_like(z)
+    for dy, dx in NEIGHBOURS_8:
+        nb = shifted(z, dy, dx, np.nan)
+        d = np.abs(nb - z - (gx * dx + gy * dy) * res)
+        best = np.fmax(best, np.where(np.isfinite(d), d, 0.0))
+    return best
+
+
+def _small_patches(free: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
+    """(ny, nx) cells of the 8-connected patches of ``free`` with fewer than ``min_cells`` cells."""
+    from scipy.ndimage import label
+
+    lab, n = label(free, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return np.zeros_like(free)
+    size = np.bincount(lab.ravel(), minlength=n + 1)
+    small = size < min_cells
+    small[0] = False
+    return np.asarray(small[lab])
+
+
+def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
+                     ground_mask: npt.NDArray[np.bool_] | None = None) -> tuple[TraverseGrid, dict[str, Any]]:
+    """The traversability grid of a map.
+
+    xyz_map : (n, 3) float64, map frame (metres, z up)
+    ground_mask : (n,) bool, CSF ground when already known; computed otherwise (it only tells
+        overhang from a surface)
+    Returns the grid and timings/statistics.
+    """
+    p = params or TraverseParams()
+    xyz_map = np.asarray(xyz_map, dtype=np.float64).reshape(-1, 3)
+    if len(xyz_map) < 3:
+        raise InputError(f"the map has {len(xyz_map)} points; traversability needs at least 3")
+    if not np.isfinite(xyz_map).all():
+        raise InputError("the map has non-finite coordinates")
+    stats: dict[str, Any] = {"points": len(xyz_map)}
+    t0 = time.perf_counter()
+    fr = _local_grid(xyz_map, p.resolution)
+    terrain_z = _terrain_at_cells(fr, p, ground_mask, stats)
+    t1 = time.perf_counter()
+
+    cp = sort_points(fr.cell, fr.xyz[:, 2], fr.shape)
+    surf = wheel_surface(cp, terrain_z, band=p.surface_band, speckle_gap=p.speckle_gap,
+                         robot_height=p.robot_height, open_cells=_odd_cells(p.surface_min_width, p.resolution),
+                         solid_min_points=p.solid_min_points)
+    t2 = time.perf_counter()
+    theta, veg = _collision(cp, surf, terrain_z, p, stats)
+    slope, gx, gy = _slope(cp, fr.xyz[cp.order, :2], surf, p)
+    t3 = time.perf_counter()
+    step = _step(surf.z, gx, gy, p.resolution)
+
+    known = (cp.count > 0).reshape(fr.shape)
+    if p.fill_holes > 0:
+        from scipy.ndimage import binary_closing
+
+        k = 2 * p.fill_holes + 1
+        known = known | binary_closing(known, structure=np.ones((k, k), bool), border_value=0)
     cost = theta + p.alpha_s * slope / p.s_crit + p.alpha_step * step / p.step_crit
     cost = np.where(known, cost, p.unknown_cost)
-    t3 = time.perf_counter()
+    islands = _small_patches(known & (cost < p.obstacle), p.min_patch_area / p.resolution**2)
+    cost = np.where(islands, np.maximum(cost, p.unknown_cost), cost)
+    t4 = time.perf_counter()
+    ny, nx = fr.shape
     stats.update(grid=[ny, nx], known_fraction=float(known.mean()),
                  obstacle_fraction=float((cost >= p.obstacle).mean()),
-                 risk_s=t3 - t1, slope_s=t2 - t1, total_s=t3 - t0)
+                 speckle_points=int(surf.speckle.sum()), raised_cells=int(surf.raised.sum()),
+                 solid_cells=int(surf.solid.sum()), island_cells=int(islands.sum()),
+                 csf_s=t1 - t0, surface_s=t2 - t1, slope_s=t3 - t2,
+                 risk_s=t4 - t1, total_s=t4 - t0)
     grid = TraverseGrid(
         cost=cost.astype(np.float32), collision=theta.astype(np.float32),
         slope=slope.astype(np.float32), step=step.astype(np.float32), known=known,
-        origin=(float(x0), float(y0)), resolution=float(res),
-        bounds=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])), n_points=len(xyz_map),
-        params=asdict(p))
+        origin=(fr.x0, fr.y0), resolution=float(p.resolution),
+        bounds=(float(xyz_map[:, 0].min()), float(xyz_map[:, 1].min()),
+                float(xyz_map[:, 0].max()), float(xyz_map[:, 1].max())), n_points=len(xyz_map),
+        params=asdict(p), surface=(surf.z + fr.z_ref).astype(np.float32),
+        vegetation=veg.astype(np.float32))
     return grid, stats
