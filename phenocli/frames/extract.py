@@ -48,9 +48,14 @@ size and stays cheap on 4K frames); JPEGs are decoded at the DCT reduction that 
 
 @dataclass
 class ExtractSettings:
+    """Settings of ``pheno extract-frames`` (the ``[extract-frames]`` table of ``--config``)."""
+
     topic: str | None = None
+    """Image topic (found when the bag has one)."""
     plan: Path | None = None
+    """plan.json: one cut per instance of its sampling windows."""
     instances: Path | None = None
+    """instances.json (or truth.json): one cut per instance the camera comes near and looks at."""
     radius: float = 3.0
     """--instances: a frame belongs to the nearest instance in view closer than this (m)."""
     view_angle_deg: float = 50.0
@@ -58,15 +63,39 @@ class ExtractSettings:
     start: float | None = None
     """Seconds from the bag's first message."""
     stop: float | None = None
+    """Seconds from the bag's first message."""
     max_frames: int = 100
+    """At most this many frames per cut."""
     min_relative_sharpness: float = 0.7
+    """Keep frames at least this sharp relative to the median of their neighbours."""
     neighbours: int = 7
     """Frames each side whose median sharpness a frame is compared with."""
     angle_weight: float = 0.5
     """Metres of camera travel that count as much as one radian of turn when spreading frames."""
     odom_topic: str | None = None
+    """Odometry topic (found when the bag has one)."""
     jpeg_quality: int = 95
     """For images that are not JPEG already."""
+
+    def __post_init__(self) -> None:
+        self.plan = None if self.plan is None else Path(self.plan)
+        self.instances = None if self.instances is None else Path(self.instances)
+        if self.max_frames < 1:
+            raise InputError(f"max_frames must be at least 1, got {self.max_frames}")
+        if not self.radius > 0 or not 0 < self.view_angle_deg < 180:
+            raise InputError(f"radius must be > 0 and view_angle_deg in (0, 180), got {self.radius}, "
+                             f"{self.view_angle_deg}")
+        if self.min_relative_sharpness < 0 or self.neighbours < 0 or self.angle_weight < 0:
+            raise InputError("min_relative_sharpness, neighbours and angle_weight must be >= 0")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise InputError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+        window = self.start is not None or self.stop is not None
+        if sum([self.plan is not None, self.instances is not None, window]) > 1:
+            raise InputError("use one of --plan, --instances or --start/--stop")
+        if any(v is not None and v < 0 for v in (self.start, self.stop)):
+            raise InputError("--start and --stop are seconds from the bag's start, >= 0")
+        if self.start is not None and self.stop is not None and self.stop < self.start:
+            raise InputError("--stop comes before --start")
 
 
 @dataclass
@@ -260,8 +289,6 @@ def extract_frames(bag: str | Path, out: str | Path, settings: ExtractSettings |
     from phenocli.io.atomic import atomic_dir
 
     s = settings or ExtractSettings()
-    if s.max_frames < 1:
-        raise InputError("--max-frames must be at least 1")
     rep = ExtractReport()
     p = Path(bag)
     with open_bag(p) as (reader, info):
@@ -508,9 +535,6 @@ def _write_kept(reader: Any, p: Path, topic: str, keep: dict[int, tuple[Cut, int
 
 def _make_cuts(s: ExtractSettings, p: Path, bag_start: int, stamps: npt.NDArray[np.int64], T: F64 | None,
                valid: npt.NDArray[np.bool_] | None) -> list[Cut]:
-    chosen = [x for x in (s.plan, s.instances) if x is not None]
-    if len(chosen) > 1 or (chosen and (s.start is not None or s.stop is not None)):
-        raise InputError("use one of --plan, --instances or --start/--stop")
     if s.plan is not None:
         return _plan_cuts(s.plan, bag_start)
     if s.instances is not None:
@@ -529,5 +553,5 @@ def _make_cuts(s: ExtractSettings, p: Path, bag_start: int, stamps: npt.NDArray[
     lo = int(stamps.min()) if s.start is None else bag_start + round(s.start * 1e9)
     hi = int(stamps.max()) if s.stop is None else bag_start + round(s.stop * 1e9)
     if hi < lo:
-        raise InputError("--stop comes before --start")
+        raise InputError("the --start/--stop window lies past the bag's last image or before its first", p)
     return [Cut("all", -1, lo, hi)]
