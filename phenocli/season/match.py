@@ -40,10 +40,16 @@ class MatchParams:
     assign_gate: float | None = None
     """Farthest a visit plant may be from a registry plant, after alignment, to take its id (m);
     default the alignment's gate."""
+    max_trait_change: float = 0.6
+    """A visit plant whose height or crown differs from the registry plant's by more than this (log
+    units, after the season's common growth; 0.6 is a factor 1.8) is not that plant: a plant removed
+    and another planted in its slot."""
 
     def __post_init__(self) -> None:
         if self.assign_gate is not None and self.assign_gate <= 0:
             raise InputError(f"assign_gate must be > 0, got {self.assign_gate}")
+        if self.max_trait_change <= 0:
+            raise InputError(f"max_trait_change must be > 0, got {self.max_trait_change}")
 
 
 def _apply(T: F64, xyz: F64) -> F64:
@@ -106,6 +112,17 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
     cost = np.where(gate >= D, D, UNASSIGNABLE)
     rows, cols = linear_sum_assignment(cost)
     ok = cost[rows, cols] < UNASSIGNABLE
+    # the season's common growth from the first assignment; pairs whose traits differ far more are
+    # a replanted slot, not one plant
+    fv = np.log(np.column_stack([_heights(visit), _crowns(visit)]))
+    fr = np.log(np.column_stack([registry.heights(), registry.crowns()]))
+    if ok.any():
+        growth = np.nan_to_num(np.nanmedian(fv[rows[ok]] - fr[cols[ok]], axis=0))
+        resid = np.abs(fv[:, None, :] - fr[None, :, :] - growth)
+        differ = np.nan_to_num(resid, nan=0.0).max(axis=2) > params.max_trait_change
+        cost = np.where(differ, UNASSIGNABLE, cost)
+        rows, cols = linear_sum_assignment(cost)
+        ok = cost[rows, cols] < UNASSIGNABLE
     pair = dict(zip(rows[ok].tolist(), cols[ok].tolist(), strict=True))
     next_id = registry.next_id()
     out: list[MatchedInstance] = []

@@ -106,8 +106,11 @@ _TEXTURE: dict[str, tuple[list[float | tuple[float, float, float]], float, tuple
 class CameraRenderer:
     """The scene as one RaycastingScene with one geometry per part (material and plant known)."""
 
-    def __init__(self, scene: Scene, sun_dir: tuple[float, float, float] = (0.45, -0.35, 0.82)) -> None:
+    def __init__(self, scene: Scene, sun_dir: tuple[float, float, float] | None = None) -> None:
         import open3d as o3d
+
+        # a later visit of the farm has its own sun (synth/visits.py)
+        sun = sun_dir if sun_dir is not None else scene.extra.get("sun_dir", (0.45, -0.35, 0.82))
 
         self._rc = o3d.t.geometry.RaycastingScene()
         self.material: list[str] = []
@@ -120,7 +123,7 @@ class CameraRenderer:
             r = np.random.default_rng(1000 + part.plant) if part.plant >= 0 else None
             tint.append(np.ones(3) if r is None else r.uniform([0.85, 0.85, 0.8], [1.15, 1.1, 1.2]))
         self.tint = np.array(tint)
-        self.sun = np.asarray(sun_dir, dtype=np.float64) / np.linalg.norm(sun_dir)
+        self.sun = np.asarray(sun, dtype=np.float64) / np.linalg.norm(np.asarray(sun, dtype=np.float64))
 
     def _cast(self, origins: F64, dirs: F64) -> tuple[F64, npt.NDArray[np.int64], F64]:
         import open3d as o3d
