@@ -1,4 +1,5 @@
-"""pheno detect on the sample farms, against their ground truth; bad input; far-away maps."""
+"""pheno detect on the sample farms, against their ground truth; bad input; far-away maps;
+clouds without ground; the parameters and the command line."""
 
 from __future__ import annotations
 
@@ -16,6 +17,20 @@ from phenocli.io.truth import read_truth
 from phenocli.perception.detect import DetectParams, detect, dominant_direction
 from phenocli.perception.ground import CSFParams, csf_ground, ground_and_terrain
 from tests.conftest import run_pheno
+
+
+@pytest.fixture()
+def caplog(caplog: pytest.LogCaptureFixture):  # type: ignore[no-untyped-def]
+    """pytest's caplog, also when the CLI ran in this process before (phenocli's logger then
+    stops propagating to the root logger that caplog listens on)."""
+    import logging
+
+    log = logging.getLogger("phenocli")
+    log.addHandler(caplog.handler)
+    try:
+        yield caplog
+    finally:
+        log.removeHandler(caplog.handler)
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +64,7 @@ def test_detect_meets_targets(scene: str, request: pytest.FixtureRequest) -> Non
 def test_detect_outputs(orchard_det: Path) -> None:
     data = json.loads(orchard_det.read_text())
     assert data["schema"] == "phenocli.instances/1"
+    assert data["detector"] == "stems" and read_instances(orchard_det).detector == "stems"
     gj = json.loads(orchard_det.with_suffix(".geojson").read_text())
     assert gj["type"] == "FeatureCollection" and len(gj["features"]) == len(data["instances"])
     assert orchard_det.with_suffix(".png").stat().st_size > 10_000
@@ -119,20 +135,103 @@ def test_bad_inputs(tmp_path: Path, orchard_map: Path) -> None:
     write_cloud(sky, Cloud(xyz[terrain.above(xyz - xyz.min(axis=0)) > 1.0]))
     bad_json = tmp_path / "x.json"
     bad_json.write_text('{"schema": "phenocli.instances/9", "instances": []}')
-    for src, needle in ((empty, "empty"), (nan, "NaN"), (tmp_path / "missing.ply", "no such file"),
-                        (sky, "ground")):
+    for src, needle in ((empty, "empty"), (nan, "NaN"), (tmp_path / "missing.ply", "no such file")):
         proc = run_pheno("detect", src, "-o", out)
         assert proc.returncode == 2, proc.stderr
         assert proc.stderr.startswith("error: ") and needle in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr
         assert not out.exists() and not out.with_suffix(".geojson").exists()
     assert list(tmp_path.glob(".*tmp*")) == []
+    # crowns without their ground: a warning that says so, and what was found from there
+    proc = run_pheno("detect", sky, "-o", out)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert "warning: no ground found" in proc.stderr and "lowest points" in proc.stderr, proc.stderr
+    assert read_instances(out).meta["ground"] == "lowest"
 
 
-def test_no_ground_raises() -> None:
-    line = np.column_stack([np.zeros(50), np.zeros(50), np.linspace(0, 5, 50)])
-    with pytest.raises(InputError, match="ground"):
-        detect(line)
+def test_without_ground_never_a_traceback(caplog: pytest.LogCaptureFixture) -> None:
+    """A cloud with no ground at all (a plantation's trunks and crowns, its ground points
+    removed, far from z = 0), one that is only ground, and one of a few points: instances, or a
+    warning that says what was seen."""
+    rng = np.random.default_rng(0)
+    xyz, stems = _forest(rng, bushes=False)
+    z0 = 0.15 * xyz[:, 0] + 0.05 * xyz[:, 1]
+    trees = xyz[xyz[:, 2] - z0 > 0.05] + np.array([0.0, 0.0, 100.0])
+    caplog.set_level("WARNING")
+    det = detect(trees, DetectParams(slope=True))
+    c = det.instances.centers()[:, :2]
+    assert len(c) == len(stems), det.stats  # the trunks' feet are the ground
+    assert np.linalg.norm(c[:, None] - stems[None], axis=2).min(axis=0).max() < 0.1
+    line = np.column_stack([np.zeros(50), np.zeros(50), np.linspace(100, 105, 50)])
+    detect(line)  # one post: whatever it finds, it says so without a traceback
+    flat = np.column_stack([rng.uniform(0, 20, (20_000, 2)), rng.normal(0, 0.01, 20_000)])
+    caplog.clear()
+    det = detect(flat + np.array([500_000.0, 4_000_000.0, 100.0]))
+    assert det.instances.instances == [] and det.instances.meta["ground"] == "csf"
+    assert "no instances found: 20000 points over 20.0 x 20.0 m" in caplog.text
+    assert "Try:" in caplog.text and "mode stems" in caplog.text
+    caplog.clear()
+    det = detect(rng.uniform(0, 5, (40, 3)))
+    assert det.instances.instances or "no instances found" in caplog.text
+
+
+def test_ground_removed_orchard(orchard_map: Path, orchard: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The orchard with its ground removed and z the height above it (z from 0, as a
+    ground-removed or height-normalised scan): used as it is, with the same plants."""
+    xyz = read_cloud(orchard_map).xyz
+    _, terrain = ground_and_terrain(xyz - xyz.min(axis=0))
+    h = terrain.above(xyz - xyz.min(axis=0))
+    keep = h > 0.25
+    caplog.set_level("WARNING")
+    det = detect(np.column_stack([xyz[keep, :2], h[keep]]))
+    assert det.instances.meta["ground"] == "normalised" and "height-normalised" in caplog.text
+    assert det.stats["mode"] == "stems"
+    truth = read_truth(orchard / "truth").plants
+    m = evaluate_detection(det.instances, truth)
+    assert m["recall"] >= 0.97 and m["precision"] >= 0.97, m
+    assert m["mean_position_error"] <= 0.05
+
+
+def test_a_few_thousand_points(orchard_map: Path) -> None:
+    """3000 of the orchard's points: trees found (the mode is the data's choice), no traceback."""
+    xyz = read_cloud(orchard_map).xyz
+    few = xyz[np.random.default_rng(1).choice(len(xyz), 3000, replace=False)]
+    det = detect(few)
+    assert 1 <= len(det.instances.instances) <= 20, det.stats
+
+
+def test_params_are_checked() -> None:
+    for kw, needle in (({"mode": "trees"}, "mode"), ({"resolution": 0.0}, "resolution"),
+                       ({"stem_band": (1.0, 0.5)}, "stem_band"), ({"window": (0.0, 0.1)}, "window"),
+                       ({"crown_ratio": 1.5}, "crown_ratio"), ({"min_points": 0}, "min_points"),
+                       ({"csf": CSFParams(rigidness=4)}, "rigidness")):
+        with pytest.raises(InputError, match=needle):
+            DetectParams(**kw)  # type: ignore[arg-type]
+    p = DetectParams(slope=True)
+    assert p.csf == CSFParams(slope_smooth=True).sloped() and p.csf.rigidness == 1
+    assert DetectParams(yaw_deg=90.0).yaw == pytest.approx(np.pi / 2)
+
+
+def test_cli_mode_and_config(orchard_map: Path, tmp_path: Path) -> None:
+    """--mode canopy forces the canopy path (its picture is the CHM with crowns); [detect] of
+    --config sets the rest, and a key that is no setting is refused naming the settings."""
+    out = tmp_path / "instances.json"
+    cfg = tmp_path / "site.toml"
+    cfg.write_text("[detect]\nmin_tree_height = 1.2\nwindow = [2.0, 0.1]\n[detect.csf]\ncloth_resolution = 0.4\n")
+    proc = run_pheno("detect", orchard_map, "-o", out, "--mode", "canopy", "--config", cfg,
+                     "--preview", tmp_path / "crowns.png")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["detector"] == "canopy" and len(data["instances"]) >= 10
+    settings = json.loads((tmp_path / "instances.settings.json").read_text())
+    assert settings["params"]["min_tree_height"] == 1.2 and settings["params"]["window"] == [2.0, 0.1]
+    assert settings["params"]["csf"]["cloth_resolution"] == 0.4 and settings["stats"]["mode"] == "canopy"
+    assert (tmp_path / "crowns.png").stat().st_size > 10_000
+    cfg.write_text("[detect]\nmin_tree_hieght = 1.2\n")
+    proc = run_pheno("detect", orchard_map, "-o", tmp_path / "b.json", "--config", cfg)
+    assert proc.returncode == 2 and "min_tree_hieght" in proc.stderr and "min_tree_height" in proc.stderr
+    proc = run_pheno("detect", orchard_map, "-o", tmp_path / "b.json", "--mode", "trees")
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "mode" in proc.stderr
 
 
 def test_params_change_the_result(orchard_map: Path) -> None:
@@ -212,7 +311,7 @@ def test_thick_trunks_centred(arc: float) -> None:
 
 def test_fit_circles() -> None:
     """Many circles at once: partial arcs, noise and stray points (branches)."""
-    from phenocli.perception.detect import fit_circles
+    from phenocli.perception.stems import fit_circles
 
     rng = np.random.default_rng(1)
     pts, owner, truth = [], [], []
@@ -260,3 +359,22 @@ def test_csf_ground_is_csf_classification() -> None:
     assert not ours[box].any() and ours[~box].mean() > 0.99
     deep = np.vstack([xyz, [[10.0, 10.0, -20.0]]])
     assert not csf_ground(deep, CSFParams.for_slopes())[-1]
+
+
+def test_instances_record_the_detector(tmp_path: Path) -> None:
+    """instances.json says which detector made it; files written before say bev-classical,
+    read as the stem path's, and files without the field still read."""
+    from phenocli.io.instances import Instance, InstanceSet, write_instances
+
+    path = tmp_path / "i.json"
+    one = [Instance(0, (1.0, 2.0, 0.0), (1.0, 1.0, 2.0), 0.0, 2.0)]
+    write_instances(path, InstanceSet(one, "map", {"origin": [0, 0, 0]}, detector="canopy"))
+    back = read_instances(path)
+    assert back.detector == "canopy" and "detector" not in back.meta and back.meta["origin"] == [0, 0, 0]
+    data = json.loads(path.read_text())
+    data["detector"] = "bev-classical"
+    path.write_text(json.dumps(data))
+    assert read_instances(path).detector == "stems"
+    del data["detector"]
+    path.write_text(json.dumps(data))
+    assert read_instances(path).detector is None

@@ -1,0 +1,108 @@
+"""The canopy path: a synthetic airborne scan of a forest (crowns seen from above, few returns
+under them), against the trees it was made from."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from phenocli.evaluation.detect import tops_f1
+from phenocli.perception.canopy import canopy_height_model, stem_visibility, tree_tops
+from phenocli.perception.detect import DetectParams, Scene, detect
+from phenocli.perception.ground import flat_terrain
+
+
+def airborne_forest(rng: np.random.Generator, density: float = 8.0, side: float = 60.0,
+                    slope: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """An airborne-like scan: trees 8-28 m on a jittered 5.5 m grid (conical crowns, radius
+    0.1 h + 1 m, touching and overlapping), ``density`` returns per m² over a sloped field,
+    each return on the highest surface under it (crown or ground), 10 % of the crown returns
+    passing through to the ground. Returns the cloud (n, 3) and the trees (k, 3): x, y, height."""
+    g = np.arange(3.0, side - 2.0, 5.5)
+    gx, gy = np.meshgrid(g, g)
+    xy = np.column_stack([gx.ravel(), gy.ravel()]) + rng.uniform(-1.2, 1.2, (gx.size, 2))
+    xy = xy[rng.random(len(xy)) > 0.15]  # gaps
+    height = rng.uniform(8.0, 28.0, len(xy))
+    n = int(density * side * side)
+    p = rng.uniform(0, side, (n, 2))
+    surf = np.zeros(n)
+    for (tx, ty), h in zip(xy, height, strict=True):  # loop over trees
+        r = 0.1 * h + 1.0
+        d = np.hypot(p[:, 0] - tx, p[:, 1] - ty)
+        surf = np.maximum(surf, np.where(d < r, h * (1 - 0.6 * d / r), 0.0))
+    through = rng.random(n) < 0.1
+    z = np.where(through, 0.0, surf) + rng.normal(0, 0.05, n)
+    ground_z = slope * p[:, 0]
+    return np.column_stack([p, z + ground_z]), np.column_stack([xy, height])
+
+
+@pytest.fixture(scope="module")
+def forest() -> tuple[np.ndarray, np.ndarray]:
+    return airborne_forest(np.random.default_rng(7))
+
+
+def test_canopy_finds_the_trees(forest: tuple[np.ndarray, np.ndarray]) -> None:
+    xyz, trees = forest
+    det = detect(xyz, DetectParams(mode="canopy"))
+    assert det.instances.detector == "canopy"
+    found = np.array([[*i.center[:2], i.height] for i in det.instances.instances])
+    m = tops_f1(found, trees, 1.0)
+    assert m["f1"] >= 0.9, m
+    # heights from the CHM: the highest return near the apex, below it by the crown's fall over
+    # the distance to the nearest return (a 20 m cone falls 4 m per metre), never above it
+    from phenocli.evaluation.detect import match
+
+    pairs = match(found[:, :2], trees[:, :2], 1.0)
+    dh = np.array([found[i, 2] - trees[j, 2] for i, j, _ in pairs])
+    assert np.median(np.abs(dh)) < 1.5 and dh.max() < 0.25, dh
+    # the ground under each tree is the sloped field's, boxes hold the crown
+    inst = det.instances.instances[pairs[0][0]]
+    assert abs(inst.center[2] - 0.1 * inst.center[0]) < 0.3
+    assert 1.0 < inst.size[0] < 10 and 1.0 < inst.size[1] < 10
+    assert det.raster is not None and det.labels.max() == len(det.instances.instances)
+
+
+def test_auto_chooses_canopy_far_from_the_origin(forest: tuple[np.ndarray, np.ndarray]) -> None:
+    """UTM-sized coordinates, turned by 30 degrees: auto sees no stems and finds the same trees."""
+    xyz, trees = forest
+    a = np.radians(30)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    off = np.array([500_000.0, 4_000_000.0, 350.0])
+    moved = xyz.copy()
+    moved[:, :2] = xyz[:, :2] @ rot.T
+    det = detect(moved + off)
+    assert det.stats["mode"] == "canopy", det.stats.get("auto")
+    assert det.stats["auto"]["stem_share"] < 0.2
+    found = np.array([i.center[:2] for i in det.instances.instances]) - off[:2]
+    truth = trees[:, :2] @ rot.T
+    assert tops_f1(found, truth, 1.0)["f1"] >= 0.9
+
+
+def test_window_grows_with_height() -> None:
+    """Two 20 m cones 2.2 m apart are one tree at 20 m (a 5 m window: within its radius) but two
+    at a fixed 2 m window; a 4 m tree 2 m from a 6 m one stays its own tree (windows of 3.4 and
+    3.6 m there)."""
+    res = 0.5
+    yy, xx = np.mgrid[0:60, 0:60] * res
+    def cone(x0: float, y0: float, h: float, r: float) -> np.ndarray:
+        return np.clip(h * (1 - np.hypot(xx - x0, yy - y0) / r), 0, None)
+
+    z = np.maximum(cone(10, 10, 20, 3), cone(12.2, 10, 19.5, 3))
+    z = np.maximum(z, np.maximum(cone(10, 22, 6, 1.5), cone(12, 22, 4, 1.2)))
+    xy = np.column_stack([xx.ravel() + 0.25, yy.ravel() + 0.25])
+    chm = canopy_height_model(xy, z.ravel(), res)
+    tops = tree_tops(chm, DetectParams())
+    assert len(tops.height) == 3, tops.height  # the two tall cones merge, the small pair do not
+    fixed = tree_tops(chm, DetectParams(window=(2.0, 0.0)))
+    assert len(fixed.height) == 4
+
+
+def test_stem_visibility_of_a_ground_scan() -> None:
+    """Trunks seen from the ground under the crowns: every top stands over one."""
+    from tests.perception.test_detect import _forest
+
+    xyz, _ = _forest(np.random.default_rng(3), bushes=False)
+    h = xyz[:, 2] - (0.15 * xyz[:, 0] + 0.05 * xyz[:, 1])
+    scene = Scene(xyz, h, flat_terrain(xyz[:, :2], 0.0, 0.25), np.zeros(3), "csf")
+    vis = stem_visibility(scene, DetectParams())
+    assert vis.tops >= 10 and vis.share >= 0.9, vis
