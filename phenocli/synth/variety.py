@@ -405,6 +405,13 @@ def _rect(cu: float, cv: float, length: float, width: float, angle: float) -> F6
     return np.column_stack([cu + a[:, 0] * c - a[:, 1] * s, cv + a[:, 0] * s + a[:, 1] * c])
 
 
+def _hull(xy: F64) -> F64:
+    """(k, 2) convex outline of points (a boulder's footprint)."""
+    import shapely
+
+    return np.asarray(shapely.MultiPoint(xy).convex_hull.exterior.coords, dtype=np.float64)[:-1]
+
+
 @dataclass
 class _Build:
     """What the builder gathers: parts, features (local frame) and the plants' stems."""
@@ -533,11 +540,11 @@ def _yard_parts(spec: FarmSpec, rng: np.random.Generator, terrain: Terrain,
         ang = math.radians(item.angle_deg)
         if item.kind == "boulder":
             bv, bf = _blob(rng, (item.length / 2, item.width / 2, item.height * 0.65), "ellipsoid", subdivisions=2)
-            bv = _rotz(bv, -ang)
+            bv = _rotz(bv, ang)
             g = float(terrain.height(cu, cv))
             bv += [cu, cv, g + item.height * 0.35]  # sunk a third into the ground
             b.parts.append(Part(bv, bf, "stone"))
-            b.feature("boulder", _rect(cu, cv, item.length, item.width, ang), True, height=item.height)
+            b.feature("boulder", _hull(bv[:, :2]), True, height=item.height)
         elif item.kind == "hole":
             b.holes.append((cu, cv, item.length / 2))
             a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
