@@ -48,7 +48,7 @@ COMMAND_MODULES = (
     "extract_frames_cmd", "pose_cmd", "eval_pose_cmd",  # frames and poses
     "train_nerf_cmd",  # in-situ modelling
     "mesh_cmd", "eval_mesh_cmd", "scene_cmd",  # meshes, traits, hierarchy map
-    "match_cmd",  # a season: identity across visits
+    "match_cmd", "season_cmd",  # a season: identity across visits, trait series
 )
 
 

@@ -38,7 +38,8 @@ def run(work: Path, kind: str, seed: int, n_visits: int, maps: bool, origin: tup
             if not Path(args[3]).exists():
                 assert pheno([*args, "-q"]) == 0, args
         m = ["match", f"{v}/instances.json", "--registry", f"{root}/registry_v{k - 1}.json",
-             "--registry-out", f"{root}/registry_v{k}.json", "-o", f"{v}/matched.json", "--visit", f"v{k}", "-q"]
+             "--registry-out", f"{root}/registry_v{k}.json", "-o", f"{v}/matched.json", "--visit", f"v{k}", "-q",
+             "--date", VisitParams(visit=k).date(k)]
         if maps:
             m += ["--map", f"{v}/map.ply"]
         t0 = time.perf_counter()
