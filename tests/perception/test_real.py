@@ -1,5 +1,7 @@
 """Real point clouds from ../shared/data (skipped when absent): CSF on the ISPRS filter test,
-the detector and the rows on a pine plantation plot."""
+the detector and the rows on a pine plantation plot, the canopy path on airborne plots
+(lidR's MixedConifer against its treeID segmentation, Megaplot) and one pine plot seen from
+the air, a drone and a handheld scanner (spanner)."""
 
 from __future__ import annotations
 
@@ -89,6 +91,7 @@ def test_csf_is_reproducible(shared_data: Path) -> None:
 def test_pine_plot(shared_data: Path) -> None:
     cloud = read_cloud(shared_data / "pointclouds" / "treels" / "pine_plot.laz")
     det = detect(cloud.xyz, slope_params())
+    assert det.stats["mode"] == "stems", det.stats["auto"]  # auto: the trunks are seen
     n = len(det.instances.instances)
     # about 17 stems: 16 trunks found, plus 2 crowns without a stem at the plot's edge (18
     # measured; 25 before the stem zone reached above the understory)
@@ -110,3 +113,76 @@ def slope_params():  # type: ignore[no-untyped-def]
     from phenocli.perception.detect import DetectParams
 
     return DetectParams(csf=CSFParams.for_slopes())
+
+
+def _las(path: Path) -> tuple[np.ndarray, object]:
+    import laspy
+
+    las = laspy.read(str(path))
+    return np.column_stack([las.x, las.y, las.z]).astype(np.float64), las
+
+
+def _trees(xyz: np.ndarray, mode: str = "auto", min_height: float = 10.0) -> tuple[np.ndarray, str]:
+    """(k, 3) x, y, height of the trees of ``min_height`` or more, and the mode used."""
+    from phenocli.perception.detect import DetectParams
+
+    det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
+    t = np.array([[*i.center[:2], i.height] for i in det.instances.instances]).reshape(-1, 3)
+    return t[t[:, 2] >= min_height], str(det.stats["mode"])
+
+
+def test_mixed_conifer_against_treeid(shared_data: Path) -> None:
+    """Trees of 10 m or more against lidR's segmentation (the highest point of each treeID,
+    matched within 2 m): F1 0.863 measured (recall 0.80, precision 0.94); the plain
+    local-maximum filter on the same CHM: 0.771 / 0.866 / 0.865 with windows of 3 / 4 / 5 m."""
+    import sys
+
+    from phenocli.evaluation.detect import segment_tops, tops_f1
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from peers.lmf import lmf_trees
+
+    xyz, las = _las(shared_data / "pointclouds" / "lidr" / "MixedConifer.laz")
+    tops, _ = segment_tops(xyz, np.asarray(las.treeID))  # type: ignore[attr-defined]
+    truth = tops[tops[:, 2] >= 10]
+    ours, mode = _trees(xyz)
+    assert mode == "canopy"  # airborne: no trunks under the tops
+    m = tops_f1(ours, truth, 2.0)
+    assert m["f1"] >= 0.84 and m["precision"] >= 0.9, m
+    peer = lmf_trees(xyz, 3.0)
+    assert m["f1"] > tops_f1(peer[peer[:, 2] >= 10], truth, 2.0)["f1"] + 0.05
+
+
+def test_spanner_sensors_agree(shared_data: Path) -> None:
+    """The pine plot from the air, a drone and a handheld scanner (the mobile scan gave `no
+    ground found` before): auto chooses the canopy path for all three (the drone and the
+    mobile scanner see trunks, but the stem path places stems under about a tenth of the tops);
+    18 trees of 10 m or more from each; matched within 1.5 m: ALS-UAS 89 %, UAS-MLS 89 %,
+    ALS-MLS 78 % measured (the goal of 80 % is missed by one tree of 18 there)."""
+    from phenocli.evaluation.detect import agreement
+
+    found = {}
+    for s in ("ALS", "UAS", "MLS"):
+        xyz, _ = _las(shared_data / "pointclouds" / "spanner" / f"{s}_Clip.laz")
+        found[s], mode = _trees(xyz)
+        assert mode == "canopy", s
+    for (a, b), least in ((("ALS", "UAS"), 0.85), (("UAS", "MLS"), 0.85), (("ALS", "MLS"), 0.75)):
+        g = agreement(found[a], found[b], 1.5)
+        assert g["count_difference"] <= 0.1 and g["matched_share"] >= least, (a, b, g)
+
+
+def test_megaplot_count(shared_data: Path) -> None:
+    """No truth: a 100 m x 100 m corner of Megaplot (the whole plot takes CSF 20-35 s here).
+    Our window is 4.5-6 m wide at these trees' 15-30 m, so the count lies between the plain
+    local-maximum filter's at fixed 5 and 4 m windows (156 against 131 and 221 measured)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from peers.lmf import lmf_trees
+
+    xyz, _ = _las(shared_data / "pointclouds" / "lidr" / "Megaplot.laz")
+    lo = xyz[:, :2].min(axis=0)
+    xyz = xyz[np.all(xyz[:, :2] < lo + 100.0, axis=1)]
+    ours, mode = _trees(xyz, min_height=2.0)
+    assert mode == "canopy"
+    assert len(lmf_trees(xyz, 5.0)) <= len(ours) <= len(lmf_trees(xyz, 4.0)), len(ours)
