@@ -44,6 +44,7 @@ def _root(
 COMMAND_MODULES = (
     "synth_cmd", "map_cmd",  # foundation
     "detect_cmd", "eval_detect_cmd", "graph_cmd",  # perception
+    "train_detector_cmd",  # the learned detector
     "traverse_cmd", "plan_cmd",  # traversability and planning
     "extract_frames_cmd", "pose_cmd", "eval_pose_cmd",  # frames and poses
     "train_nerf_cmd",  # in-situ modelling

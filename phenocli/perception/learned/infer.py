@@ -1,0 +1,266 @@
+"""Detection with the learned BEV network: the map's points in, an ``InstanceSet`` out (the same
+``instances.json`` as the classical path, each instance with the network's score).
+
+1. Local origin and ground as the classical path (``data.heights``).
+2. The rasters of the whole map (``data.rasterize``), run through the network in tiles of
+   ``LearnedParams.tile`` cells, each with ``ModelConfig.margin`` cells of context on every
+   side that are cut off again: the core of a tile sees everything its receptive field
+   reaches, so the stitched output is that of one pass over the whole map, for any map size.
+3. Centres: the heatmap's local maxima (3 x 3) above ``score_threshold``; per centre the box
+   size, yaw, height and stem offset read at its cell; the instance's centre is the stem, on
+   the ground.
+
+``fuse`` joins a learned and a classical result (``--method fused``): learned centres, each
+placed on the classical stem that confirms it; classical plants the network scored but under
+its threshold are kept where the heatmap there is at least ``confirm_score``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.errors import InputError
+from phenocli.io.instances import Instance, InstanceSet
+from phenocli.log import get_logger
+from phenocli.perception.bev import Grid
+from phenocli.perception.learned.data import RasterParams, heights, normalised_intensity, rasterize
+
+__all__ = ["LearnedDetection", "LearnedParams", "LoadedModel", "detect_learned", "fuse", "load_model",
+           "predict_rasters"]
+
+F64 = npt.NDArray[np.float64]
+F32 = npt.NDArray[np.float32]
+log = get_logger("learned")
+
+
+@dataclass
+class LearnedParams:
+    """Settings of the learned detector (the ``[detect.learned]`` table of ``--config``)."""
+
+    model: str = "default"
+    """Model file (``pheno train-detector``), or ``default``: the shipped model."""
+    score_threshold: float = 0.35
+    """A heatmap peak at least this high is a plant."""
+    tile: int = 256
+    """Cells per side of a tile's core (rounded up to the network's stride)."""
+    device: str = "auto"
+    """cpu, cuda, cuda:N or auto."""
+    threads: int = 1
+    """CPU threads for torch (the machine is shared; 0: torch's default)."""
+    confirm_score: float = 0.1
+    """fused: a classical plant that the network gives at least this score is kept."""
+    fuse_radius: float = 0.5
+    """fused: a classical stem confirms a learned centre within this share of the learned
+    box's smaller side (m per m), at most ``max_fuse_distance``."""
+    max_fuse_distance: float = 1.0
+    """fused: the farthest a confirming stem may be from the learned centre (m)."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1:
+            raise InputError("score_threshold must be in (0, 1) and confirm_score in [0, 1)")
+        if self.tile < 16:
+            raise InputError(f"tile must be at least 16 cells, got {self.tile}")
+        if self.threads < 0 or not self.fuse_radius > 0 or not self.max_fuse_distance > 0:
+            raise InputError("threads must be >= 0, fuse_radius and max_fuse_distance positive")
+
+
+class LoadedModel(NamedTuple):
+    net: Any
+    raster: RasterParams
+    path: Path
+    checksum: str
+    device: Any
+    meta: dict[str, Any]
+
+
+def _device(name: str) -> Any:
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("device cuda asked for but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def load_model(name: str | Path, device: str = "auto") -> LoadedModel:
+    """The network of a model file (``default``: the shipped one), ready for inference."""
+    from phenocli.io.detector import checksum, read_detector, resolve_model
+    from phenocli.perception.learned.model import BevNet, ModelConfig
+
+    path = resolve_model(name)
+    dev = _device(device)
+    ck = read_detector(path)
+    try:
+        cfg = ModelConfig(**ck["model"])
+        raster = RasterParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["raster"].items()})
+        net = BevNet(cfg)
+        net.load_state_dict(ck["weights"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        raise InputError(f"detector model does not fit this phenocli's network ({str(exc)[:120]})", path) from exc
+    net.to(dev).eval()
+    meta = {k: ck.get(k) for k in ("training", "figures")}
+    return LoadedModel(net, raster, path, checksum(path), dev, meta)
+
+
+def predict_rasters(net: Any, ras: F32, tile: int, device: Any = "cpu") -> F32:
+    """(1 + N_REG, ny, nx) network output for (C, ny, nx) rasters, in tiles of ``tile`` cells
+    (rounded up to the stride) with the model's margin of context; the heatmap as a
+    probability (sigmoid)."""
+    import torch
+
+    cfg = net.cfg
+    s, m = cfg.stride, cfg.margin
+    t = max(s, math.ceil(tile / s) * s)
+    _, ny, nx = ras.shape
+    ty, tx = math.ceil(ny / t), math.ceil(nx / t)
+    pad = np.zeros((ras.shape[0], ty * t + 2 * m, tx * t + 2 * m), np.float32)
+    pad[:, m:m + ny, m:m + nx] = ras
+    out = np.zeros((net.head[-1].out_channels, ty * t, tx * t), np.float32)
+    with torch.no_grad():
+        for a in range(ty):
+            for b in range(tx):
+                x = torch.from_numpy(pad[None, :, a * t:a * t + t + 2 * m, b * t:b * t + t + 2 * m]).to(device)
+                y = net(x)[0, :, m:m + t, m:m + t]
+                out[:, a * t:(a + 1) * t, b * t:(b + 1) * t] = y.float().cpu().numpy()
+    out = out[:, :ny, :nx]
+    out[0] = 1.0 / (1.0 + np.exp(-out[0]))
+    return out
+
+
+def peaks(heat: F32, threshold: float) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """(iy, ix) of the heatmap's 3 x 3 local maxima at or above ``threshold``."""
+    from scipy import ndimage as ndi
+
+    top = (heat == ndi.maximum_filter(heat, size=3, mode="constant")) & (heat >= threshold)
+    # a plateau (equal neighbours) is one peak: its first cell
+    lab, n = ndi.label(top)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    first = ndi.minimum_position(np.arange(heat.size).reshape(heat.shape), lab, np.arange(1, n + 1))
+    iy, ix = np.array(first, np.int64).reshape(-1, 2).T
+    return iy, ix
+
+
+@dataclass
+class LearnedDetection:
+    instances: InstanceSet
+    origin: F64
+    grid: Grid
+    """The rasters' grid (local frame)."""
+    output: F32
+    """(1 + N_REG, ny, nx) the network's output on ``grid`` (heatmap as probability)."""
+    terrain: Any
+    stats: dict[str, Any]
+
+
+def decode(out: F32, grid: Grid, terrain: Any, origin: F64, threshold: float) -> list[Instance]:
+    """Instances (map frame) at the heatmap's peaks."""
+    iy, ix = peaks(out[0], threshold)
+    r = out[1:, iy, ix]
+    c = grid.centers(iy, ix)
+    box = c + r[0:2].T * grid.res
+    stem = box + r[7:9].T
+    sx, sy, hgt = np.exp(r[2]), np.exp(r[3]), np.exp(r[6])
+    yaw = 0.5 * np.arctan2(r[4], r[5])
+    z = terrain.height(stem) if len(stem) else np.zeros(0)
+    score = out[0, iy, ix]
+    order = np.argsort(-score)
+    inst = []
+    for k, j in enumerate(order):
+        inst.append(Instance(id=k, center=(float(stem[j, 0] + origin[0]), float(stem[j, 1] + origin[1]),
+                                           float(z[j] + origin[2])),
+                             size=(float(sx[j]), float(sy[j]), float(hgt[j])), yaw=float(yaw[j]),
+                             height=float(hgt[j]), score=round(float(score[j]), 4)))
+    return inst
+
+
+def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity: npt.ArrayLike | None = None,
+                   model: LoadedModel | None = None) -> LearnedDetection:
+    """Detect plants in a map with the learned network.
+
+    xyz_map : (n, 3) float64, map frame; intensity : (n,) or None.
+    """
+    import torch
+
+    p = params or LearnedParams()
+    stats: dict[str, Any] = {"points": len(xyz_map), "seconds": {}}
+    t0 = time.perf_counter()
+    if p.threads > 0:
+        torch.set_num_threads(p.threads)
+    lm = model or load_model(p.model, p.device)
+    rp = lm.raster
+    xyz, h, g = heights(np.asarray(xyz_map, np.float64), rp)
+    origin = np.floor(np.asarray(xyz_map).min(axis=0))
+    t1 = time.perf_counter()
+    stats["seconds"]["ground"] = round(t1 - t0, 3)
+    grid = Grid.around(xyz[:, :2], rp.res, pad=2)
+    ras = rasterize(xyz[:, :2], h, normalised_intensity(intensity, len(xyz)), grid, rp)
+    out = predict_rasters(lm.net, ras, p.tile, lm.device)
+    t2 = time.perf_counter()
+    stats["seconds"]["network"] = round(t2 - t1, 3)
+    inst = decode(out, grid, g.terrain, origin, p.score_threshold)
+    stats["instances"] = len(inst)
+    stats["grid"] = [grid.ny, grid.nx]
+    meta = {"origin": [float(v) for v in origin], "ground": g.kind, "model": lm.path.name,
+            "model_sha256": lm.checksum, "score_threshold": p.score_threshold}
+    if not inst:
+        log.warning(f"the learned detector found no plant: heatmap peak {float(out[0].max()):.2f} under the "
+                    f"threshold {p.score_threshold:g} (score_threshold in [detect.learned] of --config); the "
+                    "shipped model knows synthetic farms of small plants only: try --method classical")
+    return LearnedDetection(InstanceSet(inst, "map", meta, detector="learned"), origin, grid, out, g.terrain, stats)
+
+
+def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | None = None) -> InstanceSet:
+    """Learned centres confirmed by classical stems (``--method fused``).
+
+    Each learned plant takes the position (and ground) of the nearest classical stem within
+    ``fuse_radius`` times its box's smaller side (one stem per plant, nearest pairs first);
+    a classical plant left over is kept where the heatmap under it reaches ``confirm_score``
+    (the network saw a plant there, under its threshold).
+    """
+    from phenocli.evaluation.detect import match
+
+    p = p or LearnedParams()
+    li, ci = learned.instances.instances, classical.instances
+    lc = learned.instances.centers()[:, :2]
+    cc = classical.centers()[:, :2]
+    pairs = match(lc, cc, p.max_fuse_distance) if len(lc) and len(cc) else []
+    lim = np.array([min(p.max_fuse_distance, p.fuse_radius * min(i.size[0], i.size[1])) for i in li])
+    out: list[Instance] = []
+    used_c: set[int] = set()
+    by_l = {i: (j, d) for i, j, d in pairs if d <= lim[i]}
+    for k, inst in enumerate(li):
+        if k in by_l:
+            j = by_l[k][0]
+            used_c.add(j)
+            c = ci[j]
+            out.append(Instance(len(out), c.center, inst.size, inst.yaw, inst.height, inst.score,
+                                {"confirmed": True}))
+        else:
+            out.append(Instance(len(out), inst.center, inst.size, inst.yaw, inst.height, inst.score,
+                                {"confirmed": False}))
+    rest = [j for j in range(len(ci)) if j not in used_c]
+    if rest:
+        g = learned.grid
+        xy = cc[rest] - learned.origin[:2]
+        iy, ix = g.index(xy)
+        inside = ((xy[:, 0] >= g.x0) & (xy[:, 0] < g.x0 + g.nx * g.res)
+                  & (xy[:, 1] >= g.y0) & (xy[:, 1] < g.y0 + g.ny * g.res))
+        from scipy import ndimage as ndi
+
+        local = ndi.maximum_filter(learned.output[0], size=3)[iy, ix]
+        for j, sc, ok in zip(rest, local, inside, strict=True):
+            if ok and sc >= p.confirm_score:
+                c = ci[j]
+                out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, round(float(sc), 4),
+                                    {"confirmed": True}))
+    meta = {**learned.instances.meta, "classical": classical.detector}
+    return InstanceSet(out, "map", meta, detector="fused")
