@@ -27,6 +27,8 @@ TRAITS: tuple[tuple[str, str], ...] = (
     ("height_m", "height (m)"), ("crown_diameter_m", "crown diameter (m)"),
     ("crown_area_m2", "crown area (m²)"), ("volume_m3", "volume (m³)"))
 """The traits of the series: the mesh's traits.json key and the panel's label."""
+LEGEND_MAX = 20
+"""More plants than this are drawn without a legend (their colours repeat)."""
 COLUMNS = ("visit", "date", "farm_id", "instance", "status", *(k for k, _ in TRAITS), "height_detect_m")
 
 
@@ -109,7 +111,7 @@ def plot_growth(path: Path, rows: list[dict[str, Any]], title: str = "") -> int:
     use_dates = all(dates[v] for v in order)
     x_of = {v: (dt.date.fromisoformat(dates[v]) if use_dates else k) for k, v in enumerate(order)}
     fig, axes = plt.subplots(1, len(TRAITS), figsize=(4.2 * len(TRAITS), 3.6), squeeze=False)
-    drawn: set[int] = set()
+    drawn: dict[int, Any] = {}  # farm id -> a line of it, for the legend
     ids = sorted({r["farm_id"] for r in rows})
     cmap = plt.get_cmap("tab20")
     for ax, (key, label) in zip(axes[0], TRAITS, strict=True):
@@ -117,17 +119,18 @@ def plot_growth(path: Path, rows: list[dict[str, Any]], title: str = "") -> int:
             pts = [(x_of[r["visit"]], r[key]) for r in rows if r["farm_id"] == fid and r[key] is not None]
             if not pts:
                 continue
-            drawn.add(fid)
             xs, ys = zip(*pts, strict=True)
-            ax.plot(xs, ys, "o-", color=cmap(n % 20), lw=1.4, ms=4, label=f"{fid}")
+            drawn[fid] = ax.plot(xs, ys, "o-", color=cmap(n % 20), lw=1.4, ms=4, label=f"{fid}")[0]
         ax.set_title(label)
         ax.grid(alpha=0.3)
         ax.set_xticks([x_of[v] for v in order], order if not use_dates else
                       [f"{v}\n{dates[v][5:]}" for v in order], fontsize=8)
-    if drawn and len(drawn) <= 20:
-        axes[0][-1].legend(title="farm_id", fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.suptitle(title or f"growth of {len(drawn)} plants over {len(order)} visits")
     fig.tight_layout()
+    if drawn and len(drawn) <= LEGEND_MAX:
+        fig.subplots_adjust(right=0.93)
+        fig.legend([drawn[k] for k in sorted(drawn)], [str(k) for k in sorted(drawn)], title="farm_id",
+                   fontsize=7, loc="center right")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
