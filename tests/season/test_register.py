@@ -29,7 +29,7 @@ def test_visits_up_to_2m_and_15deg_off_align_within_centimetres_of_truth(shape: 
         dt = rng.uniform(-1.4, 1.4, 2)
         vis_xy = place(xy[keep] + rng.normal(0, 0.02, (len(keep), 2)), ref_yaw + dyaw, (UTM[0] + dt[0], UTM[1] + dt[1]))
         grow = rng.uniform(1.05, 1.3, len(keep))
-        P = _points3(np.vstack([vis_xy, vis_xy[:1] + [40.0, 40.0]]), 99.5)  # and one far stray detection
+        P = _points3(np.vstack([vis_xy, vis_xy[:1] + np.array([40.0, 40.0])]), 99.5)  # and one far stray detection
         al, _, _, _ = align_layouts(P, Q, AlignParams(), np.append(h[keep] * grow, 1.0), h,
                                     np.append(c[keep] * grow, 1.0), c)
         X = P[:-1] @ al.T[:3, :3].T + al.T[:3, 3]
@@ -55,7 +55,7 @@ def test_another_farm_with_the_same_planting_grid_is_refused() -> None:
     xy2, h2, c2 = grid(4, 10, 0.5, 1.3, seed=8)
     Q = _points3(place(xy, 0.2, UTM), 0.0)
     P = _points3(place(xy2, 0.25, UTM), 0.0)
-    with pytest.raises(InputError, match="no plausible alignment.*another farm"):
+    with pytest.raises(InputError, match=r"no plausible alignment.*another farm"):
         align_layouts(P, Q, AlignParams(), h2 * 1.1, h, c2 * 1.1, c)
 
 
@@ -63,7 +63,7 @@ def test_a_visit_with_no_plants_in_common_is_refused() -> None:
     xy, h, c = grid(4, 7, 2.0, 3.0, seed=1)
     Q = _points3(xy, 0.0)
     r = np.random.default_rng(0)
-    P = _points3(r.uniform(-30, 30, (25, 2)) + [200.0, 0.0], 0.0)
+    P = _points3(r.uniform(-30, 30, (25, 2)) + np.array([200.0, 0.0]), 0.0)
     with pytest.raises(InputError, match="no plausible alignment"):
         align_layouts(P, Q, AlignParams(), r.uniform(1, 3, 25), h, r.uniform(1, 2, 25), c)
     with pytest.raises(InputError, match="at least 3"):
@@ -85,7 +85,7 @@ def test_icp_on_the_maps_refines_a_rough_layout() -> None:
     a = math.radians(9.0)
     T_true[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
     T_true[:3, 3] = [UTM[0] + 1.2, UTM[1] - 0.7, 30.0]  # visit -> reference
-    ref_map = world + [UTM[0], UTM[1], 30.0]
+    ref_map = world + np.array([UTM[0], UTM[1], 30.0])
     T_inv = np.linalg.inv(T_true)
     vis_map = (ref_map @ T_inv[:3, :3].T + T_inv[:3, 3]) + r.normal(0, 0.005, ref_map.shape)
     Q = np.column_stack([xy + UTM, np.full(len(xy), 30.0)])
