@@ -86,7 +86,8 @@ def _truth(scene: Scene, seed: int, out: Path) -> Truth:
         "other_meshes": ["structures.ply"] + (["grass.ply"] if cover else []),
     }
     if scene.params.farm is not None:
-        from phenocli.synth.variety import farm_record, features_map
+        from phenocli.synth.farms.truth import features_map
+        from phenocli.synth.variety import farm_record
 
         feats = features_map(scene)
         yard_kinds = {"platform", "ditch", "boulder", "hole", "wall", "crate", "fence"}
@@ -129,14 +130,14 @@ def synthesize(out: Path, params: SceneParams, seed: int, lidar: LidarModel, dri
         v, f = _merge(scene, grass)
         _write_mesh(tdir / "grass.ply", v, f)
     if params.farm is not None:
-        from phenocli.synth.variety import terrain_truth
+        from phenocli.synth.farms.truth import terrain_truth
 
         write_npz(tdir / "terrain.npz", terrain_truth(scene))
     truth_json = tdir / "truth.json"
     drive_rng = np.random.default_rng(int(rng.integers(2**31)))
     if params.farm is not None and params.farm.sensor.view == "airborne":
         from phenocli.io.pointcloud import Cloud, write_cloud
-        from phenocli.synth.variety import airborne_points
+        from phenocli.synth.farms.truth import airborne_points
 
         xyz, inten = airborne_points(scene, params.farm.sensor, drive_rng)
         map_file = out / "map.ply"

@@ -343,7 +343,7 @@ def build_scene(params: SceneParams, seed: int) -> Scene:
     rng = np.random.default_rng(seed)
     p = params
     if p.farm is not None:
-        from phenocli.synth.variety import build_farm_scene
+        from phenocli.synth.farms.build import build_farm_scene
 
         return build_farm_scene(p, p.farm, rng)
     row_v, slots_u, missing = _layout(p, rng)

@@ -12,18 +12,9 @@ import pytest
 
 from phenocli.io.pointcloud import read_cloud
 from phenocli.io.truth import read_truth
+from phenocli.synth.farms.truth import SAFE_MARGIN, SLOPE_HAZARD_DEG, STEP_HAZARD, features_map, terrain_truth
 from phenocli.synth.scene import build_scene
-from phenocli.synth.variety import (
-    FARM_KINDS,
-    SAFE_MARGIN,
-    SLOPE_HAZARD_DEG,
-    STEP_HAZARD,
-    FarmSpec,
-    StepSpec,
-    YardItem,
-    draw_farm,
-    terrain_truth,
-)
+from phenocli.synth.variety import FARM_KINDS, FarmSpec, StepSpec, YardItem, draw_farm
 from tests.conftest import run_pheno
 
 SMALL_UTM_SEED = 31  # an orchard of 3 rows with a platform, a terrace, boulders and a hole, UTM-placed
@@ -86,8 +77,6 @@ def test_hazard_grid_follows_the_features() -> None:
     scene = build_scene(spec.scene_params(), 2)
     g = terrain_truth(scene)
     import shapely
-
-    from phenocli.synth.variety import features_map
 
     feats = features_map(scene)
     assert {f["kind"] for f in feats} >= {"platform", "ramp", "boulder", "hole", "step"}
