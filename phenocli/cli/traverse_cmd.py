@@ -100,7 +100,10 @@ def eval_traverse_command(
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="Metrics JSON to write.")] = None,
     verbose: Verbose = 0, quiet: Quiet = False,
 ) -> None:
-    """Traversability against truth: recall of the ditch cells, slope error on open ground.
+    """Traversability against truth: recall of the ditch cells, slope error on open ground; on a
+    farm from `pheno synth --vary` also `hazards` (from truth/terrain.npz): the AUC of the cost
+    ranking hazard cells above safe ones, the share of safe cells marked obstacle, per hazard kind
+    the share marked obstacle, and each ramp's slope error.
 
     Example: pheno eval traverse traverse.npz --truth sample_data/orchard -o traverse_eval.json
     """
