@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from phenocli.synth.farms.truth import STEP_HAZARD
 from phenocli.synth.scene import (
     Part,
     PlantTruth,
@@ -38,6 +39,10 @@ YARD_GAP = 1.0
 """The yard starts this far past the outer aisle's centre line (m)."""
 MIN_YARD_LENGTH = 14.0
 """The yard is at least this long (m), past the rows' ends when they are short, so its items fit."""
+DITCH_HAZARD_DEPTH = 0.1
+"""A ditch is a hazard where it is this deep or more (m): a wheel drops in; its rims are drivable."""
+DITCH_END_TAPER = 0.3
+"""A ditch rises to the ground over this length at its ends (m)."""
 FEATURE_GAP = 0.8
 """Free ground between yard features (m), so each is seen on its own."""
 
@@ -170,8 +175,11 @@ def _terrain(spec: FarmSpec, rng: np.random.Generator, bounds: tuple[float, floa
     for st in t.steps:
         v_step = row_v[st.after_row] + lay.row_spacing / 4
         z += st.height * (vv - off > v_step)
-        b.feature("step", np.array([[u0, v_step - 0.05], [u1, v_step - 0.05], [u1, v_step + 0.05],
-                                    [u0, v_step + 0.05]]), True, height=st.height)
+        us = np.linspace(u0, u1, 200)
+        bend = np.zeros_like(us) if curve is None else curve[0] * np.sin(2 * np.pi * us / curve[1] + curve[2])
+        line = v_step + bend
+        outline = np.vstack([np.column_stack([us, line - 0.05]), np.column_stack([us, line + 0.05])[::-1]])
+        b.feature("step", outline, st.height > STEP_HAZARD, height=st.height)
     for item, cu, cv in yard:
         if item.kind == "platform":
             a, c = _local(uu, vv, cu, cv, item.angle_deg)
@@ -190,9 +198,13 @@ def _terrain(spec: FarmSpec, rng: np.random.Generator, bounds: tuple[float, floa
             a, c = _local(uu, vv, cu, cv, item.angle_deg)
             half, bottom = item.width / 2, item.width / 5
             prof = np.where(np.abs(c) <= bottom, 1.0, np.clip((half - np.abs(c)) / (half - bottom), 0, 1))
-            prof = prof * np.clip((item.length / 2 - np.abs(a)) / 0.3, 0, 1)
+            prof = prof * np.clip((item.length / 2 - np.abs(a)) / DITCH_END_TAPER, 0, 1)
             z -= item.height * prof
-            b.feature("ditch", _rect(cu, cv, item.length, item.width, math.radians(item.angle_deg)), True,
+            # the hazard is where the ditch is DITCH_HAZARD_DEPTH deep or more (its rims are drivable)
+            f = min(1.0, DITCH_HAZARD_DEPTH / item.height)
+            deep = _rect(cu, cv, item.length - 2 * DITCH_END_TAPER * f, item.width - 2 * f * (half - bottom),
+                         math.radians(item.angle_deg))
+            b.feature("ditch", deep, True,
                       depth=item.height, width=item.width)
     return Terrain(u0, v0, res, z)
 
