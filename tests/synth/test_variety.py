@@ -144,3 +144,24 @@ def test_cli_airborne_view_writes_a_map(tmp_path: Path) -> None:
 def test_kind_needs_vary(tmp_path: Path) -> None:
     proc = run_pheno("synth", tmp_path / "x", "--kind", "forest")
     assert proc.returncode == 2 and "--vary" in proc.stderr
+
+
+def test_vary_is_byte_identical_for_a_seed(tmp_path: Path) -> None:
+    for name in ("a", "b"):
+        run_pheno("synth", tmp_path / name, "--vary", "--seed", 26, "--no-phenotyping", "-q", check=True)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*")
+                   if p.is_file() and p.name != "settings.json")
+    assert Path("map.ply") in files and Path("truth/terrain.npz") in files
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_curved_rows_carry_their_plants() -> None:
+    spec = draw_farm(152)
+    assert spec.layout.curve_amplitude > 0
+    scene = build_scene(spec.scene_params(), 3)
+    u = np.array([p.stem_uv[0] for p in scene.plants])
+    v = np.array([p.stem_uv[1] - scene.row_v[p.row] for p in scene.plants])
+    # each plant sits on its row's curve, within its position jitter
+    assert np.abs(v - scene.row_offset(u)).max() < 4 * spec.layout.position_jitter + 1e-9
+    assert np.ptp(scene.row_offset(u)) > spec.layout.curve_amplitude * 0.3
