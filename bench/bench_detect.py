@@ -12,8 +12,12 @@ sample orchard) at every seam, a terrace the flat CSF preset is not made for.
 Prints a table of where the time goes, and the wall and user CPU time of each run with their
 medians (the machine is shared: user CPU time is what load from others hardly changes).
 
+Without ``--map`` it uses ``work/orchard/map.ply`` (``make demo``'s) when there is one, else
+it makes the sample orchard's map itself (``pheno map sample_data/orchard/survey.bag``, kept in
+the temporary folder for the next run).
+
     .venv/bin/python bench/bench_detect.py [--map MAP.ply --truth TRUTH/] [--points 5000000]
-        [--repeats 1] [--steps] [--slope]
+        [--repeats 1] [--steps] [--slope] [--mode auto|stems|canopy]
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ import math
 import os
 import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -67,12 +74,30 @@ def tiled_truth(truth: Any, offsets: F64) -> Any:
     """The InstanceSet of true plants copied to every tile."""
     from phenocli.io.instances import InstanceSet
 
-    out = []
+    out: list[Any] = []
     for off in offsets:
         for i in truth.instances:
             c = (i.center[0] + off[0], i.center[1] + off[1], i.center[2] + off[2])
             out.append(dataclasses.replace(i, id=len(out), center=c))
     return InstanceSet(out, truth.frame, {})
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sample_map() -> Path:
+    """The sample orchard's map: ``make demo``'s, or made here once (kept in the temp folder)."""
+    demo = ROOT / "work" / "orchard" / "map.ply"
+    if demo.is_file():
+        return demo
+    out = Path(tempfile.gettempdir()) / "phenocli-bench" / "orchard-map.ply"
+    if not out.is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        bag = ROOT / "sample_data" / "orchard" / "survey.bag"
+        print(f"making the map: pheno map {bag} -o {out}", flush=True)
+        subprocess.run([sys.executable, "-m", "phenocli.cli.main", "map", str(bag), "-o", str(out), "-q"],
+                       check=True, cwd=ROOT)
+    return out
 
 
 def main() -> None:
@@ -85,23 +110,18 @@ def main() -> None:
     ap.add_argument("--steps", action="store_true",
                     help="copies at the source's height: a ground step at every seam")
     ap.add_argument("--slope", action="store_true", help="detect with the CSF slope preset")
+    ap.add_argument("--mode", default="auto", choices=["auto", "stems", "canopy"], help="detection method")
     args = ap.parse_args()
     from phenocli.evaluation.detect import evaluate_detection
     from phenocli.io.pointcloud import read_cloud
     from phenocli.io.truth import read_truth
     from phenocli.perception.detect import DetectParams, detect
-    from phenocli.perception.ground import CSFParams
 
     src, truth_dir = args.map, args.truth
     if src is None:
-        for cand in (Path("work/orchard/map.ply"), Path("/tmp/orchard/map.ply")):
-            if cand.is_file():
-                src = cand
-                break
-        if truth_dir is None and Path("sample_data/orchard/truth").is_dir():
-            truth_dir = Path("sample_data/orchard/truth")
-    if src is None:
-        raise SystemExit("no map: pass --map MAP.ply (e.g. from pheno synth + pheno map)")
+        src = sample_map()
+        if truth_dir is None:
+            truth_dir = ROOT / "sample_data" / "orchard" / "truth"
     base = read_cloud(src).xyz
     offsets = tile_offsets(base, args.points, follow_ground=not args.steps)
     xyz = tiled(base, offsets, np.random.default_rng(0))
@@ -111,7 +131,7 @@ def main() -> None:
           + (" (ground steps at the seams)" if args.steps else " (one sloped field)"))
     if truth is not None:
         print(f"truth {truth_dir}: {len(truth.instances)} plants")
-    params = DetectParams(csf=CSFParams.for_slopes()) if args.slope else DetectParams()
+    params = DetectParams(mode=args.mode, slope=args.slope)
     walls: list[float] = []
     users: list[float] = []
     for r in range(args.repeats):
@@ -124,7 +144,7 @@ def main() -> None:
         users.append(user)
         secs = det.stats["seconds"]
         print(f"\nrun {r + 1}: {len(det.instances.instances)} instances in {total:.2f} s wall, "
-              f"{user:.2f} s user CPU; stem band {det.stats['stem_band']}")
+              f"{user:.2f} s user CPU; mode {det.stats['mode']}, stem band {det.stats.get('stem_band')}")
         if truth is not None:
             m = evaluate_detection(det.instances, truth)
             print(f"recall {m['recall']:.3f}, precision {m['precision']:.3f}, "

@@ -197,8 +197,10 @@ def choose_mode(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> tuple[L
     from phenocli.perception.canopy import stem_visibility, tops_with_stems
     from phenocli.perception.stems import detect_stems
 
+    t = time.perf_counter()
     vis = stem_visibility(scene, p)
     stats["auto"] = vis.stats
+    timed(stats, "auto: trunks under the tops", t)
     if vis.tops == 0:
         why = f"no tree top of {p.min_tree_height:g} m or more: stems"
         stats["auto"]["why"] = why
@@ -276,11 +278,9 @@ def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
 
     mode, res = choose_mode(scene, p, stats) if p.mode == "auto" else (p.mode, None)
     stats["mode"] = mode
-    t = timed(stats, "mode", t)
     if res is None:
         res = (detect_stems if mode == "stems" else detect_canopy)(scene, p, stats)
     stats["instances"] = len(res.instances)
-    timed(stats, "instances", t)
     if not res.instances:
         _warn_empty(scene, mode, stats, p)
     meta = {"origin": [float(v) for v in origin], "ground": g.kind, **res.meta}

@@ -396,14 +396,17 @@ def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
     stats["ground_points"] = n_ground
     cells = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / GROUND_COVER_CELL).astype(np.int64)
     key = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
-    cover = len(np.unique(key[ground])) / max(len(np.unique(key)), 1)
+    n_cells = int(key.max()) + 1
+    seen = np.count_nonzero(np.bincount(key, minlength=n_cells))
+    cover = np.count_nonzero(np.bincount(key[ground], minlength=n_cells)) / max(seen, 1)
     stats["ground_cover"] = round(cover, 4)
     if n_ground < 3 or cover < MIN_GROUND_COVER:
         return (f"CSF put {n_ground} points on the ground, in {100 * cover:.0f} % of the "
                 f"cloud's {GROUND_COVER_CELL:g} m cells")
     rough = float(np.median(np.abs(terrain.above(xyz[ground]))))
     fine = _median_slope(terrain)
-    coarse = _median_slope(terrain_from_ground(xyz, ground, COARSE_CELLS * terrain.res))
+    g = xyz[ground]
+    coarse = _median_slope(terrain_from_ground(g, np.ones(len(g), dtype=bool), COARSE_CELLS * terrain.res))
     stats["ground_roughness"] = round(rough, 4)
     stats["terrain_slope_deg"] = [round(fine, 2), round(coarse, 2)]
     if rough > ROUGH_GROUND and fine - coarse > JAGGED_DEG:
