@@ -397,8 +397,8 @@ def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
     cells = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / GROUND_COVER_CELL).astype(np.int64)
     key = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
     n_cells = int(key.max()) + 1
-    seen = np.count_nonzero(np.bincount(key, minlength=n_cells))
-    cover = np.count_nonzero(np.bincount(key[ground], minlength=n_cells)) / max(seen, 1)
+    seen = int(np.count_nonzero(np.bincount(key, minlength=n_cells)))
+    cover = int(np.count_nonzero(np.bincount(key[ground], minlength=n_cells))) / max(seen, 1)
     stats["ground_cover"] = round(cover, 4)
     if n_ground < 3 or cover < MIN_GROUND_COVER:
         return (f"CSF put {n_ground} points on the ground, in {100 * cover:.0f} % of the "
