@@ -109,7 +109,7 @@ def test_hazard_grid_follows_the_features() -> None:
 
 def test_cli_writes_a_utm_farm_with_its_truth(tmp_path: Path) -> None:
     out = tmp_path / "farm"
-    run_pheno("synth", out, "--vary", "--seed", SMALL_UTM_SEED, "--no-phenotyping", "-q", check=True)
+    run_pheno("synth", out, "--vary", "--seed", str(SMALL_UTM_SEED), "--no-phenotyping", "-q", check=True)
     spec = draw_farm(SMALL_UTM_SEED)
     truth = read_truth(out)
     assert spec.utm and (out / "survey.bag").is_file() and (out / "truth" / "terrain.npz").is_file()
@@ -127,7 +127,7 @@ def test_cli_writes_a_utm_farm_with_its_truth(tmp_path: Path) -> None:
 
 def test_cli_airborne_view_writes_a_map(tmp_path: Path) -> None:
     out = tmp_path / "air"
-    run_pheno("synth", out, "--vary", "--seed", SMALL_UTM_SEED, "--view", "airborne", "--no-phenotyping", "-q",
+    run_pheno("synth", out, "--vary", "--seed", str(SMALL_UTM_SEED), "--view", "airborne", "--no-phenotyping", "-q",
               check=True)
     assert not (out / "survey.bag").exists()
     cloud = read_cloud(out / "map.ply")
@@ -148,7 +148,7 @@ def test_kind_needs_vary(tmp_path: Path) -> None:
 
 def test_vary_is_byte_identical_for_a_seed(tmp_path: Path) -> None:
     for name in ("a", "b"):
-        run_pheno("synth", tmp_path / name, "--vary", "--seed", 26, "--no-phenotyping", "-q", check=True)
+        run_pheno("synth", tmp_path / name, "--vary", "--seed", "26", "--no-phenotyping", "-q", check=True)
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*")
                    if p.is_file() and p.name != "settings.json")
     assert Path("map.ply") in files and Path("truth/terrain.npz") in files
