@@ -14,8 +14,9 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
 - s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
   cell, leaving out the window's cells across a step (another surface); the angle between the
   plane normal and e_z. Computed for every cell at once from per-cell moments.
-- λ, step: the largest gap between a cell's surface and its 8 neighbours' beyond what the
-  fitted plane predicts (a ramp's own rise is no step).
+- λ, step: the largest gap between a cell's surface and its neighbours' (those within
+  ``step_reach``, a wheel's radius) beyond what the fitted plane predicts (a ramp's own rise is
+  no step).
 - unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``.
 - Υ = θ + α_s s/s_crit + α_λ λ/λ_crit; a drivable patch smaller than ``min_patch_area``,
   walled in by obstacles and unknown cells (a crate's or a boulder's top), costs as much as an
@@ -38,7 +39,7 @@ import numpy.typing as npt
 from phenocli.errors import InputError
 from phenocli.io.grid import TraverseGrid
 from phenocli.log import get_logger
-from phenocli.traverse.surface import NEIGHBOURS_8, CellPoints, Surface, shifted, sort_points, wheel_surface
+from phenocli.traverse.surface import CellPoints, Surface, sort_points, wheel_surface
 
 __all__ = ["TraverseParams", "compute_traverse"]
 
@@ -47,10 +48,11 @@ log = get_logger("traverse")
 
 MAX_CELLS = 50_000_000
 """Largest grid (cells): ten float layers of it are a few GB."""
-FIT_MAX_SLOPE_DEG = 40.0
+FIT_MAX_SLOPE_DEG = 60.0
 """A window cell whose surface rises faster than this from the centre's (plus the surface
-band) is across a step, another surface: left out of the centre's plane fit. Steeper than any
-slope a field robot drives, so ramps and ditch walls are fitted whole."""
+band) is across a step, another surface: left out of the centre's first plane fit. Far steeper
+than any slope a field robot drives, so ramps, ditch walls and boulder flanks are fitted whole;
+a step of 0.25 m or more between neighbours is not."""
 FIT_BEND_DEG = 10.0
 """The l_s window keeps the cells within the surface band plus this much rise per metre of
 the centre's first (3 x 3) plane: bumps, furrows and a ramp's kink stay in, the other side of
@@ -105,6 +107,10 @@ class TraverseParams:
     """s_crit: largest slope the robot drives (degrees)."""
     step_crit: float = 0.15
     """λ_crit: largest height gap the robot drives over (m)."""
+    step_reach: float = 0.2
+    """λ is the largest gap between a cell's surface and any within this distance (m; at least
+    the 8 neighbours), beyond the fitted plane's rise: about a wheel's radius, so a drop spread
+    over two cells (a ditch's wall, a boulder's flank) is still a step."""
     alpha_s: float = 1.0
     """α_s: weight of the slope term."""
     alpha_step: float = 1.0
@@ -134,7 +140,7 @@ class TraverseParams:
 
     def __post_init__(self) -> None:
         for name in ("resolution", "clearance", "robot_height", "max_vegetation_height", "surface_band",
-                     "surface_min_width", "speckle_gap", "slope_cube", "s_crit_deg", "step_crit",
+                     "surface_min_width", "speckle_gap", "slope_cube", "s_crit_deg", "step_crit", "step_reach",
                      "csf_resolution", "csf_threshold", "terrain_resolution"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -263,7 +269,8 @@ def _window_moments(M: F64, z: F64, r: int, gate: float, bend: float, gx: F64, g
                 nb = zp[r + dy:r + dy + ny, r + dx:r + dx + nx]
                 off = np.abs(nb - z - (gx * dx + gy * dy) * res)
                 same = (off <= gate + bend * res * math.hypot(dy, dx)) | no_own
-                S += np.where(same, Mp[:, r + dy:r + dy + ny, r + dx:r + dx + nx], 0.0)
+                np.add(S, Mp[:, r + dy:r + dy + ny, r + dx:r + dx + nx], out=S,
+                       where=np.broadcast_to(same, S.shape))
     return S
 
 
@@ -299,6 +306,22 @@ def _fit_planes(S: F64, min_points: int) -> tuple[F64, F64, F64]:
     return slope.reshape(shape), grad[:, 0].reshape(shape), grad[:, 1].reshape(shape)
 
 
+def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64]:
+    """Gradient dz/dx, dz/dy of the least-squares plane z = a + gx x + gy y of each cell's summed
+    moments S (10, ny, nx) (a 2 x 2 solve per cell; enough to gate the window's cells); 0 where
+    fewer than ``min_points`` or the points lie on a line."""
+    n = np.maximum(S[0], 1.0)
+    mx, my, mz = S[1] / n, S[2] / n, S[3] / n
+    cxx, cxy, cyy = S[4] / n - mx * mx, S[5] / n - mx * my, S[7] / n - my * my
+    cxz, cyz = S[6] / n - mx * mz, S[8] / n - my * mz
+    det = cxx * cyy - cxy * cxy
+    ok = (S[0] >= min_points) & (det > PLANE_MIN_SPREAD**2)
+    safe = np.where(ok, det, 1.0)
+    gx = np.where(ok, (cyy * cxz - cxy * cyz) / safe, 0.0)
+    gy = np.where(ok, (cxx * cyz - cxy * cxz) / safe, 0.0)
+    return gx, gy
+
+
 def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[F64, F64, F64]:
     """Slope (radians) and the fitted plane's gradient dz/dx, dz/dy, each (ny, nx).
 
@@ -320,21 +343,29 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[F
     flat = np.zeros((ny, nx))
     S1 = _window_moments(M, surf.z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat,
                          p.resolution)
-    _, g1x, g1y = _fit_planes(S1, p.slope_min_points)
+    g1x, g1y = _ls_gradient(S1, p.slope_min_points)
     r = _odd_cells(p.slope_cube, p.resolution) // 2
     S = _window_moments(M, surf.z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y,
                         p.resolution)
     return _fit_planes(S, p.slope_min_points)
 
 
-def _step(z: F64, gx: F64, gy: F64, res: float) -> F64:
-    """(ny, nx) largest gap between a cell's surface and its 8 neighbours' beyond the rise of
-    the cell's fitted plane; NaN-aware (0 where no neighbour has a surface)."""
+def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
+    """(ny, nx) largest gap between a cell's surface and that of the cells within ``reach``
+    (at least its 8 neighbours) beyond the rise of the cell's fitted plane; NaN-aware (0 where
+    no such cell has a surface)."""
+    r = max(1, math.floor(reach / res + 1e-9))
+    zp = np.pad(z, r, constant_values=np.nan)
+    ny, nx = z.shape
     best = np.zeros_like(z)
-    for dy, dx in NEIGHBOURS_8:
-        nb = shifted(z, dy, dx, np.nan)
-        d = np.abs(nb - z - (gx * dx + gy * dy) * res)
-        best = np.fmax(best, np.where(np.isfinite(d), d, 0.0))
+    with np.errstate(invalid="ignore"):
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if (dy, dx) == (0, 0) or (max(abs(dy), abs(dx)) > 1 and math.hypot(dy, dx) > reach / res + 1e-9):
+                    continue
+                nb = zp[r + dy:r + dy + ny, r + dx:r + dx + nx]
+                d = np.abs(nb - z - (gx * dx + gy * dy) * res)
+                best = np.fmax(best, np.where(np.isfinite(d), d, 0.0))
     return best
 
 
@@ -380,7 +411,7 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     theta, veg = _collision(cp, surf, terrain_z, p, stats)
     slope, gx, gy = _slope(cp, fr.xyz[cp.order, :2], surf, p)
     t3 = time.perf_counter()
-    step = _step(surf.z, gx, gy, p.resolution)
+    step = _step(surf.z, gx, gy, p.resolution, p.step_reach)
 
     known = (cp.count > 0).reshape(fr.shape)
     if p.fill_holes > 0:

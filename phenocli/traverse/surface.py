@@ -14,6 +14,7 @@ returns of each grid cell:
    a square of side ``surface_min_width``. It is exact on planes and ramps, keeps every surface
    at least that wide (a platform, a terrace, a ditch's floor) and takes away narrower peaks:
    a cell whose lowest return is a grass blade (the ground unseen there), a stone, a post's cap.
+   Cells the opening does not lower by more than the band keep their own surface.
 4. **Raised cells**: the surface stands more than ``surface_band`` above E. A raised cell is
    *solid* (a stone, a crate's edge: a surface with nothing seen below it) when it holds
    ``solid_min_points`` returns on its top or a raised neighbour at its height; otherwise it is
@@ -174,8 +175,11 @@ def wheel_surface(cp: CellPoints, terrain_z: F64, *, band: float, speckle_gap: f
     with np.errstate(invalid="ignore", divide="ignore"):
         z_cell = np.where(n_top > 0, z_sum / np.maximum(n_top, 1), np.nan).reshape(ny, nx)
     z_cell[z_low.reshape(ny, nx) - terrain_z > robot_height] = np.nan  # overhang, ground unseen
-    e = consistent_surface(z_cell, open_cells)
-    raised = np.isfinite(z_cell) & (z_cell - e > band)
+    opened = consistent_surface(z_cell, open_cells)
+    raised = np.isfinite(z_cell) & (z_cell - opened > band)
+    # a cell that is not raised keeps its own surface (at the grid's and at unknown cells'
+    # borders the opening lowers a slope by up to a cell's rise)
+    e = np.where(raised, opened, z_cell)
     company = np.zeros((ny, nx), dtype=bool)
     zr = np.where(raised, z_cell, np.nan)
     for dy, dx in NEIGHBOURS_8:

@@ -121,7 +121,7 @@ def test_grid_roundtrip_and_schema(field_grid: tuple, tmp_path: Path) -> None:
 def test_bad_input() -> None:
     with pytest.raises(InputError, match="at least 3"):
         compute_traverse(np.zeros((2, 3)))
-    with pytest.raises(InputError, match="unknown_cost .* must be at least obstacle"):
+    with pytest.raises(InputError, match=r"unknown_cost .* must be at least obstacle"):
         TraverseParams(unknown_cost=0.5)
     with pytest.raises(InputError, match="resolution must be a positive number"):
         TraverseParams(resolution=0.0)
@@ -251,7 +251,7 @@ def test_platform_ramp_and_terrace_get_their_own_surface(field_run: tuple) -> No
 
 
 def test_objects_are_obstacles_and_speckle_is_not(field_run: tuple, field: Field) -> None:
-    grid, stats, uv, reg = field_run
+    grid, stats, _, reg = field_run
     cost = grid.cost.ravel()
     for name in ("boulder", "post", "crate", "hole"):
         assert reg[name].any()
