@@ -6,6 +6,10 @@ runs it, scored against its truth with the project's own ``pheno eval`` commands
     python bench/bench_farms.py --seeds 3,7,11       # these seeds only
     python bench/bench_farms.py --quick              # 3 farms
 
+Each farm is ``pheno synth OUT --vary --seed S --kind K``: the k-th farm's kind is kind k mod 6
+(orchard, greenhouse, vineyard, nursery, forest, field), so all kinds are alike in the matrix
+(``--any-kind`` draws the kind from the seed too).
+
 Per farm: ``synth --vary`` -> ``map`` (the airborne view writes map.ply itself) -> ``detect`` ->
 ``eval detect`` -> ``graph`` -> ``traverse`` -> ``eval traverse`` -> ``plan --all``. A stage that
 fails is a row entry (its exit code and last error line), never the end of the benchmark; later
@@ -39,7 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from phenocli.synth.variety import draw_farm, farm_record  # noqa: E402
+from phenocli.synth.variety import FARM_KINDS, draw_farm, farm_record  # noqa: E402
 
 QUICK_SEEDS = (31, 152, 26)
 """An orchard with a platform, terrace and boulders (ground, UTM), a curved vineyard, an airborne orchard."""
@@ -86,8 +90,8 @@ def _aisle_room(truth_json: Path, robot_width: float, margin: float) -> tuple[fl
     return round(free, 3), free >= robot_width + 2 * margin
 
 
-def run_farm(seed: int, work: Path, marks: Marks) -> dict[str, Any]:
-    spec = draw_farm(seed)
+def run_farm(seed: int, work: Path, marks: Marks, kind: str | None = None) -> dict[str, Any]:
+    spec = draw_farm(seed, kind)  # type: ignore[arg-type]
     rec = farm_record(spec)
     d = work / f"farm_{seed:03d}"
     d.mkdir(parents=True, exist_ok=True)
@@ -102,7 +106,8 @@ def run_farm(seed: int, work: Path, marks: Marks) -> dict[str, Any]:
         st[name] = {"rc": rc, "s": round(dt, 1)} | ({"error": err} if rc else {})
         return rc == 0
 
-    ok = stage("synth", ["synth", str(d), "--vary", "--seed", str(seed), "--no-phenotyping", "-q"])
+    ok = stage("synth", ["synth", str(d), "--vary", "--seed", str(seed), *(["--kind", kind] if kind else []),
+                         "--no-phenotyping", "-q"])
     if not ok:
         return row
     truth_json = d / "truth" / "truth.json"
@@ -210,6 +215,9 @@ def main() -> None:
     ap.add_argument("--seeds", help="Comma-separated seeds instead of --farms.")
     ap.add_argument("--quick", action="store_true", help=f"Three farms (seeds {QUICK_SEEDS}).")
     ap.add_argument("--json", type=Path, help="Write every row here (default WORK/farms.json).")
+    ap.add_argument("--any-kind", action="store_true",
+                    help="Draw each farm's kind too; by default the k-th farm is of kind k mod 6 "
+                    f"({', '.join(FARM_KINDS)}), so every kind is in the matrix alike.")
     a = ap.parse_args()
     seeds = list(QUICK_SEEDS) if a.quick else ([int(s) for s in a.seeds.split(",")] if a.seeds
                                                else list(range(a.farms)))
@@ -220,7 +228,8 @@ def main() -> None:
     t0 = time.perf_counter()
     out = a.json or work / "farms.json"
     for k, seed in enumerate(seeds):
-        row = run_farm(seed, work, Marks())
+        kind = None if a.any_kind or a.quick else FARM_KINDS[k % len(FARM_KINDS)]
+        row = run_farm(seed, work, Marks(), kind)
         rows.append(row)
         print(f"[{k + 1}/{len(seeds)}] seed {seed} {row['kind']} done, {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
