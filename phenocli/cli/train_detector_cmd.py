@@ -46,7 +46,7 @@ def train_detector_command(
     import dataclasses
 
     from phenocli.log import get_logger
-    from phenocli.perception.learned.train import TrainParams, Trainer
+    from phenocli.perception.learned.train import Trainer, TrainParams
 
     log = get_logger("train-detector")
     check_suffix(output, "output", ".pt")

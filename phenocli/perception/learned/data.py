@@ -16,7 +16,7 @@ height slice of ``RasterParams.slices``.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -63,6 +63,12 @@ class RasterParams:
         self.slices = tuple(float(s) for s in self.slices)
         if len(self.slices) < 1 or any(b <= a for a, b in zip(self.slices, self.slices[1:], strict=False)):
             raise InputError(f"slices must be increasing heights, got {self.slices!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RasterParams:
+        """From a checkpoint's ``raster`` record (lists for tuples)."""
+        kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
 
     @property
     def channels(self) -> int:
@@ -159,7 +165,7 @@ def heights(xyz_map: F64, p: RasterParams) -> tuple[F64, F64, Any]:
 def farm_sample(xyz_map: F64, intensity: npt.ArrayLike | None, plants: Any, p: RasterParams) -> FarmSample:
     """A map and its plants (``InstanceSet``; truth instances may carry ``box_center``) as a
     ``FarmSample``."""
-    xyz, h, g = heights(xyz_map, p)
+    xyz, h, _ = heights(xyz_map, p)
     origin = np.floor(xyz_map.min(axis=0))
     inst = plants.instances
     stem = np.array([i.center[:2] for i in inst], np.float64).reshape(-1, 2) - origin[:2]
@@ -216,7 +222,7 @@ def synth_farm(seed: int, kind: str | None, cache: Path, p: RasterParams) -> tup
         s = farm_sample(cloud.xyz, cloud.intensity, truth.plants, p)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    meta = {"kind": spec.kind, "view": spec.sensor.view}
+    meta: dict[str, str] = {"kind": str(spec.kind), "view": str(spec.sensor.view)}
     cache.mkdir(parents=True, exist_ok=True)
     _save(path, s, meta)
     return s, meta

@@ -100,7 +100,7 @@ def load_model(name: str | Path, device: str = "auto") -> LoadedModel:
     ck = read_detector(path)
     try:
         cfg = ModelConfig(**ck["model"])
-        raster = RasterParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["raster"].items()})
+        raster = RasterParams.from_dict(ck["raster"])
         net = BevNet(cfg)
         net.load_state_dict(ck["weights"])
     except (TypeError, RuntimeError, KeyError) as exc:
@@ -123,7 +123,7 @@ def predict_rasters(net: Any, ras: F32, tile: int, device: Any = "cpu") -> F32:
     ty, tx = math.ceil(ny / t), math.ceil(nx / t)
     pad = np.zeros((ras.shape[0], ty * t + 2 * m, tx * t + 2 * m), np.float32)
     pad[:, m:m + ny, m:m + nx] = ras
-    out = np.zeros((net.head[-1].out_channels, ty * t, tx * t), np.float32)
+    out = np.zeros((net.out_channels, ty * t, tx * t), np.float32)
     with torch.no_grad():
         for a in range(ty):
             for b in range(tx):

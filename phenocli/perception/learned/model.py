@@ -68,12 +68,14 @@ class BevNet(nn.Module):
                                                 _block(w[k + 1], w[k + 1]))
                                   for k in range(cfg.levels))
         self.up = nn.ModuleList(_block(w[k + 1] + w[k], w[k]) for k in range(cfg.levels))
-        self.head = nn.Sequential(_block(w[0], w[0]), nn.Conv2d(w[0], 1 + N_REG, 1))
+        out = nn.Conv2d(w[0], 1 + N_REG, 1)
+        self.head = nn.Sequential(_block(w[0], w[0]), out)
+        self.out_channels = 1 + N_REG
+        bias = out.bias
+        assert bias is not None
         with torch.no_grad():
-            bias = self.head[-1].bias
-            assert bias is not None
             bias.zero_()
-            bias[0] = -torch.log(torch.tensor((1 - HEAT_PRIOR) / HEAT_PRIOR))
+            bias[0] = -float(torch.log(torch.tensor((1 - HEAT_PRIOR) / HEAT_PRIOR)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         skips = [self.stem(x)]

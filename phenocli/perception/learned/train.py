@@ -256,7 +256,7 @@ class Trainer:
         self.fine_tune = labels is not None
         init_ck = read_detector(resolve_model(init), self.device) if init is not None and ck is None else None
         if init_ck is not None:  # the raster settings and network of the model it starts from
-            p.raster = RasterParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in init_ck["raster"].items()})
+            p.raster = RasterParams.from_dict(init_ck["raster"])
             self.cfg = ModelConfig(**init_ck["model"])
         elif ck is not None:
             self.cfg = ModelConfig(**ck["model"])
@@ -272,7 +272,7 @@ class Trainer:
             self.net.load_state_dict(init_ck["weights"])
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=self.lr, weight_decay=p.weight_decay)
         self.rng = np.random.default_rng(rng_seed)
-        self.step, self.seconds = 0, 0.0
+        self.step, self.seconds, self.cpu_seconds = 0, 0.0, 0.0
         self.history: list[dict[str, Any]] = []
         self.stop_requested = False
         self.samples: list[tuple[FarmSample, Blocks]] = []
@@ -284,6 +284,7 @@ class Trainer:
             if "rng" in ck:
                 self.rng.bit_generator.state = json.loads(ck["rng"])
             self.step, self.seconds = int(ck["training"]["steps"]), float(ck["training"]["seconds"])
+            self.cpu_seconds = float(ck["training"].get("cpu_seconds", 0.0))
             self.history = list(ck.get("history", []))
             log.info(f"resumed {self.out} at step {self.step} ({self.seconds:.0f} s trained)")
 
@@ -396,13 +397,14 @@ class Trainer:
         if not self.samples:
             self.load_data()
         while not self.done() and not self.stop_requested:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             parts = self.train_step()
             if not math.isfinite(parts["loss"]):
                 raise RunError(f"training diverged at step {self.step} (loss {parts['loss']}); try a lower lr")
             self.seconds += time.perf_counter() - t0
+            self.cpu_seconds += time.process_time() - c0
             rec: dict[str, Any] = {"step": self.step, **{k: round(v, 5) for k, v in parts.items()},
-                                   "seconds": round(self.seconds, 1)}
+                                   "seconds": round(self.seconds, 1), "cpu_seconds": round(self.cpu_seconds, 1)}
             if self.step % p.eval_every == 0:
                 rec.update({k: round(v, 4) for k, v in self.validate().items()})
             self.history.append(rec)
@@ -419,7 +421,8 @@ class Trainer:
             "training": {"params": _plain(asdict(p)), "farms": self.farms, "init": self.init,
                          "labels": str(self.labels) if self.labels else None,
                          "map": str(self.map_path) if self.map_path else None,
-                         "steps": self.step, "seconds": round(self.seconds, 1), "device": str(self.device)},
+                         "steps": self.step, "seconds": round(self.seconds, 1),
+                         "cpu_seconds": round(self.cpu_seconds, 1), "device": str(self.device)},
             "figures": self.history[-1] if self.history else {},
             "history": self.history,
         }

@@ -60,6 +60,7 @@ def _truth(centres: np.ndarray, radius: float = 0.4, height: float = 1.2) -> Ins
                         for k, c in enumerate(centres)])
 
 
+UTM = np.array([500000.0, 4000000.0])
 CENTRES = np.array([[2.0 + 1.6 * i, 3.0 + 3.0 * j] for j in range(3) for i in range(6)])
 
 
@@ -92,7 +93,7 @@ def test_rasters_and_targets_agree() -> None:
 def test_augmented_tile_keeps_targets_on_the_plants() -> None:
     """Turned and mirrored tiles: each target centre still sits on the crown's tallest cells."""
     xyz = _plants_cloud(CENTRES)
-    s = farm_sample(xyz + [500000.0, 4000000.0, 30.0], None, _truth(CENTRES + [500000.0, 4000000.0]), RasterParams())
+    s = farm_sample(xyz + np.array([*UTM, 30.0]), None, _truth(CENTRES + UTM), RasterParams())
     rng = np.random.default_rng(3)
     for _ in range(4):
         ras, t, valid = cut_tile(s, 64, RasterParams(), rng, Augment(dropout=(1.0, 1.0), noise=(0.0, 0.0)),
@@ -186,7 +187,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path: Path) -> None:
     with pytest.raises(SchemaError, match="unknown schema version"):
         read_detector(tmp_path / "v9.pt")
     torch.save({"schema": "phenocli.nerf-checkpoint/1"}, tmp_path / "nerf.pt")
-    with pytest.raises(SchemaError, match="expected phenocli.detector"):
+    with pytest.raises(SchemaError, match=r"expected phenocli\.detector"):
         read_detector(tmp_path / "nerf.pt")
     bad = tmp_path / "bad.pt"
     bad.write_bytes((tmp_path / "toy.pt").read_bytes()[:5000])
@@ -205,11 +206,10 @@ def test_fine_tuning_counts_only_the_labelled_part(tmp_path: Path) -> None:
     left = CENTRES[CENTRES[:, 0] < 5.0]
     lab = tmp_path / "labels.geojson"
     inst = _truth(left)
-    inst.instances[0].center = (inst.instances[0].center[0] + 0.2, inst.instances[0].center[1], 0.0)
     write_geojson(lab, inst)
-    # the user moved box 0 by 0.2 m in a GIS: its polygon counts, not its old properties
+    # the user moved box 1 by 0.1 m in a GIS: its polygon counts, not its old properties
     d = json.loads(lab.read_text())
-    ring = np.asarray(d["features"][1]["geometry"]["coordinates"][0]) + [0.1, 0.0]
+    ring = np.asarray(d["features"][1]["geometry"]["coordinates"][0]) + np.array([0.1, 0.0])
     d["features"][1]["geometry"]["coordinates"] = [ring.tolist()]
     lab.write_text(json.dumps(d))
     got, regions = read_labels(lab)
@@ -220,7 +220,7 @@ def test_fine_tuning_counts_only_the_labelled_part(tmp_path: Path) -> None:
     g = s.label_grid
     iy, ix = g.index(np.array([[2.0, 3.0], [9.0, 6.0]]) - s.origin[:2])
     assert s.labelled[iy[0], ix[0]] and not s.labelled[iy[1], ix[1]]
-    ras, t, valid = cut_tile(s, 64, p.raster, np.random.default_rng(0), Augment(enabled=False),
+    _, t, valid = cut_tile(s, 64, p.raster, np.random.default_rng(0), Augment(enabled=False),
                              center=np.array([9.0, 6.0]) - s.origin[:2])
     assert valid.sum() < 0.3 * valid.size and t.heat.max() == 0  # right plants: not labelled, no target
     out = torch.zeros(1, 10, 64, 64, requires_grad=True)
@@ -236,7 +236,7 @@ def test_labels_in_another_frame_are_refused(tmp_path: Path) -> None:
     m = tmp_path / "map.ply"
     write_cloud(m, Cloud(_plants_cloud(CENTRES)))
     lab = tmp_path / "labels.json"
-    write_instances(lab, _truth(CENTRES + [500000.0, 4000000.0]))
+    write_instances(lab, _truth(CENTRES + UTM))
     with pytest.raises(InputError, match="another frame"):
         label_sample(m, lab, TrainParams())
 

@@ -1,0 +1,247 @@
+"""Benchmark: the learned detector against the classical one, and both fused.
+
+- Farms training never saw: ``pheno synth --vary`` farms of seeds from ``--first-seed`` (9001;
+  the shipped model trained on seeds 1-24), ``--per-kind`` of each kind, mapped as ``pheno map``
+  maps them (cached under ``--work``). Per farm: recall, precision, mean position and box size
+  error of classical (``pheno detect``, mode auto), learned and fused; per kind the means and
+  the pass rate (recall and precision at least 0.97).
+- The sample scenes (``sample_data/orchard``, ``greenhouse``).
+- Real data (``../shared/data/pointclouds``): ``lidr/MixedConifer.laz`` against its ``treeID``
+  tree tops (trees of 10 m or more, matched within 2 m, as bench_canopy), the ``spanner`` clips
+  (ALS/UAS/MLS: the count and how the sensors agree), ``treels/pine_plot.laz`` (the count).
+  The shipped model learned synthetic farms of small plants (at most 9 m forest trees, mostly
+  0.3-3.5 m); real forests are another world, and the table says so as it finds it.
+
+    .venv/bin/python bench/bench_learned.py [--model default] [--per-kind 2] [--png DIR] [--no-real]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PASS = 0.97
+"""A farm passes when recall and precision are both at least this (issue 16's goal)."""
+MIN_TREE = 10.0
+RADIUS_TRUTH = 2.0
+RADIUS_SENSORS = 1.5
+
+
+def _farm(seed: int, kind: str, work: Path) -> tuple[Path, Path]:
+    """(map.ply, truth folder) of a --vary farm, synthesised and mapped once."""
+    from phenocli.io.pointcloud import write_cloud
+    from phenocli.mapping import map_from_bag
+    from phenocli.synth import synthesize
+    from phenocli.synth.variety import draw_farm, sensor_models
+
+    d = work / f"farm_{seed}_{kind}"
+    m = d / "map.ply"
+    if m.is_file() and (d / "truth" / "truth.json").is_file():
+        return m, d
+    spec = draw_farm(seed, kind)  # type: ignore[arg-type]
+    lidar, drive = sensor_models(spec)
+    res = synthesize(d, spec.scene_params(), seed, lidar, drive, "rosbag1", None)
+    if res.map_file is None:
+        assert res.survey_bag is not None
+        cloud, _ = map_from_bag(res.survey_bag)
+        write_cloud(m, cloud)
+        res.survey_bag.unlink()
+    return m, d
+
+
+def _sample_map(scene: str, work: Path) -> tuple[Path, Path]:
+    from phenocli.io.pointcloud import write_cloud
+    from phenocli.mapping import map_from_bag
+
+    m = work / f"sample_{scene}.ply"
+    if not m.is_file():
+        cloud, _ = map_from_bag(ROOT / "sample_data" / scene / "survey.bag")
+        write_cloud(m, cloud)
+    return m, ROOT / "sample_data" / scene
+
+
+def _three(xyz: np.ndarray, inten: Any, model: Any, png: Path | None = None) -> dict[str, Any]:
+    """Classical, learned and fused instances of a map, with seconds."""
+    from phenocli.perception.detect import detect
+    from phenocli.perception.learned.infer import LearnedParams, detect_learned, fuse
+
+    t = time.perf_counter()
+    cl = detect(xyz)
+    t1 = time.perf_counter()
+    le = detect_learned(xyz, LearnedParams(), inten, model)
+    t2 = time.perf_counter()
+    fu = fuse(le, cl.instances)
+    if png is not None:
+        _heat_png(le, cl.instances, png)
+    return {"classical": (cl.instances, t1 - t), "learned": (le.instances, t2 - t1), "fused": (fu, t2 - t1),
+            "mode": cl.stats.get("mode")}
+
+
+def _heat_png(le: Any, classical: Any, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = le.grid
+    ext = (g.x0, g.x0 + g.nx * g.res, g.y0, g.y0 + g.ny * g.res)
+    fig, ax = plt.subplots(figsize=(8, 8 * g.ny / max(g.nx, 1) + 0.5))
+    ax.imshow(le.output[0], origin="lower", extent=ext, vmin=0, vmax=1, cmap="magma")
+    lc = le.instances.centers()[:, :2] - le.origin[:2]
+    cc = classical.centers()[:, :2] - le.origin[:2]
+    ax.plot(cc[:, 0], cc[:, 1], "c+", ms=6, label="classical")
+    ax.plot(lc[:, 0], lc[:, 1], "wx", ms=5, label="learned")
+    ax.legend(loc="upper right")
+    ax.set_title(path.stem)
+    fig.savefig(path, dpi=80, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _score(inst: Any, truth: Any) -> dict[str, Any]:
+    from phenocli.evaluation.detect import evaluate_detection
+
+    ev = evaluate_detection(inst, truth)
+    return {"recall": ev["recall"], "precision": ev["precision"], "pos": ev["mean_position_error"],
+            "size": ev["mean_box_size_error"]}
+
+
+def _fmt(v: float | None, nd: int = 3) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="default")
+    ap.add_argument("--first-seed", type=int, default=9001)
+    ap.add_argument("--per-kind", type=int, default=2)
+    ap.add_argument("--work", type=Path, default=ROOT / "work" / "bench-learned")
+    ap.add_argument("--png", type=Path, default=None, help="write heatmap pictures here")
+    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    args = ap.parse_args()
+    import torch
+
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.truth import read_truth
+    from phenocli.perception.learned.infer import load_model
+    from phenocli.synth.variety import FARM_KINDS
+
+    torch.set_num_threads(1)
+    model = load_model(args.model, "cpu")
+    args.work.mkdir(parents=True, exist_ok=True)
+    if args.png is not None:
+        args.png.mkdir(parents=True, exist_ok=True)
+    methods = ("classical", "learned", "fused")
+    print(f"model {model.path} (sha256 {model.checksum[:12]}), trained on "
+          f"{len(model.meta['training']['farms'])} farms, {model.meta['training']['steps']} steps")
+    print(f"{'farm':<22} {'plants':>6}  " + "  ".join(f"{m:>28}" for m in methods))
+    print(f"{'':<22} {'':>6}  " + "  ".join(f"{'rec   prec  pos   size':>28}" for _ in methods))
+    per_kind: dict[str, list[dict[str, Any]]] = {}
+    seed = args.first_seed
+    for _ in range(args.per_kind):
+        for kind in FARM_KINDS:
+            m, d = _farm(seed, kind, args.work)
+            seed += 1
+            cloud = read_cloud(m)
+            truth = read_truth(d).plants
+            png = args.png and args.png / f"farm_{seed - 1}_{kind}.png"
+            r = _three(cloud.xyz, cloud.intensity, model, png)
+            scores = {k: _score(r[k][0], truth) for k in methods}
+            per_kind.setdefault(kind, []).append(scores)
+            view = read_truth(d).meta["farm"]["sensor"]["view"]
+            print(f"{f'{kind} {seed - 1} ({view[0]})':<22} {len(truth.instances):>6}  " + "  ".join(
+                f"{_fmt(s['recall'], 2):>5} {_fmt(s['precision'], 2):>5} {_fmt(s['pos'], 3):>6} {_fmt(s['size'], 3):>6}"
+                .rjust(28) for s in scores.values()), flush=True)
+    print("\nper kind (means over its farms; pass: recall and precision >= 0.97)")
+    print(f"{'kind':<12} " + "  ".join(f"{m:>34}" for m in methods))
+    allf: dict[str, list[dict[str, Any]]] = {k: [] for k in methods}
+    for kind, rows in per_kind.items():
+        cells = []
+        for meth in methods:
+            ss = [r[meth] for r in rows]
+            allf[meth] += ss
+            cells.append(_agg(ss))
+        print(f"{kind:<12} " + "  ".join(f"{c:>34}" for c in cells))
+    print(f"{'all':<12} " + "  ".join(f"{_agg(allf[m]):>34}" for m in methods))
+
+    print("\nsample scenes")
+    for scene in ("orchard", "greenhouse"):
+        m, d = _sample_map(scene, args.work)
+        cloud = read_cloud(m)
+        truth = read_truth(d).plants
+        r = _three(cloud.xyz, cloud.intensity, model, args.png and args.png / f"sample_{scene}.png")
+        for meth in methods:
+            s = _score(r[meth][0], truth)
+            print(f"{scene:<12} {meth:<10} recall {s['recall']:.3f} precision {s['precision']:.3f} position "
+                  f"{_fmt(s['pos'])} m size {_fmt(s['size'])} m  ({r[meth][1]:.1f} s)")
+    if not args.no_real:
+        _real(args, model)
+
+
+def _agg(ss: list[dict[str, Any]]) -> str:
+    rec = np.mean([s["recall"] for s in ss])
+    prec = np.mean([s["precision"] for s in ss])
+    pos = [s["pos"] for s in ss if s["pos"] is not None]
+    size = [s["size"] for s in ss if s["size"] is not None]
+    ok = np.mean([s["recall"] >= PASS and s["precision"] >= PASS for s in ss])
+    return (f"{rec:.2f} {prec:.2f} {np.mean(pos) if pos else float('nan'):.3f} "
+            f"{np.mean(size) if size else float('nan'):.3f} pass {100 * ok:.0f}%")
+
+
+def _real(args: argparse.Namespace, model: Any) -> None:
+    import laspy
+
+    from phenocli.evaluation.detect import agreement, segment_tops, tops_f1
+
+    pc = args.data / "pointclouds"
+    if not pc.is_dir():
+        print(f"\nno real data at {pc}")
+        return
+    print("\nreal data (the model learned synthetic farms of small plants)")
+
+    def load(p: Path) -> tuple[np.ndarray, Any]:
+        las = laspy.read(str(p))
+        return np.column_stack([las.x, las.y, las.z]).astype(np.float64), las
+
+    def trees(inst: Any) -> np.ndarray:
+        return np.array([[i.center[0], i.center[1], i.height] for i in inst.instances]).reshape(-1, 3)
+
+    xyz, las = load(pc / "lidr" / "MixedConifer.laz")
+    tops, _ = segment_tops(xyz, np.asarray(las.treeID))
+    truth = tops[tops[:, 2] >= MIN_TREE]
+    r = _three(xyz, np.asarray(las.intensity, np.float64), model,
+               args.png and args.png / "MixedConifer.png")
+    for meth in ("classical", "learned", "fused"):
+        t = trees(r[meth][0])
+        f = tops_f1(t[t[:, 2] >= MIN_TREE], truth, RADIUS_TRUTH)
+        allf = tops_f1(t, truth, RADIUS_TRUTH)
+        print(f"MixedConifer {meth:<10} found {len(t):>4} ({int((t[:, 2] >= MIN_TREE).sum())} of 10 m+), "
+              f"F1 {f['f1']:.3f} on trees of 10 m+ (all found: recall {allf['recall']:.3f}); "
+              f"truth {len(truth)}; {r[meth][1]:.1f} s")
+    found: dict[str, dict[str, np.ndarray]] = {"classical": {}, "learned": {}}
+    for s in ("ALS", "UAS", "MLS"):
+        xyz, las = load(pc / "spanner" / f"{s}_Clip.laz")
+        r = _three(xyz, np.asarray(las.intensity, np.float64), model, args.png and args.png / f"spanner_{s}.png")
+        for meth in found:
+            found[meth][s] = trees(r[meth][0])
+        print(f"spanner {s}: classical {len(found['classical'][s])} ({r['mode']}), "
+              f"learned {len(found['learned'][s])} ({r['learned'][1]:.1f} s)")
+    for meth, f in found.items():
+        for a, b in (("ALS", "UAS"), ("ALS", "MLS"), ("UAS", "MLS")):
+            g = agreement(f[a], f[b], RADIUS_SENSORS)
+            print(f"spanner {a}-{b} {meth:<10} {g['n_a']}/{g['n_b']}: count {100 * g['count_difference']:.0f} %, "
+                  f"matched {100 * g['matched_share']:.0f} %")
+    xyz, las = load(pc / "treels" / "pine_plot.laz")
+    r = _three(xyz, None, model, args.png and args.png / "pine_plot.png")
+    print(f"pine_plot: classical {len(r['classical'][0].instances)} ({r['mode']}), learned "
+          f"{len(r['learned'][0].instances)}, fused {len(r['fused'][0].instances)} ({r['learned'][1]:.1f} s)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
