@@ -32,8 +32,11 @@ from phenocli.log import get_logger
 from phenocli.perception.bev import Grid
 from phenocli.perception.learned.data import RasterParams, heights, normalised_intensity, rasterize
 
-__all__ = ["LearnedDetection", "LearnedParams", "LoadedModel", "detect_learned", "fuse", "load_model",
-           "predict_rasters"]
+__all__ = ["METHODS", "LearnedDetection", "LearnedParams", "LoadedModel", "detect_learned", "detect_method", "fuse",
+           "load_model", "predict_rasters"]
+
+METHODS = ("classical", "learned", "fused")
+"""``pheno detect --method``: the classical path (``DetectParams.mode``), the network, or both."""
 
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
@@ -264,3 +267,29 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
                                     {"confirmed": True}))
     meta = {**learned.instances.meta, "classical": classical.detector}
     return InstanceSet(out, "map", meta, detector="fused")
+
+
+def detect_method(xyz_map: F64, method: str, params: Any = None, learned: LearnedParams | None = None,
+                  intensity: npt.ArrayLike | None = None) -> Any:
+    """``detect``'s ``Detection`` by ``method``: ``classical`` (``perception.detect.detect`` with
+    ``params``, a ``DetectParams``), ``learned`` or ``fused`` (both, ``fuse``)."""
+    from dataclasses import replace
+
+    from phenocli.perception.detect import Detection, DetectParams, detect
+
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    p = params or DetectParams()
+    if method == "classical":
+        return detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p)
+    le = detect_learned(xyz_map, learned, intensity)
+    inst, stats = le.instances, dict(le.stats)
+    if method == "fused":
+        cl = detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p)
+        inst = fuse(le, cl.instances, learned)
+        stats["classical"] = cl.stats
+        stats["confirmed"] = sum(bool(i.extra.get("confirmed")) for i in inst.instances)
+    stats["mode"] = method
+    stats["instances"] = len(inst.instances)
+    labels = np.zeros(le.grid.shape, np.int32)
+    return Detection(inst, le.origin, le.terrain, le.grid, labels, stats, None)
