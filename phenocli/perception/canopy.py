@@ -3,7 +3,8 @@ stems are not seen (airborne and drone LiDAR, a ground scan that misses the stem
 
 1. Canopy height model (CHM): the highest return per cell above the ground
    (``chm_resolution``); cells without a return and pits (a return that went deep into a crown)
-   are closed by a grey closing of 3 x 3 cells, so a crown seen by a sparse scan is one surface.
+   are closed by a grey closing whose window holds a few returns (3 x 3 cells or more for a
+   sparse scan), so a crown seen by a sparse scan is one surface.
 2. Tree tops: a local-maximum filter whose circular window grows with the canopy height,
    diameter a + b * h (``window``; lidR's ``lmf(ws = f(h))``); tops lower than
    ``min_tree_height`` are not trees. A flat top (equal cells) is one top at its middle.
@@ -34,15 +35,19 @@ from phenocli.io.instances import Instance
 from phenocli.perception.bev import Grid, dominant_direction
 from phenocli.perception.detect import DetectParams, MethodResult, Scene, timed
 
-__all__ = ["CHM", "Tops", "Visibility", "canopy_height_model", "crowns", "detect_canopy",
+__all__ = ["CHM", "Tops", "Visibility", "canopy_height_model", "closing_cells", "crowns", "detect_canopy",
            "stem_visibility", "tops_with_stems", "tree_tops"]
 
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 
-CLOSING_CELLS = 3
-"""Side (cells) of the grey closing that fills empty cells and pits of the CHM: gaps of one
-cell (a sparse scan's missing return) close, a gap between crowns of two cells or more stays."""
+CLOSING_RETURNS = 5.0
+"""The grey closing that fills the CHM's empty cells and pits spans about this many returns
+(at least 3 x 3 cells): a sparse scan's missing returns close, a gap between crowns wider
+than the window stays. At 0.5 m cells: 3 x 3 down to 5 returns per m², 5 x 5 at 1.6 (lidR's
+Megaplot)."""
+DENSITY_CELL = 2.0
+"""Cell (m) over which the return density is counted (the cloud's footprint, not its box)."""
 MAX_WINDOW = 12.0
 """Largest local-maximum window diameter (m): the crowns of the tallest conifers."""
 WINDOW_STEP_PX = 0.5
@@ -94,8 +99,20 @@ def canopy_height_model(xy: F64, h: F64, res: float) -> CHM:
     grid = Grid.around(xy, res, pad=2)
     raw = grid.maximum(xy, h)
     z = np.where(np.isfinite(raw), np.maximum(raw, 0.0), 0.0)
-    closed = ndi.grey_closing(z, size=(CLOSING_CELLS, CLOSING_CELLS), mode="nearest")
+    side = closing_cells(xy, res)
+    closed = ndi.grey_closing(z, size=(side, side), mode="nearest")
     return CHM(grid, np.maximum(z, closed), raw)
+
+
+def closing_cells(xy: F64, res: float) -> int:
+    """Side (odd, cells) of the CHM's closing: about ``CLOSING_RETURNS`` returns at the cloud's
+    density (returns per m² of its footprint)."""
+    ij = np.floor((xy - xy.min(axis=0)) / DENSITY_CELL).astype(np.int64)
+    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    area = np.count_nonzero(np.bincount(key)) * DENSITY_CELL ** 2
+    density = len(xy) / max(area, 1e-9)
+    side = math.ceil(math.sqrt(CLOSING_RETURNS / density) / res)
+    return max(3, side | 1)
 
 
 def _disk(radius_px: float) -> npt.NDArray[np.bool_]:

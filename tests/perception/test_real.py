@@ -174,7 +174,7 @@ def test_spanner_sensors_agree(shared_data: Path) -> None:
 def test_megaplot_count(shared_data: Path) -> None:
     """No truth: a 100 m x 100 m corner of Megaplot (the whole plot takes CSF 20-35 s here).
     Our window is 4.5-6 m wide at these trees' 15-30 m, so the count lies between the plain
-    local-maximum filter's at fixed 5 and 4 m windows (156 against 131 and 221 measured)."""
+    local-maximum filter's at fixed 5 and 4 m windows (160 against 131 and 221 measured)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
