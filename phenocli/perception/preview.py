@@ -50,15 +50,21 @@ def render_detection(det: Detection, path: str | Path, cloud: Cloud | None = Non
             raise ValueError("render_detection needs the cloud when the detection has no raster")
         render_instances(cloud, det.instances, path, title)
         return
-    from skimage.segmentation import find_boundaries
+    from scipy import ndimage as ndi
+    from skimage.measure import find_contours
 
     g, o = det.grid, det.origin
     fig, ax = figure()
     ext = (g.x0 + o[0], g.x0 + o[0] + g.nx * g.res, g.y0 + o[1], g.y0 + o[1] + g.ny * g.res)
     im = ax.imshow(det.raster, origin="lower", extent=ext, cmap="Greens", interpolation="nearest")
     fig.colorbar(im, ax=ax, shrink=0.7, label="canopy height (m)")
-    edge = np.ma.masked_where(~find_boundaries(det.labels, mode="inner"), np.ones(g.shape))
-    ax.imshow(edge, origin="lower", extent=ext, cmap="autumn", interpolation="nearest", alpha=0.9)
+    for k, sl in enumerate(ndi.find_objects(det.labels)):  # one outline per crown
+        if sl is None:
+            continue
+        mask = np.pad(det.labels[sl] == k + 1, 1).astype(float)
+        for line in find_contours(mask, 0.5):
+            iy, ix = line[:, 0] + sl[0].start - 1, line[:, 1] + sl[1].start - 1
+            ax.plot(ext[0] + (ix + 0.5) * g.res, ext[2] + (iy + 0.5) * g.res, "-", color="red", lw=0.6)
     c = det.instances.centers()
     ax.plot(c[:, 0], c[:, 1], "+", color="blue", ms=6)
     if len(c) <= 400:
