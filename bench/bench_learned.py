@@ -124,7 +124,13 @@ def main() -> None:
     ap.add_argument("--png", type=Path, default=None, help="write heatmap pictures here")
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("--fine-tune", metavar="KIND", default=None,
+                    help="only the fine-tuning figures: label 10 plants of a KIND farm, fine-tune, score the rest")
+    ap.add_argument("--fine-tune-steps", type=int, default=150)
     args = ap.parse_args()
+    if args.fine_tune:
+        _fine_tune(args)
+        return
     import torch
 
     from phenocli.io.pointcloud import read_cloud
@@ -192,6 +198,55 @@ def _agg(ss: list[dict[str, Any]]) -> str:
     ok = np.mean([s["recall"] >= PASS and s["precision"] >= PASS for s in ss])
     return (f"{rec:.2f} {prec:.2f} {np.mean(pos) if pos else float('nan'):.3f} "
             f"{np.mean(size) if size else float('nan'):.3f} pass {100 * ok:.0f}%")
+
+
+def _fine_tune(args: argparse.Namespace) -> None:
+    """Labels of the 10 plants nearest one corner of a farm (as a user would label a patch), the
+    shipped model fine-tuned on them, both scored on the farm's other plants (out of the
+    labelled hull grown by the margin)."""
+    import torch
+    from shapely import contains_xy
+    from shapely.geometry import MultiPoint
+
+    from phenocli.io.instances import InstanceSet, write_instances
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.truth import read_truth
+    from phenocli.perception.learned.infer import LearnedParams, detect_learned, load_model
+    from phenocli.perception.learned.train import Trainer, TrainParams
+
+    torch.set_num_threads(1)
+    kind = args.fine_tune
+    m, d = _farm(args.first_seed + 100, kind, args.work)
+    cloud = read_cloud(m)
+    truth = read_truth(d).plants
+    c = truth.centers()[:, :2]
+    corner = c.min(axis=0)
+    near = np.argsort(np.linalg.norm(c - corner, axis=1))[:10]
+    labels = InstanceSet([truth.instances[k] for k in near], "map")
+    lab = args.work / f"labels_{kind}.json"
+    write_instances(lab, labels)
+    p = TrainParams(steps=args.fine_tune_steps)
+    hull = MultiPoint([tuple(q) for i in labels.instances for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
+    rest = InstanceSet([i for i in truth.instances if not contains_xy(hull, i.center[0], i.center[1])], "map")
+
+    def score(model: Any) -> dict[str, Any]:
+        det = detect_learned(cloud.xyz, LearnedParams(), cloud.intensity, model)
+        keep = InstanceSet([i for i in det.instances.instances if not contains_xy(hull, i.center[0], i.center[1])])
+        return _score(keep, rest)
+
+    before = score(load_model(args.model, "cpu"))
+    out = args.work / f"fine_{kind}.pt"
+    t = Trainer(out, p, init=args.model, labels=lab, map_path=m)
+    t.load_data()
+    t0 = time.perf_counter()
+    t.run()
+    t.write_outputs()
+    after = score(load_model(out, "cpu"))
+    print(f"fine-tuning on {kind} farm seed {args.first_seed + 100}: 10 labelled plants, {len(rest.instances)} "
+          f"others scored; {t.step} steps in {time.perf_counter() - t0:.0f} s")
+    for name, s in (("before", before), ("after", after)):
+        print(f"  {name:<7} recall {s['recall']:.3f} precision {s['precision']:.3f} position {_fmt(s['pos'])} m "
+              f"size {_fmt(s['size'])} m")
 
 
 def _real(args: argparse.Namespace, model: Any) -> None:

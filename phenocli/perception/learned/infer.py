@@ -10,9 +10,10 @@
    size, yaw, height and stem offset read at its cell; the instance's centre is the stem, on
    the ground.
 
-``fuse`` joins a learned and a classical result (``--method fused``): learned centres, each
-placed on the classical stem that confirms it; classical plants the network scored but under
-its threshold are kept where the heatmap there is at least ``confirm_score``.
+``fuse`` joins a learned and a classical result (``--method fused``), each confirming the
+other: learned centres placed on the classical stem that confirms them; learned centres
+without a stem only when the network is sure (``alone_score``); classical plants the network
+scored under its threshold where the heatmap there is at least ``confirm_score``.
 """
 
 from __future__ import annotations
@@ -51,14 +52,17 @@ class LearnedParams:
     """Model file (``pheno train-detector``), or ``default``: the shipped model."""
     score_threshold: float = 0.35
     """A heatmap peak at least this high is a plant."""
-    tile: int = 256
-    """Cells per side of a tile's core (rounded up to the network's stride)."""
+    tile: int = 512
+    """Cells per side of a tile's core (rounded up to the network's stride); each tile adds the
+    model's margin of context on every side, so larger tiles waste less."""
     device: str = "auto"
     """cpu, cuda, cuda:N or auto."""
     threads: int = 1
     """CPU threads for torch (the machine is shared; 0: torch's default)."""
     confirm_score: float = 0.1
     """fused: a classical plant that the network gives at least this score is kept."""
+    alone_score: float = 0.6
+    """fused: a learned plant no classical stem confirms is kept from this score up."""
     fuse_radius: float = 0.5
     """fused: a classical stem confirms a learned centre within this share of the learned
     box's smaller side (m per m), at most ``max_fuse_distance``."""
@@ -66,8 +70,8 @@ class LearnedParams:
     """fused: the farthest a confirming stem may be from the learned centre (m)."""
 
     def __post_init__(self) -> None:
-        if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1:
-            raise InputError("score_threshold must be in (0, 1) and confirm_score in [0, 1)")
+        if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1 or not 0 < self.alone_score <= 1:
+            raise InputError("score_threshold must be in (0, 1), confirm_score in [0, 1), alone_score in (0, 1]")
         if self.tile < 16:
             raise InputError(f"tile must be at least 16 cells, got {self.tile}")
         if self.threads < 0 or not self.fuse_radius > 0 or not self.max_fuse_distance > 0:
@@ -225,8 +229,9 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
     """Learned centres confirmed by classical stems (``--method fused``).
 
     Each learned plant takes the position (and ground) of the nearest classical stem within
-    ``fuse_radius`` times its box's smaller side (one stem per plant, nearest pairs first);
-    a classical plant left over is kept where the heatmap under it reaches ``confirm_score``
+    ``fuse_radius`` times its box's smaller side (one stem per plant, the pairs of least total
+    distance); a learned plant no stem confirms stays when its score reaches ``alone_score``;
+    a classical plant left over stays where the heatmap under it reaches ``confirm_score``
     (the network saw a plant there, under its threshold).
     """
     from phenocli.evaluation.detect import match
@@ -247,7 +252,7 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
             c = ci[j]
             out.append(Instance(len(out), c.center, inst.size, inst.yaw, inst.height, inst.score,
                                 {"confirmed": True}))
-        else:
+        elif inst.score >= p.alone_score:
             out.append(Instance(len(out), inst.center, inst.size, inst.yaw, inst.height, inst.score,
                                 {"confirmed": False}))
     rest = [j for j in range(len(ci)) if j not in used_c]
