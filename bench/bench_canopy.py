@@ -77,7 +77,8 @@ def main() -> None:
 
     pc = args.data / "pointclouds"
     if not pc.is_dir():
-        raise SystemExit(f"no real data at {pc}: nothing to benchmark")
+        print(f"no real data at {pc} (a user's clone has none): skipped")
+        return
     png = args.png
     if png is not None:
         png.mkdir(parents=True, exist_ok=True)
