@@ -23,7 +23,11 @@ stages that need its output are skipped. Pass marks:
   only on farms whose aisles leave room for the robot (row spacing less the crowns' width
   across, 90th percentile, at least the robot's width plus its margins), the rest are "n/a".
 
-Prints one row per farm and the pass rate per stage, and writes every row as JSON.
+Prints one row per farm and the pass rate per stage, and writes every row as JSON. Columns: R, P
+and pos (mean position error, m) of ``eval detect``; AUC, safe-ob (share of safe cells marked
+obstacle) and ramp° (worst ramp's median slope error) of ``eval traverse``; cov (share of the
+detected targets covered), covR (of those the planner did not skip), turn (turn-rounds in
+aisles) and skip (targets skipped as unreachable) of ``plan --all``.
 """
 
 from __future__ import annotations
@@ -179,8 +183,8 @@ def _mark(ok: bool | None) -> str:
 
 def print_table(rows: list[dict[str, Any]]) -> None:
     head = (f"{'seed':>4} {'kind':<10} {'view':<8} {'rows':>4} {'R':>5} {'P':>5} {'pos':>6} {'det':>4} "
-            f"{'AUC':>6} {'safe-ob':>7} {'ramp°':>6} {'trv':>4} {'cov':>5} {'turn':>4} {'plan':>4} {'skip':>4}  "
-            "failed / features")
+            f"{'AUC':>6} {'safe-ob':>7} {'ramp°':>6} {'trv':>4} {'cov':>5} {'covR':>5} {'turn':>4} {'plan':>4} "
+            f"{'skip':>4}  failed / features")
     print(head)
     for r in rows:
         dt, tr, pl = r.get("detect", {}), r.get("traverse", {}), r.get("plan", {})
@@ -190,7 +194,8 @@ def print_table(rows: list[dict[str, Any]]) -> None:
               f"{_fmt(dt.get('precision')):>5} {_fmt(dt.get('position_error'), 3):>6} "
               f"{_mark(dt.get('pass')) if dt else '-':>4} {_fmt(tr.get('auc'), 3):>6} "
               f"{_fmt(tr.get('safe_obstacle_fraction'), 3):>7} {_fmt(ramp, 1):>6} "
-              f"{_mark(tr.get('pass')) if tr else '-':>4} {_fmt(pl.get('coverage_of_reachable')):>5} "
+              f"{_mark(tr.get('pass')) if tr else '-':>4} {_fmt(pl.get('coverage')):>5} "
+              f"{_fmt(pl.get('coverage_of_reachable')):>5} "
               f"{_fmt(pl.get('turn_rounds_in_aisles')):>4} {_mark(pl.get('pass')) if pl else '-':>4} "
               f"{_fmt(pl.get('skipped')):>4}  "
               f"{'; '.join(failed) if failed else ' '.join(r.get('features', []))}")
@@ -215,10 +220,16 @@ def main() -> None:
     ap.add_argument("--seeds", help="Comma-separated seeds instead of --farms.")
     ap.add_argument("--quick", action="store_true", help=f"Three farms (seeds {QUICK_SEEDS}).")
     ap.add_argument("--json", type=Path, help="Write every row here (default WORK/farms.json).")
+    ap.add_argument("--show", type=Path, help="Only print the table of a JSON this benchmark wrote.")
     ap.add_argument("--any-kind", action="store_true",
                     help="Draw each farm's kind too; by default the k-th farm is of kind k mod 6 "
                     f"({', '.join(FARM_KINDS)}), so every kind is in the matrix alike.")
     a = ap.parse_args()
+    if a.show:
+        rows = json.loads(a.show.read_text())["rows"]
+        print_table(rows)
+        print("\npass rates: " + ", ".join(f"{k} {v}" for k, v in pass_rates(rows).items()))
+        return
     seeds = list(QUICK_SEEDS) if a.quick else ([int(s) for s in a.seeds.split(",")] if a.seeds
                                                else list(range(a.farms)))
     tmp = None if a.work else tempfile.TemporaryDirectory(prefix="farms-")
