@@ -380,13 +380,84 @@ KEEP_JPEG_BYTES = 1 << 30
 """Recorded JPEGs are held in memory up to this many bytes, so writing needs no second pass."""
 
 
+WIDE_PERCENTILE = 99.5
+"""Images wider than 8 bits are scaled so this percentile of the first frame maps to 255."""
+
+
+def _add_pose(buf: Any, reader: Any, topic: str, msgtype: str, raw: bytes, cdr: bool, p: Path,
+              odom_child: str | None) -> str | None:
+    """Put one Odometry or tf message into the transform buffer; return the odometry's child
+    frame (odometry is the pose source for its own edge: /tf's copy of it is dropped)."""
+    from phenocli.ros.odometry import odometry_from_raw
+    from phenocli.ros.tf import ODOM_TYPES
+
+    if msgtype in ODOM_TYPES:
+        od = odometry_from_raw(raw, cdr)
+        if od is None:
+            msg = deserialize(reader, raw, msgtype, p)
+            buf.add_message(msgtype, msg)
+            return str(msg.child_frame_id).lstrip("/") or "base_link"
+        child = od.child_frame_id.lstrip("/") or "base_link"
+        buf.add_timed(od.frame_id, child, od.stamp_ns, od.q_xyzw, od.position)
+        return child
+    msg = deserialize(reader, raw, msgtype, p)
+    if topic.endswith("tf_static"):
+        buf.add_message(msgtype, msg, static=True)
+    else:
+        if odom_child is not None:
+            msg.transforms = [t for t in msg.transforms if t.child_frame_id.lstrip("/") != odom_child]
+        buf.add_message(msgtype, msg)
+    return odom_child
+
+
+@dataclass
+class _Grayscale:
+    """Decodes each image to the 8-bit grayscale its sharpness is measured on, and keeps the
+    recorded JPEGs (up to ``KEEP_JPEG_BYTES``) so that writing needs no second pass."""
+
+    compressed: bool
+    jpeg: list[bytes] | None = None
+    jpeg_bytes: int = 0
+    scale16: float = 1.0
+    reduce_flag: int | None = None
+
+    def __post_init__(self) -> None:
+        self.jpeg = [] if self.compressed else None
+
+    def __call__(self, msg: Any, msgtype: str, k: int) -> npt.NDArray[Any]:
+        """The grayscale of image number ``k`` (``msg`` of type ``msgtype``)."""
+        import cv2
+
+        gray = None
+        if self.compressed:
+            data = msg.data
+            if bytes(data[:3]) == JPEG_MAGIC:
+                buf8 = np.frombuffer(data, dtype=np.uint8)
+                if self.reduce_flag is None:  # from the first frame's size
+                    gray = cv2.imdecode(buf8, cv2.IMREAD_GRAYSCALE)
+                    self.reduce_flag = _reduced_flag(gray.shape if gray is not None else (0, 0))
+                else:
+                    gray = cv2.imdecode(buf8, self.reduce_flag)
+                if self.jpeg is not None:
+                    self.jpeg_bytes += len(buf8)
+                    self.jpeg.append(buf8.tobytes())
+                    if self.jpeg_bytes > KEEP_JPEG_BYTES:
+                        self.jpeg = None
+            else:
+                self.jpeg = None
+        if gray is None:
+            img = decode_image(msg, msgtype)
+            if k == 0 and img.dtype != np.uint8:
+                top = float(np.percentile(img, WIDE_PERCENTILE))
+                self.scale16 = 255.0 / top if top > 0 else 1.0
+            gray = _to_gray8(img, self.scale16)
+        return gray
+
+
 def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, rep: ExtractReport) -> _Scan:
     """One pass in record order over the images, odometry and /tf: stamps and sharpness of every
     image (JPEGs decoded straight to grayscale, at a reduced size for large frames), and the
     transform buffer (Odometry read from the raw bytes, without deserialising)."""
-    import cv2
-
-    from phenocli.ros.odometry import odometry_from_raw
     from phenocli.ros.tf import ODOM_TYPES, TF_TYPES, TfBuffer
 
     tf_topics = [t for t, ty in info.topics.items() if ty in TF_TYPES]
@@ -402,83 +473,36 @@ def _scan_bag(reader: Any, info: Any, p: Path, topic: str, s: ExtractSettings, r
     cdr = bool(getattr(reader, "is2", False))
     buf = TfBuffer()
     odom_child: str | None = None
-    compressed = info.topics[topic].endswith("CompressedImage")
+    to_gray = _Grayscale(info.topics[topic].endswith("CompressedImage"))
     stamps: list[int] = []
     records: list[int] = []
     sharp: list[float] = []
-    jpeg: list[bytes] | None = [] if compressed else None
-    jpeg_bytes = 0
     frame_id = ""
-    scale16 = 1.0
-    reduce_flag: int | None = None
-    k = 0
     t_read = time.perf_counter()
     total = sum(int(info.counts.get(t, 0)) for t in {topic, *pose_topics})
     for conn, rec, raw in progress(reader.messages(connections=conns), total, "measuring frames"):
         if conn.topic != topic:
-            ty = conn.msgtype
-            if ty in ODOM_TYPES:
-                od = odometry_from_raw(raw, cdr)
-                if od is None:
-                    msg = deserialize(reader, raw, ty, p)
-                    odom_child = msg.child_frame_id.lstrip("/") or "base_link"
-                    buf.add_message(ty, msg)
-                else:
-                    odom_child = od.child_frame_id.lstrip("/") or "base_link"
-                    buf.add_timed(od.frame_id, odom_child, od.stamp_ns, od.q_xyzw, od.position)
-            else:
-                msg = deserialize(reader, raw, ty, p)
-                if conn.topic.endswith("tf_static"):
-                    buf.add_message(ty, msg, static=True)
-                else:
-                    if odom_child is not None:  # odometry is the pose source for its own edge
-                        msg.transforms = [t for t in msg.transforms if t.child_frame_id.lstrip("/") != odom_child]
-                    buf.add_message(ty, msg)
+            odom_child = _add_pose(buf, reader, conn.topic, conn.msgtype, raw, cdr, p, odom_child)
             continue
         msg = deserialize(reader, raw, conn.msgtype, p)
         t1 = time.perf_counter()
         rep.seconds_reading += t1 - t_read
-        st = stamp_ns(msg.header) or int(rec)  # some drivers leave the stamp at zero
         frame_id = frame_id or str(msg.header.frame_id).lstrip("/")
-        gray = None
-        if compressed:
-            data = msg.data
-            if bytes(data[:3]) == JPEG_MAGIC:
-                buf8 = np.frombuffer(data, dtype=np.uint8)
-                if reduce_flag is None:  # from the first frame's size
-                    gray = cv2.imdecode(buf8, cv2.IMREAD_GRAYSCALE)
-                    reduce_flag = _reduced_flag(gray.shape if gray is not None else (0, 0))
-                else:
-                    gray = cv2.imdecode(buf8, reduce_flag)
-                if jpeg is not None:
-                    jpeg_bytes += len(buf8)
-                    jpeg.append(buf8.tobytes())
-                    if jpeg_bytes > KEEP_JPEG_BYTES:
-                        jpeg = None
-            else:
-                jpeg = None
-        if gray is None:
-            try:
-                img = decode_image(msg, conn.msgtype)
-            except InputError as exc:
-                raise InputError(f"image {k} on {topic}: {exc}", p) from exc
-            if k == 0 and img.dtype != np.uint8:
-                top = float(np.percentile(img, 99.5))
-                scale16 = 255.0 / top if top > 0 else 1.0
-            gray = _to_gray8(img, scale16)
+        try:
+            gray = to_gray(msg, conn.msgtype, len(stamps))
+        except InputError as exc:
+            raise InputError(f"image {len(stamps)} on {topic}: {exc}", p) from exc
         t2 = time.perf_counter()
         rep.seconds_decoding += t2 - t1
         sharp.append(sharpness(gray))
-        stamps.append(st)
+        stamps.append(stamp_ns(msg.header) or int(rec))  # some drivers leave the stamp at zero
         records.append(int(rec))
-        k += 1
         t_read = time.perf_counter()
         rep.seconds_ours += t_read - t2
-    if jpeg is not None and len(jpeg) != len(stamps):
-        jpeg = None
+    jpeg = to_gray.jpeg if to_gray.jpeg is not None and len(to_gray.jpeg) == len(stamps) else None
     source = f"odometry {odom}" if odom else ("tf" if tf_topics else "")
     return _Scan(np.asarray(stamps, dtype=np.int64), np.asarray(records, dtype=np.int64), np.asarray(sharp),
-                 frame_id, scale16, buf, source, jpeg)
+                 frame_id, to_gray.scale16, buf, source, jpeg)
 
 
 def _reduced_flag(shape: tuple[int, ...], max_side: int = SHARPNESS_SIDE) -> int:
