@@ -18,7 +18,8 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
   ``step_reach``, a wheel's radius) beyond what the fitted plane predicts (a ramp's own rise is
   no step).
 - unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``.
-- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit; a drivable patch smaller than ``min_patch_area``,
+- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit; the observed cells on the rim of an unseen void
+  (``void_min_area``: a hole, a ditch's hidden floor) are obstacles; a drivable patch smaller than ``min_patch_area``,
   walled in by obstacles and unknown cells (a crate's or a boulder's top), costs as much as an
   unknown cell: no robot stands there.
 
@@ -62,6 +63,11 @@ PLANE_MIN_NZ = 0.02
 PLANE_MIN_SPREAD = 1e-6
 """Second-smallest eigenvalue (m²) of the window's scatter below which its points lie on a
 line, not a plane (a 1 mm spread): no slope is measured there."""
+FILL_WINDOW = 1.0
+"""Side (m) of the squares in which the share of seen cells gives the map's point spacing."""
+FILL_MAX = 0.5
+"""The largest gap half-width (m) the point spacing may close: wider is a ditch or a hole
+whatever the density."""
 SUPPORT_CELLS = 3
 """Side (cells) of the square in which a cell's obstacle returns need company."""
 
@@ -119,14 +125,19 @@ class TraverseParams:
     """Υ at or above this is an obstacle (polygons, planning)."""
     unknown_cost: float = 2.0
     """Υ of cells without points (negative obstacles); at least ``obstacle``."""
+    void_min_area: float = 0.5
+    """An unseen region at least this large (m²) inside the map (a hole, a ditch's shadowed
+    floor; not the unscanned land around the map) is a negative obstacle whose rim the wheels
+    keep off: the observed cells touching it are obstacles. 0: off."""
     min_patch_area: float = 0.5
     """Drivable patches smaller than this (m²), walled in by obstacles and unknown cells (a
     crate's top, a boulder's crown), cost ``unknown_cost``: no robot stands there (about a small
     robot's footprint). 0: off."""
-    fill_holes: int = 1
+    fill_holes: int | None = None
     """Unknown gaps up to 2 x this many cells wide between observed cells count as known
-    (a morphological closing): sparse scans leave single empty cells on open ground that are
-    no ditch. 0 keeps every empty cell a negative obstacle."""
+    (a morphological closing): sparse scans leave empty cells on open ground that are no
+    ditch. None: from the map's own point spacing (at least 1 cell; a sparse airborne map
+    leaves gaps of several). 0 keeps every empty cell a negative obstacle."""
     csf_resolution: float = 0.5
     """CSF cloth grid spacing (m) of the terrain that tells overhang."""
     csf_threshold: float = 0.15
@@ -145,7 +156,7 @@ class TraverseParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"traverse: {name} must be a positive number, got {v!r}")
-        for name in ("alpha_s", "alpha_step", "obstacle", "unknown_cost", "min_patch_area"):
+        for name in ("alpha_s", "alpha_step", "obstacle", "unknown_cost", "min_patch_area", "void_min_area"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"traverse: {name} must be a number >= 0, got {v!r}")
@@ -162,7 +173,7 @@ class TraverseParams:
                              f"({self.clearance})")
         if self.csf_rigidness not in (1, 2, 3):
             raise InputError(f"traverse: csf_rigidness must be 1, 2 or 3, got {self.csf_rigidness}")
-        if self.fill_holes < 0:
+        if self.fill_holes is not None and self.fill_holes < 0:
             raise InputError(f"traverse: fill_holes must be >= 0, got {self.fill_holes}")
 
     @property
@@ -369,6 +380,37 @@ def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
     return best
 
 
+def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
+    """The gap half-width (cells) that the map's point spacing leaves on open ground: from the
+    median share f of seen cells in the FILL_WINDOW squares that hold any, a uniform scatter of
+    ρ = -ln(1 - f) / res² points per m², so gaps of about 1 / sqrt(ρ)."""
+    k = max(1, round(FILL_WINDOW / res))
+    ny, nx = seen.shape
+    pad = np.pad(seen, ((0, -ny % k), (0, -nx % k)))
+    share = pad.reshape(pad.shape[0] // k, k, pad.shape[1] // k, k).mean(axis=(1, 3))
+    share = share[share > 0]
+    if share.size == 0:
+        return 1
+    f = min(float(np.median(share)), 1.0 - 1e-6)
+    spacing = 1.0 / math.sqrt(-math.log(1.0 - f) / res**2)
+    return int(min(max(1, math.ceil(spacing / (2 * res))), math.ceil(FILL_MAX / res)))
+
+
+def _void_rims(known: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
+    """(ny, nx) known cells touching (8-connected) an unknown region of at least ``min_cells``
+    cells that does not reach the grid's border (the land around the map is no void)."""
+    from scipy.ndimage import binary_dilation, label
+
+    eight = np.ones((3, 3), dtype=bool)
+    lab, n = label(~known, structure=eight)
+    if n == 0 or min_cells <= 0:
+        return np.zeros_like(known)
+    big = np.bincount(lab.ravel(), minlength=n + 1) >= min_cells
+    big[0] = False
+    big[np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]])] = False
+    return np.asarray(binary_dilation(big[lab], structure=eight) & known)
+
+
 def _small_patches(free: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
     """(ny, nx) cells of the 8-connected patches of ``free`` with fewer than ``min_cells`` cells."""
     from scipy.ndimage import label
@@ -414,13 +456,17 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     step = _step(surf.z, gx, gy, p.resolution, p.step_reach)
 
     known = (cp.count > 0).reshape(fr.shape)
-    if p.fill_holes > 0:
+    fill = _fill_cells(known, p.resolution) if p.fill_holes is None else p.fill_holes
+    stats["fill_holes"] = fill
+    if fill > 0:
         from scipy.ndimage import binary_closing
 
-        k = 2 * p.fill_holes + 1
+        k = 2 * fill + 1
         known = known | binary_closing(known, structure=np.ones((k, k), bool), border_value=0)
     cost = theta + p.alpha_s * slope / p.s_crit + p.alpha_step * step / p.step_crit
     cost = np.where(known, cost, p.unknown_cost)
+    rims = _void_rims(known, p.void_min_area / p.resolution**2)
+    cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
     islands = _small_patches(known & (cost < p.obstacle), p.min_patch_area / p.resolution**2)
     cost = np.where(islands, np.maximum(cost, p.unknown_cost), cost)
     t4 = time.perf_counter()
@@ -428,7 +474,7 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     stats.update(grid=[ny, nx], known_fraction=float(known.mean()),
                  obstacle_fraction=float((cost >= p.obstacle).mean()),
                  speckle_points=int(surf.speckle.sum()), raised_cells=int(surf.raised.sum()),
-                 solid_cells=int(surf.solid.sum()), island_cells=int(islands.sum()),
+                 solid_cells=int(surf.solid.sum()), island_cells=int(islands.sum()), void_rim_cells=int(rims.sum()),
                  csf_s=t1 - t0, surface_s=t2 - t1, slope_s=t3 - t2,
                  risk_s=t4 - t1, total_s=t4 - t0)
     grid = TraverseGrid(

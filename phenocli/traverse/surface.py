@@ -119,7 +119,8 @@ def low_speckle(cp: CellPoints, gap: float) -> B:
     z1 = _kth_lowest(cp, 0).reshape(ny, nx)
     z2 = _kth_lowest(cp, 1).reshape(ny, nx)
     _, n2 = _two_lowest_3x3(z1, z2)
-    lone = (np.isfinite(z1) & (z1 < n2 - gap)).ravel()
+    # a return with no other within the 3 x 3 cells (a sparse map) is no evidence of a ground above it
+    lone = (np.isfinite(z1) & np.isfinite(n2) & (z1 < n2 - gap)).ravel()
     out = np.zeros(len(cp.z), dtype=bool)
     out[cp.start[lone]] = True
     return out
