@@ -13,7 +13,7 @@ from typing import Any
 from phenocli.errors import InputError, SchemaError
 from phenocli.io.atomic import atomic_path
 
-__all__ = ["CHECKPOINT_SCHEMA", "read_checkpoint", "write_checkpoint"]
+__all__ = ["CHECKPOINT_SCHEMA", "read_checkpoint", "read_nerf_config", "write_checkpoint"]
 
 KIND = "nerf-checkpoint"
 VERSIONS = (1,)
@@ -52,3 +52,14 @@ def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, An
     if version not in VERSIONS:
         raise SchemaError(f"unknown schema version {tag!r} (this phenocli reads {CHECKPOINT_SCHEMA})", p)
     return data
+
+
+def read_nerf_config(folder: str | Path) -> dict[str, Any]:
+    """The ``config.json`` beside a NeRF's checkpoint (``phenocli.nerf-config/1``: the resolved
+    settings, the box and the ``transforms`` it was trained on)."""
+    from phenocli.io.artefact import check_schema, load_json
+
+    p = Path(folder) / "config.json"
+    data = load_json(p)
+    check_schema(data, "nerf-config", (1,), p)
+    return dict(data)

@@ -4,7 +4,6 @@ clean-up and the texture's view directions)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -38,17 +37,15 @@ class NerfRadianceField:
 
 def cameras(folder: str | Path) -> list[Camera]:
     """Poses and intrinsics of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
+    from phenocli.io.checkpoint import read_nerf_config
     from phenocli.io.transforms import read_transforms
 
-    cfg = Path(folder) / "config.json"
-    if not cfg.is_file():
-        return []
     try:
-        tpath = json.loads(cfg.read_text()).get("transforms")
+        tpath = read_nerf_config(folder).get("transforms")
         if not tpath:
             return []
         t = read_transforms(tpath, require_images=False)
-    except (InputError, json.JSONDecodeError, OSError):
+    except (InputError, OSError):
         return []
     out = []
     for f in t.frames:
