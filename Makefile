@@ -14,13 +14,13 @@ SAMPLE := sample_data
 SCENES := orchard greenhouse
 STAMP  := $(VENV)/.installed
 
-.PHONY: help setup sample-data demo test lint bench clean
+.PHONY: help setup sample-data demo test lint bench clean season season-cluster
 .SECONDARY:  # keep the chain's intermediate files
 
 help: ## Show the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  %-12s %s\n", $$1, $$2}'
 
-setup: $(STAMP) ## Create .venv and install phenocli with its test extras
+setup: $(STAMP) ## Create .venv and install phenocli with its test and workflow extras
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so'; then \
@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch 2.13.0 first: on machines that keep its CPU wheel on disk this avoids a multi-GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,workflow]'
 	touch $@
 
 sample-data: setup ## Regenerate sample_data/ (deterministic) with the recipes' settings
@@ -96,6 +96,21 @@ $(WORK)/%/meshes.done: $(WORK)/%/poses.done
 $(WORK)/%/scene/scene.json: $(WORK)/%/meshes.done
 	$(PHENO) scene --map $(WORK)/$*/map.ply --instances $(WORK)/$*/instances.json \
 	  --meshes $(WORK)/$*/mesh --nerfs $(WORK)/$*/nerf -o $(WORK)/$*/scene -q
+
+# A season of visits as a Snakemake workflow (workflow/Snakefile): the sample's two synthetic visits
+# are made first (workflow/tools/make_visits.py), then the chain runs on them per visit and per plant,
+# each visit is matched to the farm registry and the trait series is drawn. SEASON_CORES=1 for one core.
+SEASON ?= recipes/season-sample.yaml
+SEASON_CORES ?= all
+SNAKEMAKE = PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake -s workflow/Snakefile --configfile $(SEASON)
+
+season: setup ## Run the Snakemake workflow on the two-visit sample season into work/season/
+	$(BIN)/python workflow/tools/make_visits.py $(SEASON)
+	$(SNAKEMAKE) --profile workflow/profiles/local --cores $(SEASON_CORES)
+
+season-cluster: setup ## The same through Snakemake's generic cluster executor (local submit script) into work/season-cluster/
+	$(BIN)/python workflow/tools/make_visits.py $(SEASON)
+	$(SNAKEMAKE) --profile workflow/profiles/cluster-generic --config work=work/season-cluster
 
 test: setup ## Run the tests
 	$(BIN)/pytest -q

@@ -2,7 +2,8 @@
 growth curves (one panel per trait, a line per plant).
 
 A visit folder holds ``matched.json`` (``pheno match``) and, for the plants that got one,
-``mesh/plant_<id>/traits.json`` (``pheno mesh``), ``<id>`` the visit's instance id.
+``mesh/plant_<id>/traits.json`` (``pheno mesh``), ``<id>`` the visit's instance id (``0007``, as
+extract-frames names the plants' folders, or ``7``).
 """
 
 from __future__ import annotations
@@ -72,8 +73,11 @@ def collect_season(visit_dirs: list[Path], params: SeasonParams) -> list[dict[st
     rows: list[dict[str, Any]] = []
     for d, m in visits:
         for mi in sorted(m.instances, key=lambda x: x.farm_id):
-            tj = d / params.meshes / f"plant_{mi.instance.id}" / "traits.json"
-            t = _traits(tj) if tj.exists() else {}
+            # extract-frames names plant folders plant_0007; plant_7 is taken too
+            cands = [d / params.meshes / f"plant_{mi.instance.id:04d}" / "traits.json",
+                     d / params.meshes / f"plant_{mi.instance.id}" / "traits.json"]
+            tj = next((c for c in cands if c.exists()), None)
+            t = _traits(tj) if tj is not None else {}
             rows.append({"visit": m.visit, "date": m.date or "", "farm_id": mi.farm_id, "instance": mi.instance.id,
                          "status": mi.status, **{k: _num(t.get(k)) for k, _ in TRAITS},
                          "height_detect_m": float(mi.instance.height)})
