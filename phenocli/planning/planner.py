@@ -34,6 +34,14 @@ __all__ = ["PlanParams", "Route", "check_inputs", "plan_baseline", "plan_route"]
 
 F64 = npt.NDArray[np.float64]
 log = get_logger("plan")
+START_CANDIDATES = 4
+"""A start pose is joined by A* to the nearest of this many free access nodes that it reaches."""
+CLEARANCE_REACH = 1.0
+"""Clearance (m) is measured exactly from the grid cells up to this far, beyond from the polygons."""
+RUN_MIN = 0.2
+"""A pass reaches on to its access node only when that lies this far (m) beyond its last corner."""
+RRT_FALLBACK_PAD = 1.0
+"""Margin (m) of the A* box where RRT's sampling budget runs out between two viewpoints."""
 
 
 @dataclass
@@ -161,7 +169,7 @@ def _start_node(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid,
                          f"{pg.robot.radius:.2f} m to one (clearance {max(d, 0):.2f} m)")
     cand = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
     cand.sort(key=lambda j: float(np.linalg.norm(fg.xy[j] - p)))
-    for j in cand[:4]:
+    for j in cand[:START_CANDIDATES]:
         lead = pg.astar(p, fg.xy[j])
         if lead is not None:
             return j, lead
@@ -173,7 +181,7 @@ def _lateral(gm: GraphMap) -> F64:
     return np.array([-math.sin(th), math.cos(th)])
 
 
-def _clearance(pg: PlanningGrid, grid: TraverseGrid, P: F64, reach: float = 1.0) -> F64:
+def _clearance(pg: PlanningGrid, grid: TraverseGrid, P: F64, reach: float = CLEARANCE_REACH) -> F64:
     """(n,) clearance of the points to the obstacle polygons: exact from the grid cells (the
     polygons are their union) up to ``reach``; the polygons only when every point is farther."""
     c = pg.clearance(P, reach=reach)
@@ -258,9 +266,9 @@ def _passes(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, path: list[int], 
             xy = fg.xy[ks]
             tk = xy @ d
             # the run-in and run-out: to the access nodes' position along the row, on the pass's line
-            ext_in = i > 0 and fg.kind[path[i - 1]] == "access" and float(fg.xy[path[i - 1]] @ d) < tk[0] - 0.2
+            ext_in = i > 0 and fg.kind[path[i - 1]] == "access" and float(fg.xy[path[i - 1]] @ d) < tk[0] - RUN_MIN
             ext_out = (j + 1 < len(path) and fg.kind[path[j + 1]] == "access"
-                       and float(fg.xy[path[j + 1]] @ d) > tk[-1] + 0.2)
+                       and float(fg.xy[path[j + 1]] @ d) > tk[-1] + RUN_MIN)
             pts = [xy]
             if ext_in:
                 t_in = max(float(fg.xy[path[i - 1]] @ d), float(tk[0]) - run)
@@ -533,7 +541,7 @@ def _sampling_piece(pg: PlanningGrid, ps: _Passes, qi: int, ka: tuple[int, str, 
     for q0, q1 in itertools.pairwise(vp):
         seg = local.rrt_connect(pg, q0, q1, rng)
         if seg is None:  # RRT's sampling budget ran out in a tight spot: A* is complete
-            seg = pg.astar(q0, q1, pad=1.0)
+            seg = pg.astar(q0, q1, pad=RRT_FALLBACK_PAD)
         if seg is None:
             raise RunError(f"RRT found no path between viewpoints of instance {target}")
         parts.append(seg[1:])
