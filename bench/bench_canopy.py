@@ -45,14 +45,16 @@ def _las(path: Path) -> tuple[np.ndarray, Any]:
 
 def _ours(xyz: np.ndarray, mode: str = "auto", png: Path | None = None,
           title: str = "") -> tuple[np.ndarray, str, float]:
-    """(k, 3) x, y, height of the trees found, the mode used, seconds."""
+    """(k, 4) x, y, height, at the footprint's edge (0/1) of the trees found, the mode used,
+    seconds."""
     from phenocli.perception.detect import DetectParams, detect
 
     t = time.perf_counter()
     det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
     sec = time.perf_counter() - t
     inst = det.instances.instances
-    out = np.array([[i.center[0], i.center[1], i.height] for i in inst]).reshape(-1, 3)
+    out = np.array([[i.center[0], i.center[1], i.height, float(i.extra.get("at_edge", False))]
+                    for i in inst]).reshape(-1, 4)
     if png is not None:
         from phenocli.io.pointcloud import Cloud
         from phenocli.perception.preview import render_detection
@@ -111,6 +113,12 @@ def main() -> None:
         for a, b in itertools.combinations(found, 2):
             g = agreement(found[a], found[b], RADIUS_SENSORS)
             row(rows, f"spanner {a}-{b}", f"ours ({mode})", f"{g['n_a']}/{g['n_b']}",
+                f"count {100 * g['count_difference']:.0f} %, matched {100 * g['matched_share']:.0f} %", "")
+            # the trees whose tops are not at the clip's edge in either (a crown the clip cuts
+            # has its top where the data stops, which differs between the sensors)
+            fa, fb = found[a][found[a][:, 3] == 0], found[b][found[b][:, 3] == 0]
+            g = agreement(fa, fb, RADIUS_SENSORS)
+            row(rows, f"spanner {a}-{b}", f"ours ({mode}), inner", f"{g['n_a']}/{g['n_b']}",
                 f"count {100 * g['count_difference']:.0f} %, matched {100 * g['matched_share']:.0f} %", "")
 
     for name, path in (("pine_plot", pc / "treels" / "pine_plot.laz"),

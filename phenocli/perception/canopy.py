@@ -15,7 +15,8 @@ stems are not seen (airborne and drone LiDAR, a ground scan that misses the stem
    (lidR, forestry plot lists) put a tree; a crown's centroid moves whenever a neighbour cuts
    into the crown or the map's edge crops it. The box is the crown's extent (along the plant
    layout's direction), the height the CHM's top, the ground z the terrain under the top, the
-   score how fully the crown fills its window.
+   score how fully the crown fills its window; ``at_edge`` marks a top at the edge of the
+   cloud's footprint (a crown the map's edge may cut, its true apex outside).
 
 ``stem_visibility`` is ``auto``'s test: the share of the tree tops that stand over a column of
 returns running up from near the ground under the crown (a trunk): ground scans see nearly all
@@ -46,6 +47,8 @@ CLOSING_RETURNS = 5.0
 (at least 3 x 3 cells): a sparse scan's missing returns close, a gap between crowns wider
 than the window stays. At 0.5 m cells: 3 x 3 down to 5 returns per m², 5 x 5 at 1.6 (lidR's
 Megaplot)."""
+EDGE_DISTANCE = 1.0
+"""A tree top within this (m) of the cloud footprint's edge is flagged ``at_edge``."""
 DENSITY_CELL = 2.0
 """Cell (m) over which the return density is counted (the cloud's footprint, not its box)."""
 MAX_WINDOW = 12.0
@@ -143,6 +146,18 @@ def tree_tops(chm: CHM, p: DetectParams) -> Tops:
     return Tops(pix, height, np.minimum(a + b * height, MAX_WINDOW))
 
 
+def at_edge(chm: CHM, tops: Tops) -> npt.NDArray[np.bool_]:
+    """(k,) tops within ``EDGE_DISTANCE`` of where the cloud's footprint ends: maybe crowns cut
+    by the map's edge, their apex outside (the top found is where the data stops rising)."""
+    from scipy import ndimage as ndi
+
+    seen = np.isfinite(chm.raw)
+    foot = ndi.binary_fill_holes(ndi.binary_closing(seen, structure=np.ones((5, 5), bool)) | seen)
+    dist = ndi.distance_transform_edt(foot) * chm.grid.res
+    iy, ix = np.rint(tops.pix).astype(np.int64).T
+    return np.asarray(dist[iy, ix] <= EDGE_DISTANCE)
+
+
 def crowns(chm: CHM, tops: Tops, p: DetectParams) -> I32:
     """(ny, nx) crown of each cell, 1..k in the order of ``tops`` (0: none; module step 3)."""
     from skimage.segmentation import watershed
@@ -197,6 +212,7 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     bu, bv = 0.5 * (umin + umax), 0.5 * (vmin + vmax)
     box_c = np.column_stack([bu * cu - bv * su, bu * su + bv * cu])
     gz = scene.terrain.height(top_xy)
+    edge = at_edge(chm, tops)
     score = np.clip(area / (0.25 * math.pi * tops.window ** 2), 0.0, 1.0)
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     out: list[Instance] = []
@@ -208,7 +224,8 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
             yaw=yaw_n, height=float(tops.height[i]), score=round(float(score[i]), 4),
             extra={"box_center": [float(box_c[i, 0] + origin[0]), float(box_c[i, 1] + origin[1])],
                    "stem_visible": False, "points": int(points[i]),
-                   "crown_area": round(float(area[i]), 3)}))
+                   "crown_area": round(float(area[i]), 3), "at_edge": bool(edge[i])}))
+    stats["tops_at_edge"] = int(edge.sum())
     timed(stats, "crown instances", t)
     return MethodResult(out, grid, lab, {"chm_resolution": p.chm_resolution,
                                          "window": list(p.window)}, chm.z)
