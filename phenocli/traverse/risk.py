@@ -68,6 +68,8 @@ FILL_WINDOW = 1.0
 FILL_MAX = 0.5
 """The largest gap half-width (m) the point spacing may close: wider is a ditch or a hole
 whatever the density."""
+ROUND_OFF = 1e-9
+"""Slack (cells) for float round-off when counting the cells within a distance."""
 SUPPORT_CELLS = 3
 """Side (cells) of the square in which a cell's obstacle returns need company."""
 
@@ -253,7 +255,7 @@ def _collision(cp: CellPoints, surf: Surface, terrain_z: F64, p: TraverseParams,
         last = np.r_[co[1:] != co[:-1], True]
         hmax[co[last]] = ho[last]
     theta = np.clip(hmax.reshape(ny, nx) / p.clearance, 0.0, 1.0)
-    theta[company < p.obstacle_min_points - 0.5] = 0.0
+    theta[np.rint(company) < p.obstacle_min_points] = 0.0
     veg = np.zeros(cp.n_cells)
     cc, hc = cp.cell[cover], h[cover]
     if len(cc):
@@ -285,15 +287,30 @@ def _window_moments(M: F64, z: F64, r: int, gate: float, bend: float, gx: F64, g
     return S
 
 
-def _fit_planes(S: F64, min_points: int) -> tuple[F64, F64, F64]:
-    """Slope (radians) and gradient dz/dx, dz/dy of the SVD plane of each cell's summed moments
-    S (10, ny, nx); 0 where fewer than ``min_points`` or the points lie on a line."""
+class _Planes(NamedTuple):
+    """The fitted plane of every cell, (ny, nx) each; slope and gradient 0, height NaN where
+    no plane was fitted."""
+
+    slope: F64
+    """radians"""
+    gx: F64
+    gy: F64
+    z: F64
+    """the plane's height at the cell's centre: its surface with the noise of one cell averaged
+    over the window"""
+
+
+def _fit_planes(S: F64, min_points: int, res: float) -> _Planes:
+    """The SVD plane of each cell's summed moments S (10, ny, nx), in the local frame whose
+    cell [iy, ix] is centred at ((ix + 0.5) res, (iy + 0.5) res); none where fewer than
+    ``min_points`` or the points lie on a line."""
     shape = S.shape[1:]
     S = S.reshape(10, -1).T
     n_cells = len(S)
     ok = S[:, 0] >= min_points
     slope = np.zeros(n_cells)
     grad = np.zeros((n_cells, 2))
+    zc = np.full(n_cells, np.nan)
     if ok.any():
         Sk = S[ok]
         m = Sk[:, 1:4] / Sk[:, :1]
@@ -314,7 +331,10 @@ def _fit_planes(S: F64, min_points: int) -> tuple[F64, F64, F64]:
         slope[idx[good]] = np.arccos(np.clip(np.abs(nz[good]), 0.0, 1.0))
         tilt = good & (np.abs(nz) > PLANE_MIN_NZ)
         grad[idx[tilt]] = -normal[tilt, :2] / nz[tilt, None]
-    return slope.reshape(shape), grad[:, 0].reshape(shape), grad[:, 1].reshape(shape)
+        iy, ix = np.divmod(idx[tilt], shape[1])
+        centre = np.column_stack([(ix + 0.5) * res, (iy + 0.5) * res])
+        zc[idx[tilt]] = m[tilt, 2] + ((centre - m[tilt, :2]) * grad[idx[tilt]]).sum(axis=1)
+    return _Planes(slope.reshape(shape), grad[:, 0].reshape(shape), grad[:, 1].reshape(shape), zc.reshape(shape))
 
 
 def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64]:
@@ -333,8 +353,8 @@ def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64]:
     return gx, gy
 
 
-def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[F64, F64, F64]:
-    """Slope (radians) and the fitted plane's gradient dz/dx, dz/dy, each (ny, nx).
+def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> _Planes:
+    """The fitted plane of each cell: slope (radians), gradient dz/dx, dz/dy, height.
 
     xy : (n, 2) the points' plan coordinates in sorted order (local frame)
 
@@ -358,21 +378,22 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[F
     r = _odd_cells(p.slope_cube, p.resolution) // 2
     S = _window_moments(M, surf.z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y,
                         p.resolution)
-    return _fit_planes(S, p.slope_min_points)
+    return _fit_planes(S, p.slope_min_points, p.resolution)
 
 
 def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
     """(ny, nx) largest gap between a cell's surface and that of the cells within ``reach``
     (at least its 8 neighbours) beyond the rise of the cell's fitted plane; NaN-aware (0 where
     no such cell has a surface)."""
-    r = max(1, math.floor(reach / res + 1e-9))
+    reach_cells = reach / res + ROUND_OFF
+    r = max(1, math.floor(reach_cells))
     zp = np.pad(z, r, constant_values=np.nan)
     ny, nx = z.shape
     best = np.zeros_like(z)
     with np.errstate(invalid="ignore"):
         for dy in range(-r, r + 1):
             for dx in range(-r, r + 1):
-                if (dy, dx) == (0, 0) or (max(abs(dy), abs(dx)) > 1 and math.hypot(dy, dx) > reach / res + 1e-9):
+                if (dy, dx) == (0, 0) or (max(abs(dy), abs(dx)) > 1 and math.hypot(dy, dx) > reach_cells):
                     continue
                 nb = zp[r + dy:r + dy + ny, r + dx:r + dx + nx]
                 d = np.abs(nb - z - (gx * dx + gy * dy) * res)
@@ -391,7 +412,9 @@ def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
     share = share[share > 0]
     if share.size == 0:
         return 1
-    f = min(float(np.median(share)), 1.0 - 1e-6)
+    f = float(np.median(share))
+    if f >= 1.0:
+        return 1
     spacing = 1.0 / math.sqrt(-math.log(1.0 - f) / res**2)
     return int(min(max(1, math.ceil(spacing / (2 * res))), math.ceil(FILL_MAX / res)))
 
@@ -451,9 +474,13 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
                          solid_min_points=p.solid_min_points)
     t2 = time.perf_counter()
     theta, veg = _collision(cp, surf, terrain_z, p, stats)
-    slope, gx, gy = _slope(cp, fr.xyz[cp.order, :2], surf, p)
+    planes = _slope(cp, fr.xyz[cp.order, :2], surf, p)
+    slope = planes.slope
     t3 = time.perf_counter()
-    step = _step(surf.z, gx, gy, p.resolution, p.step_reach)
+    # the step between the cells' planes where fitted (one cell's noise averaged away), their
+    # own surfaces elsewhere
+    z_step = np.where(np.isfinite(planes.z) & np.isfinite(surf.z), planes.z, surf.z)
+    step = _step(z_step, planes.gx, planes.gy, p.resolution, p.step_reach)
 
     known = (cp.count > 0).reshape(fr.shape)
     fill = _fill_cells(known, p.resolution) if p.fill_holes is None else p.fill_holes
