@@ -114,12 +114,6 @@ def main() -> None:
             g = agreement(found[a], found[b], RADIUS_SENSORS)
             row(rows, f"spanner {a}-{b}", f"ours ({mode})", f"{g['n_a']}/{g['n_b']}",
                 f"count {100 * g['count_difference']:.0f} %, matched {100 * g['matched_share']:.0f} %", "")
-            # the trees whose tops are not at the clip's edge in either (a crown the clip cuts
-            # has its top where the data stops, which differs between the sensors)
-            fa, fb = found[a][found[a][:, 3] == 0], found[b][found[b][:, 3] == 0]
-            g = agreement(fa, fb, RADIUS_SENSORS)
-            row(rows, f"spanner {a}-{b}", f"ours ({mode}), inner", f"{g['n_a']}/{g['n_b']}",
-                f"count {100 * g['count_difference']:.0f} %, matched {100 * g['matched_share']:.0f} %", "")
 
     for name, path in (("pine_plot", pc / "treels" / "pine_plot.laz"),
                        ("Megaplot", pc / "lidr" / "Megaplot.laz")):

@@ -51,3 +51,21 @@ def test_cli(orchard: Path, tmp_path: Path) -> None:
     assert m["mean_position_error"] == 0.0
     proc = run_pheno("eval", "detect", tmp_path / "nope.json", "--truth", orchard / "truth", "-o", out)
     assert proc.returncode == 2 and proc.stderr.startswith("error: ")
+
+
+def test_segment_tops_f1_and_agreement() -> None:
+    """Tree tops of a segmented cloud (the highest point per segment id), F1 against them and
+    the agreement of two sets of positions."""
+    from phenocli.evaluation.detect import agreement, segment_tops, tops_f1
+
+    xyz = np.array([[0.0, 0.0, 5.0], [0.2, 0.0, 9.0], [5.0, 5.0, 3.0], [5.1, 5.0, 12.0], [9.0, 9.0, 1.0]])
+    seg = np.array([2, 2, 7, 7, 9])
+    tops, ids = segment_tops(xyz, seg)
+    assert ids.tolist() == [2, 7, 9] and tops[:, 2].tolist() == [9.0, 12.0, 1.0]
+    det = np.array([[0.5, 0.0], [5.0, 6.5], [20.0, 20.0]])
+    m = tops_f1(det, tops, 2.0)
+    assert m["matched"] == 2 and abs(m["recall"] - 2 / 3) < 1e-9 and abs(m["precision"] - 2 / 3) < 1e-9
+    g = agreement(det, tops, 1.0)
+    assert g["matched"] == 1 and g["count_difference"] == 0.0 and abs(g["matched_share"] - 1 / 3) < 1e-9
+    g = agreement(det[:2], tops, 2.0)
+    assert abs(g["count_difference"] - 1 / 3) < 1e-9 and abs(g["matched_share"] - 2 / 3) < 1e-9

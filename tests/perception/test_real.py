@@ -123,10 +123,12 @@ def _las(path: Path) -> tuple[np.ndarray, object]:
 
 
 def _trees(xyz: np.ndarray, mode: str = "auto", min_height: float = 10.0) -> tuple[np.ndarray, str]:
-    """(k, 3) x, y, height of the trees of ``min_height`` or more, and the mode used."""
+    """(k, 3) x, y, height of the trees of ``min_height`` or more, and the mode used (the
+    ground is CSF's on all these clouds)."""
     from phenocli.perception.detect import DetectParams
 
     det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
+    assert det.instances.meta["ground"] == "csf"
     t = np.array([[*i.center[:2], i.height] for i in det.instances.instances]).reshape(-1, 3)
     return t[t[:, 2] >= min_height], str(det.stats["mode"])
 
