@@ -78,6 +78,7 @@ class PlanningGrid:
             self.dist[self.obstacle] = -(inner[self.obstacle] - self.res / 2)
         # a little beyond the radius: the distance field is cell-centred, the polygons exact
         self.free = self.dist >= robot.radius + self.res / 4
+        self._components: npt.NDArray[np.int32] | None = None
         self.cost = np.where(self.free, grid.cost, np.inf).astype(np.float64)
         self.risk_weight = risk_weight
         gy, gx = np.gradient(self.dist, self.res)
@@ -208,6 +209,9 @@ class PlanningGrid:
             return None
         if not (self.free[ay, ax] and self.free[by, bx]):
             return None
+        comp = self.components
+        if comp[ay, ax] != comp[by, bx]:  # no path at all: spare the search of the whole grid
+            return None
         for p in (pad, None):
             if p is None:
                 box = (0, ny, 0, nx)
@@ -224,6 +228,15 @@ class PlanningGrid:
             if box == (0, ny, 0, nx):
                 break
         return None
+
+    @property
+    def components(self) -> npt.NDArray[np.int32]:
+        """(ny, nx) label of each cell's 8-connected region of free space (0: not free)."""
+        if self._components is None:
+            from scipy.ndimage import label
+
+            self._components = np.asarray(label(self.free, structure=np.ones((3, 3), bool))[0], dtype=np.int32)
+        return self._components
 
     def _astar_cells(self, s: tuple[int, int], g: tuple[int, int], box: tuple[int, int, int, int],
                      max_expansions: int) -> npt.NDArray[np.intp] | None:
