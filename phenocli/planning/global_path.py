@@ -193,86 +193,109 @@ def find_parent(gm: GraphMap, target: int) -> int:
     raise InputError(f"instance {target} is in no row of the graph")
 
 
-def plan_global(gm: GraphMap, fg: FeasibleGraph, targets: list[int], start: int) -> GlobalPlan:
-    """Algorithm 1: the global path Γ (node indices) from node ``start`` through ``targets``."""
+@dataclass
+class _Coverage:
+    """The corners of each target and those Γ has visited so far (Algorithm 2's bookkeeping)."""
+
+    fg: FeasibleGraph
+    corners_of: dict[int, set[tuple[int, str, int]]] = field(default_factory=dict)
+    nodes_of: dict[int, list[int]] = field(default_factory=dict)
+    visited: set[tuple[int, str, int]] = field(default_factory=set)
+    skipped: dict[int, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for k, key in enumerate(self.fg.corner_key):
+            if key is not None:
+                self.corners_of.setdefault(key[0], set()).add(key)
+                self.nodes_of.setdefault(key[0], []).append(k)
+
+    def open_nodes(self, t: int) -> list[int]:
+        """The feasible nodes of target t whose corner Γ has not visited."""
+        return [k for k in self.nodes_of.get(t, []) if self.fg.corner_key[k] not in self.visited
+                and self.fg.feasible_node[k]]
+
+    def fully_covered(self, t: int) -> bool:  # IfFullyCover
+        return self.corners_of.get(t, set()) <= self.visited
+
+    def visit(self, k: int) -> None:
+        key = self.fg.corner_key[k]
+        if key is not None:
+            self.visited.add(key)
+
+    def skip(self, t: int) -> None:
+        corners = self.corners_of.get(t, set())
+        missing = sorted(f"{s}.{c}" for (_, s, c) in corners - self.visited)
+        self.skipped[t] = ("no feasible connection reaches its corner(s) " + ", ".join(missing)
+                           + (" (covered in part)" if corners & self.visited else ""))
+
+
+def _shortest_from(fg: FeasibleGraph, cur: int) -> tuple[F64, npt.NDArray[np.int32]]:
     from scipy.sparse.csgraph import dijkstra
 
-    corners_of: dict[int, set[tuple[int, str, int]]] = {}
-    nodes_of: dict[int, list[int]] = {}
-    for k, key in enumerate(fg.corner_key):
-        if key is not None:
-            corners_of.setdefault(key[0], set()).add(key)
-            nodes_of.setdefault(key[0], []).append(k)
-    visited: set[tuple[int, str, int]] = set()
-    skipped: dict[int, str] = {}
+    d, pred = dijkstra(fg.matrix, indices=cur, return_predecessors=True)
+    return np.asarray(d), np.asarray(pred)
+
+
+def _nearest_and_feasible(fg: FeasibleGraph, cov: _Coverage, cur: int, v: list[int]) -> list[int] | None:
+    """FindNearestAndFeasible: the shortest chain of nodes from ``cur`` to the nearest open,
+    reachable node of a target in ``v``; targets with none left are skipped (and leave ``v``)."""
+    d, pred = _shortest_from(fg, cur)
+    best: tuple[float, int] | None = None
+    for t in list(v):
+        reach = [k for k in cov.open_nodes(t) if np.isfinite(d[k])]
+        if not reach:
+            cov.skip(t)
+            v.remove(t)
+            continue
+        k = min(reach, key=lambda j: d[j])
+        if best is None or d[k] < best[0]:
+            best = (float(d[k]), k)
+    if best is None:
+        return None
+    chain = [best[1]]
+    while chain[-1] != cur:
+        chain.append(int(pred[chain[-1]]))
+    return chain[::-1]
+
+
+def _plan_connection(fg: FeasibleGraph, cov: _Coverage, path: list[int], v: list[int]) -> list[int]:
+    """Algorithm 2: nodes that extend Γ (``path``) until every target of subgroup ``v`` is
+    fully covered or skipped."""
+    new: list[int] = []
+    while v:
+        chain = _nearest_and_feasible(fg, cov, (path + new)[-1], v)
+        if chain is None:
+            break
+        for k in chain[1:]:
+            new.append(k)
+            cov.visit(k)
+        for t in list(v):  # a chain may pass and complete other targets too
+            if cov.fully_covered(t):
+                v.remove(t)
+    return new
+
+
+def plan_global(gm: GraphMap, fg: FeasibleGraph, targets: list[int], start: int) -> GlobalPlan:
+    """Algorithm 1: the global path Γ (node indices) from node ``start`` through ``targets``."""
+    cov = _Coverage(fg)
     V: dict[int, list[int]] = {}
     for t in targets:  # FindParent
         V.setdefault(find_parent(gm, t), []).append(t)
     path = [start]
     order: list[int] = []
-
-    def sp_from(cur: int) -> tuple[F64, npt.NDArray[np.int32]]:
-        d, pred = dijkstra(fg.matrix, indices=cur, return_predecessors=True)
-        return np.asarray(d), np.asarray(pred)
-
-    def open_nodes(t: int) -> list[int]:
-        return [k for k in nodes_of.get(t, []) if fg.corner_key[k] not in visited]
-
-    def if_fully_cover(t: int) -> bool:
-        return corners_of.get(t, set()) <= visited
-
-    def find_nearest_and_feasible(cur: int, v: list[int]) -> tuple[list[int] | None, int | None]:
-        d, pred = sp_from(cur)
-        best: tuple[float, int, int] | None = None
-        for t in list(v):
-            cand = [k for k in open_nodes(t) if fg.feasible_node[k]]
-            reach = [k for k in cand if np.isfinite(d[k])]
-            if not reach:
-                missing = sorted(f"{s}.{c}" for (_, s, c) in corners_of.get(t, set()) - visited)
-                skipped[t] = ("no feasible connection reaches its corner(s) " + ", ".join(missing)
-                              + (" (covered in part)" if corners_of.get(t, set()) & visited else ""))
-                v.remove(t)
-                continue
-            k = min(reach, key=lambda j: d[j])
-            if best is None or d[k] < best[0]:
-                best = (float(d[k]), k, t)
-        if best is None:
-            return None, None
-        chain = [best[1]]
-        while chain[-1] != cur:
-            chain.append(int(pred[chain[-1]]))
-        return chain[::-1], best[2]
-
-    def plan_connection(v: list[int]) -> list[int]:
-        new: list[int] = []
-        while v:
-            cur = (path + new)[-1]
-            chain, _t_i = find_nearest_and_feasible(cur, v)
-            if chain is None:
-                break
-            for k in chain[1:]:
-                new.append(k)
-                if fg.corner_key[k] is not None:
-                    visited.add(fg.corner_key[k])  # type: ignore[arg-type]
-            for t in list(v):  # a chain may pass and complete other targets too
-                if if_fully_cover(t):
-                    v.remove(t)
-        return new
-
     while V:
-        d, _ = sp_from(path[-1])
+        d, _ = _shortest_from(fg, path[-1])
         best_row, best_d = None, math.inf  # FindNearestSubgroup
         for r, v in V.items():
-            ks = [k for t in v for k in open_nodes(t) if fg.feasible_node[k]]
-            dr = min((d[k] for k in ks), default=math.inf)
+            dr = min((d[k] for t in v for k in cov.open_nodes(t)), default=math.inf)
             if best_row is None or dr < best_d:
                 best_row, best_d = r, dr
         assert best_row is not None
         order.append(best_row)
-        path.extend(plan_connection(V[best_row]))
+        path.extend(_plan_connection(fg, cov, path, V[best_row]))
         del V[best_row]
-    covered = [t for t in targets if if_fully_cover(t)]
+    covered = [t for t in targets if cov.fully_covered(t)]
     for t in targets:
-        if t not in covered and t not in skipped:
-            skipped[t] = "not fully covered"
-    return GlobalPlan(path, covered, skipped, order)
+        if t not in covered and t not in cov.skipped:
+            cov.skipped[t] = "not fully covered"
+    return GlobalPlan(path, covered, cov.skipped, order)
