@@ -340,12 +340,13 @@ GroundKind = Literal["csf", "normalised", "lowest"]
 # What CSF calls ground in a cloud cropped above the ground (canopies only) is the lowest layer
 # of the vegetation: its points scatter about a terrain model that is jagged at the model's own
 # cell and smooth only at coarser cells. Real ground, however steep or sparsely seen, has about
-# the same slope at both scales (measured on the real clouds of ../shared/data: 0.2 to 2.6
-# degrees apart; the sample orchard cropped above 0.5 or 1 m: 15 to 26 degrees apart).
+# the same slope at both scales (measured on the real clouds of ../shared/data: 0 to 2.6
+# degrees apart; the sample orchard cropped above 0.5 or 1 m: 7 to 24 degrees apart, 7 with
+# CSF's flat defaults, 13 and more with the slope post-processing detect uses).
 ROUGH_GROUND = 0.04
 """Median distance (m) of CSF's ground points from the terrain above which the ground may be
 no surface (sample farms: under 0.02 m; real forest floors 0.01-0.06 m; cropped clouds 0.08 m+)."""
-JAGGED_DEG = 8.0
+JAGGED_DEG = 5.0
 """Degrees by which the median slope at the terrain cell may exceed the median slope at
 ``COARSE_CELLS`` times that cell before the ground counts as jagged (no surface)."""
 COARSE_CELLS = 4
@@ -389,6 +390,18 @@ def _median_slope(terrain: Terrain) -> float:
     return float(np.median(s))
 
 
+def _coarsened(terrain: Terrain, k: int) -> Terrain:
+    """The terrain on cells ``k`` times larger: block means, known where any cell was seen."""
+    ny, nx = (terrain.z.shape[0] // k) * k, (terrain.z.shape[1] // k) * k
+    if ny == 0 or nx == 0:
+        return terrain
+    z = terrain.z[:ny, :nx].reshape(ny // k, k, nx // k, k).mean(axis=(1, 3))
+    known: npt.NDArray[np.bool_] | None = None
+    if terrain.known is not None:
+        known = np.asarray(terrain.known[:ny, :nx].reshape(ny // k, k, nx // k, k).any(axis=(1, 3)))
+    return Terrain(z, terrain.x0, terrain.y0, terrain.res * k, known)
+
+
 def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
                    stats: dict[str, Any]) -> str | None:
     """Why CSF's ground is not a ground surface (None when it is); fills ``stats``."""
@@ -405,8 +418,7 @@ def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
                 f"cloud's {GROUND_COVER_CELL:g} m cells")
     rough = float(np.median(np.abs(terrain.above(xyz[ground]))))
     fine = _median_slope(terrain)
-    g = xyz[ground]
-    coarse = _median_slope(terrain_from_ground(g, np.ones(len(g), dtype=bool), COARSE_CELLS * terrain.res))
+    coarse = _median_slope(_coarsened(terrain, COARSE_CELLS))
     stats["ground_roughness"] = round(rough, 4)
     stats["terrain_slope_deg"] = [round(fine, 2), round(coarse, 2)]
     if rough > ROUGH_GROUND and fine - coarse > JAGGED_DEG:
