@@ -15,6 +15,21 @@ plain wall time. Evaluation time is never counted.
     .venv/bin/python bench/bench_nerf.py --only curve --marks 2,5,10
     .venv/bin/python bench/bench_nerf.py --only occ --occ-minutes 3
     .venv/bin/python bench/bench_nerf.py --only speed --repeats 3
+
+The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pass) with
+``--scene KIND`` (built into ``work/bench/nerf/scenes/KIND`` on first use), and the peer:
+
+    .venv/bin/python bench/bench_nerf.py --peer nerfacto --scene ground --budget 2 --clock cpu
+    .venv/bin/python bench/bench_nerf.py --peer nerfacto --data work/orchard/plants/plant_0003/transforms.json
+
+``--peer nerfacto`` makes nerfstudio's venv on first use (``--peer-venv``, default
+``work/peers/nerfstudio``: ``python -m venv``, ``pip install torch==2.14.1 torchvision==0.29.1``,
+``pip install nerfstudio``; about 8 GB; never a dependency of phenocli), then trains both on the
+same transforms.json, split (every 8th view held out) and budget with the same pinned threads
+(``--threads``), and prints them side by side (PSNR and SSIM by phenocli's metrics on both
+methods' renders). See ``bench/peers/nerfacto/runner.py`` for what differs from ``ns-train
+nerfacto`` (the budget, CPU settings, the data manager, LPIPS stubbed since its weights cannot
+be downloaded offline).
 """
 
 from __future__ import annotations
@@ -178,6 +193,86 @@ def speed(data: Path, out: Path, kind: str, repeats: int, minutes: float) -> dic
     return {"throughput": th, "render": res}
 
 
+PEER_TORCH = ("torch==2.14.1", "torchvision==0.29.1")
+"""Installed first, so that nerfstudio's requirements do not pull another torch."""
+RUNNER = ROOT / "bench" / "peers" / "nerfacto" / "runner.py"
+
+
+def peer_venv(venv: Path) -> Path:
+    """nerfstudio's own venv (made on first use; ``.installed`` marks a finished install)."""
+    import subprocess
+
+    py = venv / "bin" / "python"
+    if not (venv / ".installed").is_file():
+        print(f"making the nerfstudio venv in {venv} (about 8 GB, several minutes)", file=sys.stderr)
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+        subprocess.run([str(py), "-m", "pip", "install", *PEER_TORCH], check=True)
+        subprocess.run([str(py), "-m", "pip", "install", "nerfstudio"], check=True)
+        (venv / ".installed").touch()
+    return py
+
+
+def scene_data(kind: str, out: Path) -> Path:
+    """The transforms.json of an issue-14 scene, built on first use."""
+    from phenocli.nerf.scenes import build_nerf_scene
+
+    path = out / "scenes" / kind / "transforms.json"
+    if not path.is_file():
+        build_nerf_scene(kind, path.parent)
+    return path
+
+
+def score_renders(data: Path, renders: Path, frames: list[str]) -> dict[str, float]:
+    """Mean PSNR / SSIM of ``renders/<stem>.png`` against the dataset's images (phenocli's metrics)."""
+    import numpy as np
+
+    from phenocli.nerf.data import load_views
+    from phenocli.nerf.metrics import psnr, ssim
+
+    truth = {Path(v.name).name: v.image[:, :, :3] for v in load_views(data)}
+    ps, ss = [], []
+    for name in frames:
+        import cv2
+
+        img = cv2.imread(str(renders / (Path(name).stem + ".png")))[:, :, ::-1].astype(np.float32) / 255
+        ps.append(psnr(img, truth[Path(name).name]))
+        ss.append(ssim(img, truth[Path(name).name]))
+    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss))}
+
+
+def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: Path) -> dict[str, Any]:
+    """phenocli and nerfacto on the same data, split, budget and threads, side by side."""
+    import subprocess
+
+    import torch
+
+    py = peer_venv(venv)
+    torch.set_num_threads(threads)
+    rows = run(data, out / "ours", [60 * minutes], kind, threads=threads)
+    tr = run.last_trainer  # type: ignore[attr-defined]
+    ours = {"method": "phenocli", "steps": rows[-1]["steps"], "psnr": rows[-1]["psnr"], "ssim": rows[-1]["ssim"],
+            "train_s": rows[-1]["cpu_s" if kind == "cpu" else "wall_s"], "eval_s": rows[-1]["eval_s"],
+            "threads": tr.threads, "n_test": len(tr.test_views)}
+    pout = out / "nerfacto"
+    budget = ["--cpu-seconds" if kind == "cpu" else "--wall-seconds", str(60 * minutes)]
+    cmd = [str(py), str(RUNNER), str(data), str(pout), *budget, "--threads", str(threads),
+           "--holdout", str(tr.settings.holdout)]
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    subprocess.run(cmd, check=True, env=env)
+    res = json.loads((pout / "result.json").read_text())
+    sc = score_renders(data, pout / "renders", res["eval_frames"])
+    theirs = {"method": "nerfacto", "steps": res["steps"], **sc,
+              "train_s": res["train_cpu_seconds" if kind == "cpu" else "train_seconds"],
+              "eval_s": res["eval_seconds"], "threads": res["threads"], "n_test": len(res["eval_frames"])}
+    label = data.parent.name
+    print(f"\n{label}: {minutes:g} min ({kind} clock), same split and threads")
+    print(f"{'method':<10}{'threads':>8}{'steps':>7}{'PSNR dB':>9}{'SSIM':>7}{'train s':>9}{'eval s':>8}{'views':>6}")
+    for r in (ours, theirs):
+        print(f"{r['method']:<10}{r['threads']:>8}{r['steps']:>7}{r['psnr']:>9.2f}{r['ssim']:>7.3f}"
+              f"{r['train_s']:>9.0f}{r['eval_s']:>8.0f}{r['n_test']:>6}")
+    return {"peer": [ours, theirs], "minutes": minutes}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=ROOT / "work" / "bench" / "nerf")
@@ -191,8 +286,22 @@ def main() -> None:
     ap.add_argument("--downscale", type=float, default=1.0, help="for the occlusion runs")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--data", type=Path, help="a transforms.json (default: the plant datasets)")
+    ap.add_argument("--scene", action="append", help="an issue-14 scene kind (ground, infinity, greenhouse, "
+                    "pass); repeat for several")
+    ap.add_argument("--peer", choices=["nerfacto"], help="run this peer beside phenocli (and nothing else)")
+    ap.add_argument("--peer-venv", type=Path, default=ROOT / "work" / "peers" / "nerfstudio")
+    ap.add_argument("--budget", type=float, default=2.0, help="--peer: minutes of training for each method")
+    ap.add_argument("--threads", type=int, default=1, help="--peer: torch threads for both methods")
     args = ap.parse_args()
-    datasets = [args.data] if args.data else plant_data(args.out)
+    datasets = [args.data] if args.data else []
+    datasets += [scene_data(k, args.out) for k in args.scene or []]
+    datasets = datasets or plant_data(args.out)
+    if args.peer:
+        res = {str(d): peer(d, args.out / "peer" / d.parent.name, args.budget, args.clock, args.threads,
+                            args.peer_venv) for d in datasets}
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"results_peer_{args.clock}.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+        return
     only = set(args.only or ["curve", "occ", "speed"])
     import torch
 

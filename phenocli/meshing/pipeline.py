@@ -23,6 +23,7 @@ from phenocli.meshing.extract import (
     visible_surface_threshold,
 )
 from phenocli.meshing.field import RadianceField
+from phenocli.meshing.ground import separate_plant
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
 
@@ -62,6 +63,12 @@ class MeshSettings:
     """``pheno mesh --instances``: the region is the plant's box grown by this fraction."""
     device: str = "auto"
     """cpu, cuda, cuda:N or auto: where the NeRF's density and colour are queried."""
+    separate_ground: bool = True
+    """Without --roi or --instances: tell the plant from the ground by the mesh itself (the ground
+    plane fitted to its lowest large surface goes; the part standing on it nearest to where the
+    cameras look stays: see :mod:`phenocli.meshing.ground`)."""
+    ground_clearance: float = 2.0
+    """separate_ground: the band above the fitted ground that goes with it, in grid cells."""
 
     def __post_init__(self) -> None:
         from phenocli.errors import InputError
@@ -80,6 +87,8 @@ class MeshSettings:
             raise InputError(f"texture_size must be at least 16 pixels, got {self.texture_size}")
         if self.margin < 0:
             raise InputError(f"margin must not be negative, got {self.margin}")
+        if not self.ground_clearance > 0:
+            raise InputError(f"ground_clearance must be positive (grid cells), got {self.ground_clearance}")
 
 
 @dataclass
@@ -107,6 +116,13 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
     timings.update(grid.timings)
     t0 = time.perf_counter()
     n0 = len(faces)
+    ground_z = s.ground_z
+    if s.separate_ground:
+        cell = float(np.max(hi - lo)) / (s.resolution - 1)
+        c2w = np.stack([c.c2w for c in cameras]) if cameras else None
+        v, faces, plane = separate_plant(v, faces, c2w, s.ground_clearance * cell)
+        if plane is not None and ground_z is None and len(v):
+            ground_z = plane.z_at(v[:, :2].mean(0))
     if s.footprint is not None:
         v, faces = clip_to_footprint(v, faces, np.asarray(s.footprint, float))
     v, faces = keep_large_components(v, faces, s.min_component,
@@ -130,7 +146,7 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
     from scipy.spatial import cKDTree
 
     vcol2 = vcol[cKDTree(v).query(v2)[1]]
-    traits: dict[str, Any] = plant_traits(v, faces, s.ground_z)
+    traits: dict[str, Any] = plant_traits(v, faces, ground_z)
     traits["sigma_threshold"] = level
     origin = np.array([v[:, 0].mean(), v[:, 1].mean(), traits["ground_z"]])
     art = MeshArtefact(v2, f2, uv, tex, (np.clip(vcol2, 0, 1) * 255 + 0.5).astype(np.uint8), traits, origin)
@@ -226,10 +242,11 @@ def mesh_nerf_folder(nerf: Any, out: Any, settings: MeshSettings | None = None, 
     if region is not None and roi is not None and map_path is not None and ground_z is None:
         g = _ground_from_map(map_path, region)
         region = (np.array([*region[0][:2], g + 0.01]), region[1])
-    if region is None:
+    if region is None and not settings.separate_ground:
         log.warning("no --instances/--plant or --roi: meshing the NeRF's whole box, which may hold ground")
     s = replace(settings, roi=None if region is None else (tuple(region[0]), tuple(region[1])), ground_z=g,
-                footprint=None if footprint is None else tuple(map(tuple, footprint)))
+                footprint=None if footprint is None else tuple(map(tuple, footprint)),
+                separate_ground=settings.separate_ground and region is None)
     res = extract_mesh(field, s, cameras(nerf))
     res.artefact.traits["plant"] = plant
     res.artefact.traits["nerf"] = str(nerf)

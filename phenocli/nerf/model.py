@@ -142,7 +142,8 @@ def model_from_checkpoint(ck: dict[str, Any], device: str | torch.device = "cpu"
     box = SceneBox(np.asarray(ck["box"]["min"], np.float64), float(ck["box"]["side"]))
     s = ck["settings"]
     opts = RenderOptions(n_steps=int(s["march_steps"]), early_stop=float(s["early_stop"]),
-                         space=str(s.get("space") or "box"), far_steps=int(s.get("far_steps") or 48))
+                         space=str(s.get("space") or "box"), far_steps=int(s.get("far_steps") or 48),
+                         far=float(s.get("far") or 32.0))
     model = NerfModel(FieldConfig.from_dict(ck["field_config"]), box, opts, int(s["grid_res"]), device)
     model.load_state_dict(ck["model"])
     return model

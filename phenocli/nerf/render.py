@@ -30,8 +30,8 @@ from torch import Tensor
 from phenocli.nerf.field import Background, NerfField
 from phenocli.nerf.occupancy import OccupancyGrid
 
-__all__ = ["SPACES", "RenderOptions", "RenderOut", "cell_scale", "contract", "intersect_unit_cube", "render_rays",
-           "to_field"]
+__all__ = ["SPACES", "RenderOptions", "RenderOut", "cell_scale", "contract", "distortion_loss", "intersect_unit_cube",
+           "render_rays", "to_field"]
 
 SPACES = ("box", "contract")
 
@@ -52,6 +52,8 @@ class RenderOptions:
     """contract: samples beyond the cube, evenly spaced in disparity."""
     far: float = 32.0
     """contract: the last of them lies this many times farther than where they start."""
+    distortion: bool = False
+    """Compute mip-NeRF 360's distortion loss (``RenderOut.dist``; training only)."""
 
     @property
     def dt(self) -> float:
@@ -74,6 +76,8 @@ class RenderOut:
     """Samples inside the box before the occupancy grid and early termination."""
     n_after_grid: int
     """Samples left after the occupancy grid."""
+    dist: Tensor | None = None
+    """() mip-NeRF 360's distortion loss, mean over rays (when ``RenderOptions.distortion``)."""
 
 
 def contract(x: Tensor) -> Tensor:
@@ -123,7 +127,7 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     R, dev = o.shape[0], o.device
     if jitter is None:
         jitter = torch.full((R,), 0.5, device=dev)
-    t, delta, valid = _sample_steps(o, d, opts, jitter)
+    t, delta, valid, s_mid, s_width = _sample_steps(o, d, opts, jitter)
     S = t.shape[1]
     ray, step = valid.nonzero(as_tuple=True)
     n_candidates = int(ray.numel())
@@ -162,11 +166,35 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
         occ = (sigma[first] * ds[first]).sum() / (opts.occ_k * R)
     else:
         occ = sigma.new_zeros(())
-    return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid)
+    dist = None
+    if opts.distortion and R and torch.is_grad_enabled():
+        dist = distortion_loss(R, S, ray, step, w, s_mid[ray, step], s_width[ray, step])
+    return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid, dist)
 
 
-def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions, jitter: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Sample distances ``t``, their step lengths and which are used, each ``(R, S)``."""
+def distortion_loss(R: int, S: int, ray: Tensor, step: Tensor, w: Tensor, m: Tensor, width: Tensor) -> Tensor:
+    """mip-NeRF 360's L_dist, mean over ``R`` rays: Σ_ij w_i w_j |m_i - m_j| + (1/3) Σ_i w_i² width_i,
+    with ``m`` and ``width`` the samples' midpoints and widths in a normalised ray coordinate
+    (``s`` in [0, 1]). It pulls each ray's weight together: haze spread along a ray, and
+    floaters in front of a surface, cost; a single surface does not. Samples are sorted by step
+    along each ray, so the double sum is 2 Σ_i w_i (m_i W_<i - (wm)_<i) with exclusive prefix sums."""
+    dev = w.device
+    W = torch.zeros(R, S, device=dev, dtype=w.dtype).index_put((ray, step), w)
+    WM = torch.zeros(R, S, device=dev, dtype=w.dtype).index_put((ray, step), w * m)
+    cw = (torch.cumsum(W, 1) - W)[ray, step]
+    cwm = (torch.cumsum(WM, 1) - WM)[ray, step]
+    inter = 2.0 * (w * (m * cw - cwm)).sum()
+    intra = (w * w * width).sum() / 3.0
+    return (inter + intra) / R
+
+
+def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions,
+                  jitter: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Sample distances ``t``, their step lengths, which are used, and a normalised coordinate
+    ``s`` in [0, 1] with its step widths (for the distortion loss), each ``(R, S)``.
+
+    ``s`` runs linearly from where marching starts to ``t1`` (to 0.5 when space is contracted),
+    then evenly in disparity to 1 (the far samples are evenly spaced in ``s``)."""
     dt = opts.dt
     t0, t1 = intersect_unit_cube(o, d)
     if opts.space == "contract":
@@ -184,8 +212,12 @@ def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions, jitter: Tensor) -> 
     t = t0[:, None] + (steps[None, :] + jitter[:, None]) * dt  # (R, S)
     valid = t < t1[:, None]
     delta = torch.full_like(t, dt)
+    near_end = 0.5 if opts.space == "contract" and opts.far_steps >= 1 else 1.0
+    span1 = span.clamp_min(1e-9)[:, None]
+    s_near = ((t - t0[:, None]) / span1).clamp(0.0, 1.0) * near_end
+    w_near = (dt / span1).clamp(max=1.0).expand_as(t) * near_end
     if opts.space != "contract" or opts.far_steps < 1:
-        return t, delta, valid
+        return t, delta, valid, s_near, w_near
     # beyond: s in [0, s_max) even, t = t1 / (1 - s); the last edge at far * t1
     n = opts.far_steps
     s_max = 1.0 - 1.0 / max(opts.far, 1.0 + 1e-6)
@@ -193,5 +225,8 @@ def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions, jitter: Tensor) -> 
     mid = (torch.arange(n, device=o.device, dtype=o.dtype)[None, :] + jitter[:, None]) * (s_max / n)
     tf = t1[:, None] / (1.0 - mid)
     te = t1[:, None] / (1.0 - edges[None, :])
+    s_far = 0.5 + 0.5 * mid / s_max
+    w_far = torch.full_like(s_far, 0.5 / n)
     return (torch.cat([t, tf], 1), torch.cat([delta, te[:, 1:] - te[:, :-1]], 1),
-            torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1))
+            torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1), torch.cat([s_near, s_far], 1),
+            torch.cat([w_near, w_far], 1))

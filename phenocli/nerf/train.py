@@ -69,6 +69,9 @@ class NerfSettings:
     """λ_occ of the FreeNeRF occlusion term; 0 turns it off."""
     occ_k: int = 32
     """K: the occlusion term penalises the density of the first K marching steps of each ray."""
+    dist_weight: float = 0.01
+    """λ_dist of mip-NeRF 360's distortion loss (against haze and floaters; mip-NeRF 360's 0.01);
+    0 turns it off. Ground-plane scene at 2 CPU-minutes: 20.0 -> 22.5 dB, the ghost crowns gone."""
     march_steps: int | None = None
     """Marching steps across the scene box's diagonal."""
     early_stop: float = 1e-4
@@ -103,6 +106,9 @@ class NerfSettings:
     keep their parallax); auto: contract for photos (a learned background), box otherwise."""
     far_steps: int = 48
     """contract: samples beyond the box per ray, evenly spaced in disparity."""
+    far: float = 32.0
+    """contract: the last far sample lies this many times farther than where the box ends; what
+    lies beyond is the background's (a colour per direction)."""
     checkpoint_every: int = 500
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
@@ -124,10 +130,11 @@ class NerfSettings:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise InputError(f"{name} must be at least 1, got {v}")
-        for name in ("far_steps", "occ_weight", "occ_k", "holdout", "threads", "early_stop", "weight_decay"):
+        for name in ("far_steps", "occ_weight", "dist_weight", "occ_k", "holdout", "threads", "early_stop",
+                     "weight_decay"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name} must not be negative, got {getattr(self, name)}")
-        for name in ("lr", "downscale", "bound_scale"):
+        for name in ("lr", "downscale", "bound_scale", "far"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)}")
         if self.minutes is not None and not self.minutes > 0:
@@ -286,7 +293,8 @@ class Trainer:
         if s.space == "auto":
             s.space = "contract" if s.model.background == "learned" else "box"
         opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k,
-                             space=s.space, far_steps=s.far_steps)
+                             space=s.space, far_steps=s.far_steps, far=s.far,
+                             distortion=s.dist_weight > 0)
         torch.manual_seed(s.seed)  # the initial weights: the same seed gives the same run
         self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)
         self.model.grid.decay = float(s.grid_decay or 0.95)
@@ -368,6 +376,8 @@ class Trainer:
         out = render_rays(m.field, m.background, m.grid, o, d, m.render_options, jitter=jitter, bg=bg)
         mse = torch.mean((out.rgb - target) ** 2)
         loss = mse + s.occ_weight * out.occ if s.occ_weight > 0 else mse
+        if out.dist is not None:
+            loss = loss + s.dist_weight * out.dist
         for g in self.opt.param_groups:
             g["lr"] = self.lr_at(self.step)
         self.opt.zero_grad(set_to_none=True)

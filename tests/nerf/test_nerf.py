@@ -236,7 +236,7 @@ def test_contracted_rays_march_past_the_box() -> None:
     o = torch.tensor([[-0.5, 0.5, 0.5], [-0.5, 3.0, 0.5]])  # one ray through the box, one past it
     d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     opts = RenderOptions(n_steps=64, space="contract", far_steps=16, far=32.0)
-    t, delta, valid = _sample_steps(o, d, opts, torch.full((2,), 0.5))
+    t, delta, valid, _, _ = _sample_steps(o, d, opts, torch.full((2,), 0.5))
     tv = t[0][valid[0]]
     assert float(tv.min()) < 0.05 and 1.45 < float(tv[-17]) < 1.5 < float(tv[-16])  # camera to box exit
     assert 0.4 * 1.5 * 32 < float(tv.max()) < 1.5 * 32  # then far out, evenly in disparity

@@ -1,0 +1,193 @@
+"""Telling the plant from the ground by the mesh itself (``pheno mesh`` without a map or instances).
+
+A NeRF of a plant photographed in a field holds the ground too (issue 14: the ground in the mesh
+and a crown "2.6 m" wide for one of 0.93 m). Without a map or a plant box, the plant is what
+stands on the ground in the middle of the cameras' view:
+
+1. *up* is the cameras' mean up vector (people and robots hold cameras upright), or +z;
+2. the ground is the lowest large plane of the mesh facing up: RANSAC planes (open3d) whose
+   normal lies within ``GROUND_TILT_DEG`` of up, the lowest of those that hold at least
+   ``GROUND_MIN_SHARE`` of the vertices;
+3. faces within ``clearance`` of that plane (or below it) go;
+4. the component that reaches down to the plane nearest to where the cameras look (the point
+   closest to their optical axes) is the plant, with every other component above the ground whose
+   centre lies over the plant's footprint (its convex hull on the ground, grown by ``GROW``):
+   leaves that the surface level cut loose from the stem are the plant's too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from phenocli.log import get_logger
+from phenocli.meshing.clean import remove_unreferenced
+
+__all__ = ["GroundPlane", "fit_ground", "look_point", "separate_plant", "up_vector"]
+
+log = get_logger(__name__)
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+GROUND_TILT_DEG = 20.0
+"""A ground plane faces up within this angle (fields slope a few degrees, SfM's up is rough)."""
+GROUND_MIN_SHARE = 0.05
+"""A plane must hold this share of the mesh's vertices to be ground, not a leaf or a bench top."""
+GROUND_MIN_SPAN = 0.5
+"""... and reach across this share of the mesh's horizontal extent (the ground runs under and past
+the plant; the flat underside of a crown does not)."""
+FACING_UP = 0.5
+"""The mean cosine between a ground plane's normal and its surface's outward normals: well above 0
+(a band holding both the top and the underside of a ground slab averages 0)."""
+RANSAC_TRIES = 6
+"""Planes looked for, each after removing the last one's inliers."""
+GROW = 0.15
+"""The plant's footprint is grown by this fraction of its size for loose leaves above it."""
+FOOTING = 3.0
+"""A component stands on the ground when its lowest point is within this many clearances of it."""
+FOOTPRINT_ROUNDS = 3
+"""Times the footprint grows to take the loose components over it."""
+
+
+@dataclass
+class GroundPlane:
+    normal: F64
+    """(3,) unit normal, pointing up."""
+    offset: float
+    """The plane is ``x . normal = offset``."""
+    share: float
+    """Share of the vertices on it."""
+
+    def height(self, x: F64) -> F64:
+        """Signed height of points ``(n, 3)`` above the plane (m)."""
+        return np.asarray(x @ self.normal - self.offset)
+
+    def z_at(self, xy: F64) -> float:
+        """World z of the plane at ``xy`` (2,)."""
+        n = self.normal
+        return float((self.offset - n[0] * xy[0] - n[1] * xy[1]) / n[2]) if abs(n[2]) > 1e-9 else 0.0
+
+
+def up_vector(c2w: F64 | None) -> F64:
+    """Mean camera up (OpenGL y) of ``(n, 4, 4)`` poses, or +z without cameras."""
+    if c2w is None or len(c2w) == 0:
+        return np.array([0.0, 0.0, 1.0])
+    u = c2w[:, :3, 1].mean(0)
+    n = float(np.linalg.norm(u))
+    return u / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
+
+
+def look_point(c2w: F64) -> F64:
+    """The point nearest to every camera's optical axis (least squares)."""
+    o, f = c2w[:, :3, 3], -c2w[:, :3, 2]
+    f = f / np.linalg.norm(f, axis=1, keepdims=True)
+    P = np.eye(3)[None] - f[:, :, None] * f[:, None, :]
+    A, b = P.sum(0), np.einsum("nij,nj->i", P, o)
+    return np.linalg.solve(A, b) if len(o) >= 2 and np.linalg.cond(A) < 1e6 else o.mean(0) + f.mean(0)
+
+
+def _horizontal(up: F64) -> tuple[F64, F64]:
+    """Two unit vectors perpendicular to ``up`` and to each other."""
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None = None) -> GroundPlane | None:
+    """The lowest large up-facing plane of the vertices ``v`` (inliers within ``tol`` m), or None.
+
+    With ``normals`` (the vertices' outward normals) a plane counts only where its surface faces
+    up: the top of the ground, not its underside or the bottom of the region closing a solid."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    rest = np.arange(len(v))
+    found: list[GroundPlane] = []
+    cos_tilt = np.cos(np.radians(GROUND_TILT_DEG))
+    origin = v.mean(0)
+    e1, e2 = _horizontal(up)
+    flat = np.column_stack([v @ e1, v @ e2])
+    extent = float(np.max(np.ptp(flat, axis=0)))
+    for _ in range(RANSAC_TRIES):
+        if len(rest) < 3 or len(rest) < GROUND_MIN_SHARE * len(v):
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(v[rest] - origin))
+        (a, b, c, d), inl = pc.segment_plane(tol, 3, 200)
+        inl = np.asarray(inl, np.int64)
+        n = np.array([a, b, c], float)
+        norm = float(np.linalg.norm(n))
+        n, d = n / norm, d / norm
+        if n @ up < 0:
+            n, d = -n, -d
+        share = len(inl) / len(v)
+        span = float(np.max(np.ptp(flat[rest[inl]], axis=0))) if len(inl) else 0.0
+        faces_up = normals is None or float((normals[rest[inl]] @ n).mean()) > FACING_UP
+        if (n @ up >= cos_tilt and share >= GROUND_MIN_SHARE and span >= GROUND_MIN_SPAN * extent
+                and faces_up):
+            found.append(GroundPlane(n, float(-d + n @ origin), share))
+        rest = np.delete(rest, inl)
+    if not found:
+        return None
+    # the lowest: the one the vertices' centre stands highest above
+    return max(found, key=lambda g: float(g.height(origin[None])[0]))
+
+
+def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
+                   seed: int = 0) -> tuple[F64, I64, GroundPlane | None]:
+    """The plant standing on the ground: the mesh without the ground and what is not the plant's
+    (see the module's doc); ``clearance`` (m) is the band above the ground that is cut with it.
+    Returns the mesh unchanged (and None) where no ground plane is found."""
+    import trimesh
+    from matplotlib.path import Path as MplPath
+    from scipy.spatial import ConvexHull
+
+    from phenocli.meshing.bake import vertex_normals
+
+    up = up_vector(c2w)
+    # RANSAC inliers within half the band: the band is cut above the plane, the plane is the surface
+    g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None)
+    if g is None or len(f) == 0:
+        log.warning("no ground plane found in the mesh: keeping it whole (give --roi)")
+        return v, f, None
+    h = g.height(v)
+    keep = (h[f] > clearance).any(1)
+    f = f[keep]
+    if len(f) == 0:
+        return v[:0], f, g
+    labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(f), node_count=len(f))
+    n_comp = int(labels.max()) + 1
+    fh = h[f].min(1)
+    low = np.full(n_comp, np.inf)
+    np.minimum.at(low, labels, fh)
+    e1, e2 = _horizontal(g.normal)  # a frame on the ground
+    cent = v[f].mean(1)
+    xy = np.column_stack([cent @ e1, cent @ e2])
+    cnt = np.bincount(labels, minlength=n_comp).astype(float)
+    cxy = np.column_stack([np.bincount(labels, xy[:, k], n_comp) for k in range(2)]) / cnt[:, None]
+    target = look_point(c2w) if c2w is not None and len(c2w) else v.mean(0)
+    txy = np.array([target @ e1, target @ e2])
+    standing = low <= FOOTING * clearance
+    if not standing.any():
+        standing[:] = True
+    dist = np.linalg.norm(cxy - txy, axis=1)
+    dist[~standing] = np.inf
+    main = int(np.argmin(dist))
+    over = np.zeros(n_comp, bool)
+    over[main] = True
+    for _ in range(FOOTPRINT_ROUNDS):  # loose leaves over the plant, then those over them
+        sel = over[labels]
+        pts = np.column_stack([v[f[sel]].reshape(-1, 3) @ e1, v[f[sel]].reshape(-1, 3) @ e2])
+        try:
+            hull = pts[ConvexHull(pts).vertices]
+        except Exception:  # a degenerate footprint (a flat sliver): what is kept so far
+            break
+        c = hull.mean(0)
+        grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
+        if not (grown & ~over).any():
+            break
+        over |= grown
+    v2, f2 = remove_unreferenced(v, f[over[labels]])
+    log.info(f"ground plane {g.share:.0%} of the mesh; the plant: {int(over.sum())} of {n_comp} components")
+    return v2, f2, g

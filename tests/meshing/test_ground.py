@@ -1,0 +1,53 @@
+"""``pheno mesh`` without a map or instances: the plant told from the ground by the mesh itself
+(phenocli.meshing.ground), on an analytic field whose plant, ground and neighbour are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from phenocli.meshing.field import AnalyticField
+from phenocli.meshing.ground import fit_ground, separate_plant
+from phenocli.meshing.pipeline import MeshSettings, extract_mesh
+
+OFFSET = np.array([500000.0, 4000000.0, 120.0])  # UTM-sized coordinates
+
+
+def _scene(offset: np.ndarray) -> AnalyticField:
+    """A tree (trunk and a 1.2 x 0.9 m crown, 2 m tall) on a flat ground slab 6 m wide, a post
+    1.8 m away, and a loose leaf over the crown's edge."""
+    centers = np.array([[0, 0, 1.5], [0, 0, 0.5], [0, 0, 0.0], [1.8, 0.6, 0.6], [0.5, 0.1, 1.2]]) + offset
+    radii = [[0.6, 0.45, 0.5], [0.08, 0.08, 0.5], [3.0, 3.0, 0.06], [0.08, 0.08, 0.6], [0.1, 0.1, 0.04]]
+    colors = [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], [0.7, 0.7, 0.7], [0.2, 0.6, 0.2]]
+    return AnalyticField(centers, radii, colors)
+
+
+@pytest.mark.parametrize("offset", [np.zeros(3), OFFSET])
+def test_plant_told_from_the_ground_by_the_mesh(offset: np.ndarray) -> None:
+    f = _scene(offset)
+    res = extract_mesh(f, MeshSettings(resolution=150, texture_size=256, fill_unseen=False))
+    a, t = res.artefact, res.artefact.traits
+    v = a.vertices - offset
+    # the ground and the post are gone; the crown, trunk and the loose leaf stay
+    assert np.ptp(v[:, 0]) < 1.4 and np.ptp(v[:, 1]) < 1.1 and v[:, 0].max() < 0.75
+    assert v[:, 2].min() > 0.03 and v[:, 2].max() == pytest.approx(2.0, abs=0.06)
+    assert ((v[:, 0] > 0.42) & (np.abs(v[:, 2] - 1.2) < 0.06)).any()  # the loose leaf
+    # the ground found is the slab's top (z = 0.06): the traits stand on it
+    assert t["ground_z"] - offset[2] == pytest.approx(0.06, abs=0.03)
+    assert t["height_m"] == pytest.approx(1.97, rel=0.03)
+    assert t["crown_diameter_m"] == pytest.approx(1.2, rel=0.05)
+
+
+def test_no_ground_no_cut_and_roi_overrides() -> None:
+    """A mesh without a ground keeps all of itself; an explicit region turns the separation off."""
+    tree = AnalyticField([[0, 0, 1.5], [0, 0, 0.5]], [[0.6, 0.45, 0.5], [0.06, 0.06, 0.5]],
+                         [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2]])
+    res = extract_mesh(tree, MeshSettings(resolution=96, texture_size=256, ground_z=0.0))
+    assert res.artefact.traits["height_m"] == pytest.approx(2.0, rel=0.03)
+    v = np.random.default_rng(0).normal(size=(500, 3))
+    assert fit_ground(v, np.array([0.0, 0.0, 1.0]), 0.01) is None
+    sv, _, g = separate_plant(v, np.zeros((0, 3), np.int64), None, 0.01)
+    assert g is None and len(sv) == len(v)
+    f = _scene(np.zeros(3))
+    res = extract_mesh(f, MeshSettings(resolution=96, texture_size=256, fill_unseen=False, separate_ground=False))
+    assert np.ptp(res.artefact.vertices[:, 0]) > 5  # the whole ground is there
