@@ -28,9 +28,10 @@ def detect_command(
     drop_nan: Annotated[bool, typer.Option(help="Drop NaN points instead of refusing the input.")] = False,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
-    """Detect plants: ground (CSF), then stems and crowns (stems) or tree tops and crowns of a
+    r"""Detect plants: ground (CSF), then stems and crowns (stems) or tree tops and crowns of a
     canopy height model (canopy). Every other setting (DetectParams: min_height, window,
-    min_tree_height, ...) comes from the [detect] table of --config ([detect.csf] for CSF).
+    min_tree_height, chm_resolution, ...) comes from the \[detect] table of --config
+    (\[detect.csf] for CSF).
 
     Example: pheno detect map.ply -o instances.json --preview instances.png --mode auto
     """
