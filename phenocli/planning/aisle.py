@@ -165,31 +165,9 @@ def plan_pass(pg: PlanningGrid, xy: F64, direction: F64, step: float = 0.1, dl: 
     if not ok.any(axis=1).all():
         return None
     unary = h * (w_dev * (L[None, :] - l_des[:, None]) ** 2 + w_near * ((r_req + near - clear) / near) ** 2)
-    unary = np.where(ok, unary, np.inf)
-    kmax = max(1, math.floor(h * max_slope / dl + 1e-9))
-    moves = np.arange(-kmax, kmax + 1)
-    move_cost = h * w_slope * (moves * dl / h) ** 2
-    cost = unary[0].copy()
-    back = np.zeros((m, len(L)), dtype=np.int8)
-    pad = np.full(len(L) + 2 * kmax, np.inf)
-    nl = len(L)
-    win = np.empty((len(moves), nl))
-    cols = np.arange(nl)
-    for i in range(1, m):
-        # arrive at bin b from bin b - mv: row r of win holds bin b - moves[r]
-        pad[kmax:kmax + nl] = cost
-        for r, mv in enumerate(moves.tolist()):
-            np.add(pad[kmax - mv:kmax - mv + nl], move_cost[r], out=win[r])
-        arg = np.argmin(win, axis=0)
-        cost = win[arg, cols] + unary[i]
-        back[i] = arg
-        if not np.isfinite(cost).any():
-            return None
-    b = int(np.argmin(cost))
-    path = np.empty(m, dtype=np.intp)
-    for i in range(m - 1, -1, -1):
-        path[i] = b
-        b -= int(moves[back[i, b]])
+    path = _dp_lateral(np.where(ok, unary, np.inf), h, dl, max_slope, w_slope)
+    if path is None:
+        return None
     lat = L[path]
     smooth = False
     warnings: list[str] = []
@@ -214,6 +192,37 @@ def plan_pass(pg: PlanningGrid, xy: F64, direction: F64, step: float = 0.1, dl: 
     return AislePass(line=line, t=t, nodes=nodes, moved=np.linalg.norm(nodes - xy, axis=1), smooth=smooth,
                      heading=(base + math.atan(float(slope[0])), base + math.atan(float(slope[1]))),
                      warnings=warnings)
+
+
+def _dp_lateral(unary: F64, h: float, dl: float, max_slope: float, w_slope: float) -> npt.NDArray[np.intp] | None:
+    """Step 1's dynamic programme: the lateral bin per slice (m,) minimising ``unary`` (m, nl)
+    plus ``w_slope`` x slope² between slices ``h`` apart, the slope at most ``max_slope``
+    (bins ``dl`` wide); None when no path of finite cost exists."""
+    m, nl = unary.shape
+    kmax = max(1, math.floor(h * max_slope / dl + 1e-9))
+    moves = np.arange(-kmax, kmax + 1)
+    move_cost = h * w_slope * (moves * dl / h) ** 2
+    cost = unary[0].copy()
+    back = np.zeros((m, nl), dtype=np.int8)
+    pad = np.full(nl + 2 * kmax, np.inf)
+    win = np.empty((len(moves), nl))
+    cols = np.arange(nl)
+    for i in range(1, m):
+        # arrive at bin b from bin b - mv: row r of win holds bin b - moves[r]
+        pad[kmax:kmax + nl] = cost
+        for r, mv in enumerate(moves.tolist()):
+            np.add(pad[kmax - mv:kmax - mv + nl], move_cost[r], out=win[r])
+        arg = np.argmin(win, axis=0)
+        cost = win[arg, cols] + unary[i]
+        back[i] = arg
+        if not np.isfinite(cost).any():
+            return None
+    b = int(np.argmin(cost))
+    path = np.empty(m, dtype=np.intp)
+    for i in range(m - 1, -1, -1):
+        path[i] = b
+        b -= int(moves[back[i, b]])
+    return path
 
 
 def _smooth(pg: PlanningGrid, t: F64, d: F64, n: F64, L: F64, clear: F64, ok: npt.NDArray[np.bool_],
