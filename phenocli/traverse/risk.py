@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
@@ -419,6 +420,27 @@ def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
     return int(min(max(1, math.ceil(spacing / (2 * res))), math.ceil(FILL_MAX / res)))
 
 
+def _fill_cost(cost: F64, seen: npt.NDArray[np.bool_], filled: npt.NDArray[np.bool_], r: int) -> F64:
+    """Υ of the gaps the closing filled: their own (the slope of their whole window) or the
+    median Υ of the seen cells within ``r`` cells, whichever is higher (a gap inside a crate's
+    walls or a boulder is as costly as they are, a gap on open ground as cheap)."""
+    if not filled.any():
+        return cost
+    iy, ix = np.nonzero(filled)
+    ny, nx = cost.shape
+    vals = []
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            y, x = np.clip(iy + dy, 0, ny - 1), np.clip(ix + dx, 0, nx - 1)
+            vals.append(np.where(seen[y, x], cost[y, x], np.nan))
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # closing fills only gaps with seen cells around
+        med = np.nanmedian(np.stack(vals), axis=0)
+    out = cost.copy()
+    out[iy, ix] = np.fmax(med, cost[iy, ix])
+    return out
+
+
 def _void_rims(known: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
     """(ny, nx) known cells touching (8-connected) an unknown region of at least ``min_cells``
     cells that does not reach the grid's border (the land around the map is no void)."""
@@ -482,15 +504,17 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     z_step = np.where(np.isfinite(planes.z) & np.isfinite(surf.z), planes.z, surf.z)
     step = _step(z_step, planes.gx, planes.gy, p.resolution, p.step_reach)
 
-    known = (cp.count > 0).reshape(fr.shape)
-    fill = _fill_cells(known, p.resolution) if p.fill_holes is None else p.fill_holes
+    seen = (cp.count > 0).reshape(fr.shape)
+    fill = _fill_cells(seen, p.resolution) if p.fill_holes is None else p.fill_holes
     stats["fill_holes"] = fill
+    known = seen
     if fill > 0:
         from scipy.ndimage import binary_closing
 
         k = 2 * fill + 1
-        known = known | binary_closing(known, structure=np.ones((k, k), bool), border_value=0)
+        known = seen | binary_closing(seen, structure=np.ones((k, k), bool), border_value=0)
     cost = theta + p.alpha_s * slope / p.s_crit + p.alpha_step * step / p.step_crit
+    cost = _fill_cost(cost, seen, known & ~seen, fill)
     cost = np.where(known, cost, p.unknown_cost)
     rims = _void_rims(known, p.void_min_area / p.resolution**2)
     cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
