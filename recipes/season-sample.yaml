@@ -28,7 +28,8 @@ synth:
 max_frames: 40        # frames per plant from extract-frames
 min_views: 30         # a plant with fewer frames gets no NeRF
 nerf_preset: quick
-nerf_steps: 60
-mesh_resolution: 64
-texture_size: 256
+nerf_steps: 30
+nerf_downscale: 2     # half-size images: the held-out renders cost a quarter
+mesh_resolution: 48
+texture_size: 128
 gpu_per_nerf: 0       # the slurm profile asks for 1

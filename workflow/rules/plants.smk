@@ -22,11 +22,12 @@ rule train_nerf:
     log: f"{W}/logs/train_nerf/{{v}}_plant_{{plant}}.log"
     params:
         preset=config.get("nerf_preset", "cpu"), steps=config.get("nerf_steps", 600),
+        downscale=config.get("nerf_downscale", 1),
     threads: 2
     resources: mem_mb=8000, runtime=60, gpu=int(config.get("gpu_per_nerf", 0))
     shell:
         "{PHENO} train-nerf {input.frames}/plant_{wildcards.plant}/transforms.json -o {output} "
-        "--preset {params.preset} --steps {params.steps} --threads {threads} --instances {input.instances} "
+        "--preset {params.preset} --steps {params.steps} --downscale {params.downscale} --threads {threads} --instances {input.instances} "
         "--plant {wildcards.plant} -q > {log} 2>&1"
 
 

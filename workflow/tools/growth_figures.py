@@ -1,0 +1,60 @@
+"""Growth against the truth: for each farm plant with a mesh on two visits, the change of each
+trait between them (season.csv) against the truth's change (each visit's truth, synth/visits.py),
+as the error in % of the true change.
+
+    .venv/bin/python workflow/tools/growth_figures.py WORK/season/season.csv VISIT_DIR=TRUTH_DIR ...
+
+VISIT_DIR is the workflow's visit folder (matched.json), TRUTH_DIR the synthetic visit (truth/).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from phenocli.io.registry import read_matched
+from phenocli.io.truth import read_truth
+
+TRAITS = ("height_m", "crown_diameter_m", "crown_area_m2", "volume_m3")
+
+
+def main() -> None:
+    with Path(sys.argv[1]).open() as f:
+        rows = list(csv.DictReader(f))
+    truth_of: dict[tuple[str, int], dict] = {}  # (visit, farm_id) -> truth traits
+    for arg in sys.argv[2:]:
+        vdir, tdir = (Path(x) for x in arg.split("=", 1))
+        m = read_matched(vdir / "matched.json")
+        tr = read_truth(tdir)
+        tp = tr.plants.centers()
+        d, j = cKDTree(tp[:, :2]).query(np.array([mi.instance.center for mi in m.instances])[:, :2])
+        for mi, dd, jj in zip(m.instances, d, j, strict=True):
+            if dd < 0.25:
+                truth_of[(m.visit, mi.farm_id)] = tr.plants.instances[jj].extra["traits"]
+    by_plant: dict[int, list[dict]] = {}
+    for r in rows:
+        if r["height_m"]:
+            by_plant.setdefault(int(r["farm_id"]), []).append(r)
+    out = []
+    for fid, rs in sorted(by_plant.items()):
+        for a, b in itertools.pairwise(rs):
+            ta, tb = truth_of.get((a["visit"], fid)), truth_of.get((b["visit"], fid))
+            if ta is None or tb is None:
+                continue
+            rec = {"farm_id": fid, "from": a["visit"], "to": b["visit"]}
+            for k in TRAITS:
+                if a[k] and b[k] and ta.get(k) and tb.get(k):
+                    dm, dt = float(b[k]) - float(a[k]), tb[k] - ta[k]
+                    rec[k] = {"measured": dm, "true": dt, "error_pct_of_true": 100 * (dm - dt) / abs(dt)}
+            out.append(rec)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
