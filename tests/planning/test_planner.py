@@ -341,3 +341,26 @@ def test_summary_stays_short() -> None:
     line = summary(reasons, 250)
     assert line.startswith("200 of 250 targets cannot be reached: 0: corner left.0") and line.endswith("and 198 more")
     assert len(line) < 300
+
+
+def test_config_sets_plan_and_robot_params(small: tuple, tmp_path: Path) -> None:
+    _, grid, gm = small
+    write_graph(tmp_path / "graph.json", gm)
+    write_grid(tmp_path / "t.npz", grid)
+    cfg = tmp_path / "site.toml"
+    cfg.write_text("[plan]\nwidth = 0.5\nchomp_iters = 20\n[plan.robot]\nv_sample = 0.1\n")
+    out = tmp_path / "plan.json"
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "1", "-o", out,
+                  "--config", cfg, "--margin", "0.05", "-q")
+    assert r.returncode == 0, r.stderr
+    params = json.loads((tmp_path / "plan.settings.json").read_text())["params"]
+    assert params["chomp_iters"] == 20
+    assert (params["robot"]["width"], params["robot"]["margin"], params["robot"]["v_sample"]) == (0.5, 0.05, 0.1)
+    assert read_plan(out).stats["max_speed_sample"] <= 0.1 + 1e-9
+    cfg.write_text("[plan]\nv_sampel = 0.1\n")
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "1", "-o", out,
+                  "--config", cfg)
+    assert r.returncode == 2 and "unknown setting(s) v_sampel" in r.stderr
+    r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "1", "-o", out,
+                  "--width", "0")
+    assert r.returncode == 2 and "robot width must be > 0" in r.stderr
