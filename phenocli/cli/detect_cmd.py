@@ -19,6 +19,10 @@ def detect_command(
                                                     "tops (canopy).")] = None,
     geojson: Annotated[Optional[Path], typer.Option(help="GeoJSON copy of the instances (default: "
                                                     "beside the output, .geojson).")] = None,
+    method: Annotated[Optional[str], typer.Option(help="classical | learned | fused (default classical; "
+                                                  "see DetectParams.method).")] = None,
+    model: Annotated[Optional[str], typer.Option(help="The learned detector's model: a pheno train-detector "
+                                                 "file, or default (the shipped one).")] = None,
     mode: Annotated[Optional[str], typer.Option(help="stems | canopy | auto (default auto: "
                                                 "chosen from the data, see DetectParams.mode).")] = None,
     slope: Annotated[Optional[bool], typer.Option("--slope/--no-slope", help="Sloped terrain: CSF's "
@@ -48,8 +52,10 @@ def detect_command(
     check_suffix(preview, "preview", ".png")
     check_suffix(geojson, "geojson", ".geojson", ".json")
     params = build_params(DetectParams, ctx, config, mode=mode, slope=slope)
+    if model is not None:
+        params.learned = dataclasses.replace(params.learned, model=model)
     cloud = read_cloud(map_file, allow_nan=drop_nan)
-    det = detect(cloud.xyz, params)
+    det = detect(cloud.xyz, params, cloud.intensity)
     inst = det.instances
     inst.meta["source"] = str(map_file)
     log.info(f"{map_file}: {len(cloud)} points, mode {det.stats.get('mode')}, "

@@ -32,6 +32,7 @@ from phenocli.io.instances import Instance, InstanceSet
 from phenocli.log import get_logger
 from phenocli.perception.bev import Grid, dominant_direction
 from phenocli.perception.ground import CSFParams, Terrain, detection_ground
+from phenocli.perception.learned.infer import LearnedParams
 
 __all__ = ["DetectParams", "Detection", "MethodResult", "Scene", "choose_mode", "detect",
            "dominant_direction"]
@@ -40,6 +41,7 @@ F64 = npt.NDArray[np.float64]
 log = get_logger("detect")
 
 Mode = Literal["auto", "stems", "canopy"]
+Method = Literal["classical", "learned", "fused"]
 
 
 @dataclass
@@ -47,6 +49,12 @@ class DetectParams:
     """Settings of ``pheno detect`` (the ``[detect]`` table of ``--config``; ``[detect.csf]``
     for the ground filter)."""
 
+    method: Method = "classical"
+    """``classical`` (the ``mode`` below), ``learned`` (the BEV network of
+    ``perception/learned``, settings in ``learned``) or ``fused`` (learned centres placed on
+    the classical stems that confirm them)."""
+    learned: LearnedParams = field(default_factory=LearnedParams)
+    """The learned detector's settings (``[detect.learned]``: model, score_threshold, ...)."""
     mode: Mode = "auto"
     """Method: ``stems`` (trunks or pots seen, the classical BEV detector), ``canopy`` (tree
     tops and crowns of a canopy height model: airborne and drone scans) or ``auto`` (chosen
@@ -100,6 +108,8 @@ class DetectParams:
     airborne scans under a tenth)."""
 
     def __post_init__(self) -> None:
+        if self.method not in ("classical", "learned", "fused"):
+            raise InputError(f"method must be classical, learned or fused, got {self.method!r}")
         if self.mode not in ("auto", "stems", "canopy"):
             raise InputError(f"mode must be auto, stems or canopy, got {self.mode!r}")
         for name in ("terrain_resolution", "resolution", "min_spacing", "chm_resolution"):
@@ -248,15 +258,20 @@ def _warn_empty(scene: Scene, mode: str, stats: dict[str, Any], p: DetectParams)
                 f"above {p.min_height:g} m; {ground}; mode {mode}. Try: " + "; ".join(tries))
 
 
-def detect(xyz_map: F64, params: DetectParams | None = None) -> Detection:
+def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.ArrayLike | None = None) -> Detection:
     """Detect plants in a map.
 
-    xyz_map : (n, 3) float64, map frame (metres, z up)
+    xyz_map : (n, 3) float64, map frame (metres, z up); intensity : (n,) or None (the learned
+    detector's intensity raster)
     """
     from phenocli.perception.canopy import detect_canopy
     from phenocli.perception.stems import detect_stems
 
     p = params or DetectParams()
+    if p.method != "classical":
+        from phenocli.perception.learned.infer import detect_method
+
+        return detect_method(xyz_map, p.method, p, p.learned, intensity)  # type: ignore[no-any-return]
     stats: dict[str, Any] = {"points": len(xyz_map)}
     t = time.perf_counter()
     if len(xyz_map) == 0:
