@@ -14,14 +14,15 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
 - s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
   cell, leaving out the window's cells across a step (another surface); the angle between the
   plane normal and e_z. Computed for every cell at once from per-cell moments.
-- λ, step: the largest gap between a cell's surface and its neighbours' (those within
-  ``step_reach``, a wheel's radius) beyond what the fitted plane predicts (a ramp's own rise is
-  no step).
-- unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``.
-- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit; the observed cells on the rim of an unseen void
-  (``void_min_area``: a hole, a ditch's hidden floor) are obstacles; a drivable patch smaller than ``min_patch_area``,
-  walled in by obstacles and unknown cells (a crate's or a boulder's top), costs as much as an
-  unknown cell: no robot stands there.
+- λ, step: the largest gap between a cell's fitted plane and its neighbours' (those within
+  ``step_reach``, a wheel's radius) beyond what the plane predicts (a ramp's own rise is no
+  step, and the plane averages one cell's noise away).
+- unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``. Gaps the
+  point spacing leaves (``fill_holes``) are known, and cost what the seen cells around them do.
+- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit. Two rules of where a robot can be come on top: the seen
+  cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden floor) are
+  obstacles; a drivable patch smaller than ``min_patch_area``, walled in by obstacles and
+  unknown cells (a crate's or a boulder's top), costs as much as an unknown cell.
 
 Everything runs in a local frame (the map's lower-left corner and median height subtracted),
 vectorised over points and cells.
@@ -420,25 +421,19 @@ def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
     return int(min(max(1, math.ceil(spacing / (2 * res))), math.ceil(FILL_MAX / res)))
 
 
-def _fill_cost(cost: F64, seen: npt.NDArray[np.bool_], filled: npt.NDArray[np.bool_], r: int) -> F64:
-    """Υ of the gaps the closing filled: their own (the slope of their whole window) or the
-    median Υ of the seen cells within ``r`` cells, whichever is higher (a gap inside a crate's
-    walls or a boulder is as costly as they are, a gap on open ground as cheap)."""
-    if not filled.any():
-        return cost
-    iy, ix = np.nonzero(filled)
-    ny, nx = cost.shape
+def _seen_median(a: F64, seen: npt.NDArray[np.bool_], at: npt.NDArray[np.bool_], r: int) -> F64:
+    """(k,) the median of ``a`` over the seen cells within ``r`` cells of each cell of ``at``
+    (k cells, row-major order); NaN where none is seen."""
+    iy, ix = np.nonzero(at)
+    ny, nx = a.shape
     vals = []
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             y, x = np.clip(iy + dy, 0, ny - 1), np.clip(ix + dx, 0, nx - 1)
-            vals.append(np.where(seen[y, x], cost[y, x], np.nan))
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # closing fills only gaps with seen cells around
-        med = np.nanmedian(np.stack(vals), axis=0)
-    out = cost.copy()
-    out[iy, ix] = np.fmax(med, cost[iy, ix])
-    return out
+            vals.append(np.where(seen[y, x], a[y, x], np.nan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a cell with no seen cell around: NaN
+        return np.asarray(np.nanmedian(np.stack(vals), axis=0))
 
 
 def _void_rims(known: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
@@ -513,8 +508,16 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
 
         k = 2 * fill + 1
         known = seen | binary_closing(seen, structure=np.ones((k, k), bool), border_value=0)
+    filled = known & ~seen
+    r = max(fill, 1)
+    if filled.any():
+        # a gap takes the slope of the seen cells around it where its window held no plane,
+        # and costs what they do when that is more (a crate's unseen inside is no free cell)
+        no_plane = filled & ~np.isfinite(planes.z)
+        slope[no_plane] = np.fmax(_seen_median(slope, seen, no_plane, r), 0.0)
     cost = theta + p.alpha_s * slope / p.s_crit + p.alpha_step * step / p.step_crit
-    cost = _fill_cost(cost, seen, known & ~seen, fill)
+    if filled.any():
+        cost[filled] = np.fmax(_seen_median(cost, seen, filled, r), cost[filled])
     cost = np.where(known, cost, p.unknown_cost)
     rims = _void_rims(known, p.void_min_area / p.resolution**2)
     cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
