@@ -207,9 +207,12 @@ def pass_rates(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ran = [r for r in rows if stage in r["stages"]]
         out[f"{stage}_ran_ok"] = f"{sum(r['stages'][stage]['rc'] == 0 for r in ran)}/{len(ran)}"
     for key in ("detect", "traverse", "plan"):
-        scored = [r[key]["pass"] for r in rows if key in r and r[key].get("pass") is not None]
-        out[f"{key}_pass"] = f"{sum(scored)}/{len(scored)}" + (f" ({100 * sum(scored) / len(scored):.0f} %)"
-                                                                 if scored else "")
+        for view in ("all", "ground", "airborne"):
+            scored = [r[key]["pass"] for r in rows if key in r and r[key].get("pass") is not None
+                      and view in ("all", r["view"])]
+            name = f"{key}_pass" + ("" if view == "all" else f"_{view}")
+            out[name] = f"{sum(scored)}/{len(scored)}" + (f" ({100 * sum(scored) / len(scored):.0f} %)"
+                                                            if scored else "")
     return out
 
 

@@ -174,6 +174,9 @@ class SensorSpec:
     range_noise: float
     max_range: float
     drift: float
+    """Odometry drift (``DriveParams.drift``, rad per sqrt(m)); 1e-4 .. 5e-4 where drawn. ``pheno map``
+    maps with the odometry's poses, so its error, up to decimetres at the far end of a long survey,
+    counts against the positions of everything mapped."""
     speed: float
     airborne_density: float
     """Points per m² of the airborne view."""
@@ -331,7 +334,7 @@ def draw_farm(seed: int, kind: FarmKind | None = None, view: View | None = None)
     sensor = SensorSpec(
         view=v, beams=beams, fov_deg=fov, columns=max(MIN_COLUMNS, round(rays / beams)), rate_hz=SPARSE_RATE_HZ,  # type: ignore[arg-type]
         range_noise=_u(rng, 0.005, 0.03), max_range=_u(rng, 20.0, 40.0, 1),
-        drift=_u(rng, 0.001, 0.004, 4) if rng.random() < 0.4 else 0.0, speed=_u(rng, 1.0, 2.0, 2),
+        drift=_u(rng, 0.0001, 0.0005, 5) if rng.random() < 0.4 else 0.0, speed=_u(rng, 1.0, 2.0, 2),
         airborne_density=_u(rng, 5.0, 30.0, 1), airborne_off_nadir_deg=_u(rng, 5.0, 15.0, 1))
     utm = bool(rng.random() < 0.5)
     origin = ((_u(rng, 3e5, 7e5), _u(rng, 4e6, 5.5e6), _u(rng, 0.0, 800.0)) if utm
