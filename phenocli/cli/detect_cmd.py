@@ -51,7 +51,7 @@ def detect_command(
     check_suffix(output, "output", ".json")
     check_suffix(preview, "preview", ".png")
     check_suffix(geojson, "geojson", ".geojson", ".json")
-    params = build_params(DetectParams, ctx, config, mode=mode, slope=slope)
+    params = build_params(DetectParams, ctx, config, method=method, mode=mode, slope=slope)
     if model is not None:
         params.learned = dataclasses.replace(params.learned, model=model)
     cloud = read_cloud(map_file, allow_nan=drop_nan)
