@@ -6,12 +6,13 @@
    ``LearnedParams.tile`` cells, each with ``ModelConfig.margin`` cells of context on every
    side that are cut off again: the core of a tile sees everything its receptive field
    reaches, so the stitched output is that of one pass over the whole map, for any map size.
-3. Centres: the heatmap's local maxima (3 x 3) above ``score_threshold``; per centre the box
+3. Centres: the heatmap's local maxima (3 x 3) above ``score_threshold``, one per plant
+   (``suppress_share``); per centre the box
    size, yaw, height and stem offset read at its cell; the instance's centre is the stem, on
    the ground.
 
 ``fuse`` joins a learned and a classical result (``--method fused``), each confirming the
-other: learned centres placed on the classical stem that confirms them; learned centres
+other: learned centres placed on the classical stem (and box) that confirms them; learned centres
 without a stem only when the network is sure (``alone_score``); classical plants the network
 scored under its threshold where the heatmap there is at least ``confirm_score``.
 """
@@ -52,6 +53,9 @@ class LearnedParams:
     """Model file (``pheno train-detector``), or ``default``: the shipped model."""
     score_threshold: float = 0.35
     """A heatmap peak at least this high is a plant."""
+    suppress_share: float = 0.5
+    """A peak nearer a better one than this share of the better one's smaller box side is the
+    same plant (0: every 3 x 3 local maximum is a plant)."""
     tile: int = 512
     """Cells per side of a tile's core (rounded up to the network's stride); each tile adds the
     model's margin of context on every side, so larger tiles waste less."""
@@ -74,6 +78,8 @@ class LearnedParams:
             raise InputError("score_threshold must be in (0, 1), confirm_score in [0, 1), alone_score in (0, 1]")
         if self.tile < 16:
             raise InputError(f"tile must be at least 16 cells, got {self.tile}")
+        if self.suppress_share < 0:
+            raise InputError(f"suppress_share must be >= 0, got {self.suppress_share}")
         if self.threads < 0 or not self.fuse_radius > 0 or not self.max_fuse_distance > 0:
             raise InputError("threads must be >= 0, fuse_radius and max_fuse_distance positive")
 
@@ -168,8 +174,28 @@ class LearnedDetection:
     stats: dict[str, Any]
 
 
-def decode(out: F32, grid: Grid, terrain: Any, origin: F64, threshold: float) -> list[Instance]:
-    """Instances (map frame) at the heatmap's peaks."""
+def _suppress(box: F64, side: F64, score: F64, share: float) -> npt.NDArray[np.int64]:
+    """Indices of the peaks kept, best first: a peak nearer a better kept one than ``share``
+    of that one's smaller box side is the same plant (two peaks on one broad crown)."""
+    order = np.argsort(-score, kind="stable")
+    if share <= 0 or len(order) < 2:
+        return order
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(box)
+    gone = np.zeros(len(box), bool)
+    keep = []
+    for j in order:  # over the peaks (a few hundred), not over cells
+        if gone[j]:
+            continue
+        keep.append(j)
+        gone[tree.query_ball_point(box[j], share * side[j])] = True
+    return np.asarray(keep, np.int64)
+
+
+def decode(out: F32, grid: Grid, terrain: Any, origin: F64, threshold: float,
+           suppress: float = 0.0) -> list[Instance]:
+    """Instances (map frame) at the heatmap's peaks (``suppress``: see ``_suppress``)."""
     iy, ix = peaks(out[0], threshold)
     r = out[1:, iy, ix]
     c = grid.centers(iy, ix)
@@ -179,7 +205,7 @@ def decode(out: F32, grid: Grid, terrain: Any, origin: F64, threshold: float) ->
     yaw = 0.5 * np.arctan2(r[4], r[5])
     z = terrain.height(stem) if len(stem) else np.zeros(0)
     score = out[0, iy, ix]
-    order = np.argsort(-score)
+    order = _suppress(box, np.minimum(sx, sy), score, suppress)
     inst = []
     for k, j in enumerate(order):
         inst.append(Instance(id=k, center=(float(stem[j, 0] + origin[0]), float(stem[j, 1] + origin[1]),
@@ -213,7 +239,7 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
     out = predict_rasters(lm.net, ras, p.tile, lm.device)
     t2 = time.perf_counter()
     stats["seconds"]["network"] = round(t2 - t1, 3)
-    inst = decode(out, grid, g.terrain, origin, p.score_threshold)
+    inst = decode(out, grid, g.terrain, origin, p.score_threshold, p.suppress_share)
     stats["instances"] = len(inst)
     stats["grid"] = [grid.ny, grid.nx]
     meta = {"origin": [float(v) for v in origin], "ground": g.kind, "model": lm.path.name,
@@ -228,7 +254,7 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
 def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | None = None) -> InstanceSet:
     """Learned centres confirmed by classical stems (``--method fused``).
 
-    Each learned plant takes the position (and ground) of the nearest classical stem within
+    Each learned plant takes the position, ground and box of the nearest classical stem within
     ``fuse_radius`` times its box's smaller side (one stem per plant, the pairs of least total
     distance); a learned plant no stem confirms stays when its score reaches ``alone_score``;
     a classical plant left over stays where the heatmap under it reaches ``confirm_score``
@@ -249,9 +275,8 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
         if k in by_l:
             j = by_l[k][0]
             used_c.add(j)
-            c = ci[j]
-            out.append(Instance(len(out), c.center, inst.size, inst.yaw, inst.height, inst.score,
-                                {"confirmed": True}))
+            c = ci[j]  # the classical plant's stem and box (measured from its points), the network's score
+            out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, inst.score, {"confirmed": True}))
         elif inst.score >= p.alone_score:
             out.append(Instance(len(out), inst.center, inst.size, inst.yaw, inst.height, inst.score,
                                 {"confirmed": False}))

@@ -241,20 +241,46 @@ def test_labels_in_another_frame_are_refused(tmp_path: Path) -> None:
         label_sample(m, lab, TrainParams())
 
 
+SHIPPED = {"greenhouse": (0.95, 0.95), "orchard": (0.95, 0.9)}
+"""(recall, precision) the shipped model reaches at least on the sample scenes (old generator; training
+drew --vary farms); bench/bench_learned.py measures them."""
+
+
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
-def test_shipped_model_on_a_farm_it_never_saw(greenhouse_map: Path, greenhouse: Path) -> None:
-    """The sample greenhouse (the old generator; training drew --vary farms): the level the shipped
-    model reaches, measured with bench/bench_learned.py."""
-    cloud = read_cloud(greenhouse_map)
-    det = detect_learned(cloud.xyz, LearnedParams(), cloud.intensity)
-    ev = evaluate_detection(det.instances, read_truth(greenhouse).plants)
+@pytest.mark.parametrize("scene", ["greenhouse", "orchard"])
+def test_shipped_model_on_farms_it_never_saw(scene: str, request: pytest.FixtureRequest) -> None:
+    """Learned alone at the level it reaches; fused never worse than classical (recall and
+    precision 1, position within 2 cm)."""
+    from phenocli.perception.detect import DetectParams, detect
+
+    cloud = read_cloud(request.getfixturevalue(f"{scene}_map"))
+    truth = read_truth(request.getfixturevalue(scene)).plants
+    model = load_model("default", "cpu")
+    det = detect_learned(cloud.xyz, LearnedParams(), cloud.intensity, model)
+    ev = evaluate_detection(det.instances, truth)
     assert det.instances.detector == "learned" and det.instances.meta["model"] == "default.pt"
-    assert ev["recall"] >= RECALL_GREENHOUSE and ev["precision"] >= PRECISION_GREENHOUSE
+    assert ev["recall"] >= SHIPPED[scene][0] and ev["precision"] >= SHIPPED[scene][1], ev
     assert all(0 < i.score <= 1 for i in det.instances.instances)
+    fu = detect(cloud.xyz, DetectParams(method="fused"), cloud.intensity)
+    ev = evaluate_detection(fu.instances, truth)
+    assert fu.instances.detector == "fused"
+    assert ev["recall"] == 1.0 and ev["precision"] == 1.0 and ev["mean_position_error"] <= 0.02, ev
 
 
-RECALL_GREENHOUSE = 0.9
-PRECISION_GREENHOUSE = 0.9
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
+def test_detect_command_with_the_model(greenhouse_map: Path, tmp_path: Path) -> None:
+    out = tmp_path / "inst.json"
+    r = run_pheno("detect", greenhouse_map, "-o", out, "--method", "learned", "--model", "default", "-q")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["detector"] == "learned" and len(d["model_sha256"]) == 64 and len(d["instances"]) > 20
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    r = run_pheno("detect", greenhouse_map, "-o", tmp_path / "x.json", "--method", "learned", "--model", bad)
+    assert r.returncode == 2 and r.stderr.startswith("error:") and "not a readable detector model" in r.stderr
+    assert not (tmp_path / "x.json").exists()
+    r = run_pheno("detect", greenhouse_map, "-o", tmp_path / "x.json", "--method", "deep")
+    assert r.returncode == 2 and "method must be" in r.stderr
 
 
 def test_fused_each_confirms_the_other() -> None:
