@@ -340,13 +340,14 @@ GroundKind = Literal["csf", "normalised", "lowest"]
 # What CSF calls ground in a cloud cropped above the ground (canopies only) is the lowest layer
 # of the vegetation: its points scatter about a terrain model that is jagged at the model's own
 # cell and smooth only at coarser cells. Real ground, however steep or sparsely seen, has about
-# the same slope at both scales (measured on the real clouds of ../shared/data: 0 to 2.6
-# degrees apart; the sample orchard cropped above 0.5 or 1 m: 7 to 24 degrees apart, 7 with
-# CSF's flat defaults, 13 and more with the slope post-processing detect uses).
+# the same slope at both scales. Measured (median slope at 0.25 m minus at 1 m, degrees): the
+# real clouds of ../shared/data 0 to 2.6; a plantation on a slope with its ground points removed
+# (CSF's ground is then the trunks' feet, a fair terrain) 6; the sample orchard cropped above
+# 1 m 13 (7 with CSF's flat defaults, without the slope post-processing detect uses).
 ROUGH_GROUND = 0.04
 """Median distance (m) of CSF's ground points from the terrain above which the ground may be
 no surface (sample farms: under 0.02 m; real forest floors 0.01-0.06 m; cropped clouds 0.08 m+)."""
-JAGGED_DEG = 5.0
+JAGGED_DEG = 10.0
 """Degrees by which the median slope at the terrain cell may exceed the median slope at
 ``COARSE_CELLS`` times that cell before the ground counts as jagged (no surface)."""
 COARSE_CELLS = 4
