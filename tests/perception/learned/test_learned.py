@@ -304,3 +304,23 @@ def test_fused_each_confirms_the_other() -> None:
     got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
     assert got == [(2.06, 1.97), (7.0, 2.0), (8.05, 8.05)]
     assert f.detector == "fused"
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
+def test_fine_tune_command_records_its_labels(tmp_path: Path) -> None:
+    m = tmp_path / "map.ply"
+    write_cloud(m, Cloud(_plants_cloud(CENTRES) + np.array([*UTM, 0.0])))
+    lab = tmp_path / "fixed.geojson"
+    write_geojson(lab, _truth(CENTRES[:8] + UTM))
+    out = tmp_path / "mine.pt"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[train-detector]\nbatch = 2\ntile = 64\neval_every = 2\n")
+    r = run_pheno("train-detector", "-o", out, "--init", "default", "--labels", lab, "--map", m, "--steps", "2",
+                  "--config", cfg, "-q")
+    assert r.returncode == 0, r.stderr
+    ck = read_detector(out)
+    assert ck["training"]["init"] == "default" and ck["training"]["labels"] == str(lab)
+    assert ck["training"]["farms"][0]["plants"] == 8 and ck["training"]["steps"] == 2
+    assert (tmp_path / "mine.log.jsonl").is_file() and (tmp_path / "mine.settings.json").is_file()
+    r = run_pheno("train-detector", "-o", out, "--labels", lab)
+    assert r.returncode == 2 and "--labels and --map go together" in r.stderr
