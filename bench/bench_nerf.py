@@ -234,10 +234,39 @@ def score_renders(data: Path, renders: Path, frames: list[str]) -> dict[str, flo
     for name in frames:
         import cv2
 
-        img = cv2.imread(str(renders / (Path(name).stem + ".png")))[:, :, ::-1].astype(np.float32) / 255
+        raw = cv2.imread(str(renders / (Path(name).stem + ".png")))
+        if raw is None:
+            raise SystemExit(f"the peer wrote no render for {name}")
+        img = raw[:, :, ::-1].astype(np.float32) / 255
         ps.append(psnr(img, truth[Path(name).name]))
         ss.append(ssim(img, truth[Path(name).name]))
     return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss))}
+
+
+def _ours(data: Path, out: Path, seconds: float, kind: str, threads: int) -> dict[str, Any]:
+    """Train phenocli for ``seconds`` (``kind`` clock) and write the NeRF folder (``pheno mesh``
+    reads it); a folder already trained for that budget and threads is reused."""
+    from phenocli.nerf.train import NerfSettings, Trainer
+
+    done = out / "metrics.json"
+    if done.is_file():
+        m = json.loads(done.read_text())
+        if m.get("budget_s") == seconds and m.get("clock") == kind and m.get("threads") == threads:
+            return dict(m)
+    s = NerfSettings(preset="cpu", steps=10**7, threads=threads, checkpoint_every=10**9, box=demo_box(data))
+    tr = Trainer(data, out, s)
+
+    def cb(info: Any, t: Any) -> None:
+        if info.step % 100 == 0:
+            print(f"    phenocli step {info.step}: {clock(t, kind):.0f} s ({kind})", file=sys.stderr)
+        t.stop_requested = clock(t, kind) >= seconds
+
+    out.mkdir(parents=True, exist_ok=True)
+    tr.run(cb)
+    m = tr.write_outputs()
+    m.update(budget_s=seconds, clock=kind, holdout=tr.settings.holdout)
+    done.write_text(json.dumps(m, indent=2, default=str) + "\n")
+    return m
 
 
 def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: Path) -> dict[str, Any]:
@@ -248,15 +277,16 @@ def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: P
 
     py = peer_venv(venv)
     torch.set_num_threads(threads)
-    rows = run(data, out / "ours", [60 * minutes], kind, threads=threads)
-    tr = run.last_trainer  # type: ignore[attr-defined]
-    ours = {"method": "phenocli", "steps": rows[-1]["steps"], "psnr": rows[-1]["psnr"], "ssim": rows[-1]["ssim"],
-            "train_s": rows[-1]["cpu_s" if kind == "cpu" else "wall_s"], "eval_s": rows[-1]["eval_s"],
-            "threads": tr.threads, "n_test": len(tr.test_views)}
+    ours_dir = out / "ours"
+    metrics = _ours(data, ours_dir, 60 * minutes, kind, threads)
+    ours = {"method": "phenocli", "steps": metrics["steps"], "psnr": metrics["psnr_test"],
+            "ssim": metrics["ssim_test"],
+            "train_s": metrics["train_cpu_seconds" if kind == "cpu" else "train_seconds"],
+            "eval_s": metrics["eval_seconds"], "threads": metrics["threads"], "n_test": len(metrics["test_frames"])}
     pout = out / "nerfacto"
     budget = ["--cpu-seconds" if kind == "cpu" else "--wall-seconds", str(60 * minutes)]
     cmd = [str(py), str(RUNNER), str(data), str(pout), *budget, "--threads", str(threads),
-           "--holdout", str(tr.settings.holdout)]
+           "--holdout", str(metrics["holdout"])]
     env = {**__import__("os").environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     subprocess.run(cmd, check=True, env=env)
     res = json.loads((pout / "result.json").read_text())
