@@ -230,7 +230,9 @@ def _yard_parts(spec: FarmSpec, rng: np.random.Generator, terrain: Terrain,
             g = float(terrain.height(cu, cv))
             bv += [cu, cv, g + item.height * 0.35]  # sunk a third into the ground
             b.parts.append(Part(bv, bf, "stone"))
-            b.feature("boulder", _hull(bv[:, :2]), True, height=item.height)
+            # the hazard: where the stone stands higher than a wheel climbs (its low flanks are not)
+            high = bv[bv[:, 2] - terrain.height(bv[:, 0], bv[:, 1]) > STEP_HAZARD]
+            b.feature("boulder", _hull((high if len(high) >= 3 else bv)[:, :2]), True, height=item.height)
         elif item.kind == "hole":
             b.holes.append((cu, cv, item.length / 2))
             a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
