@@ -67,6 +67,8 @@ PLANE_MIN_SPREAD = 1e-6
 line, not a plane (a 1 mm spread): no slope is measured there."""
 FILL_WINDOW = 1.0
 """Side (m) of the squares in which the share of seen cells gives the map's point spacing."""
+FILL_POINTS = 4.0
+"""Returns the closing's square holds on average on open ground: empty one time in 50."""
 FILL_MAX = 0.5
 """The largest gap half-width (m) the point spacing may close: wider is a ditch or a hole
 whatever the density."""
@@ -404,9 +406,10 @@ def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
 
 
 def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
-    """The gap half-width (cells) that the map's point spacing leaves on open ground: from the
-    median share f of seen cells in the FILL_WINDOW squares that hold any, a uniform scatter of
-    ρ = -ln(1 - f) / res² points per m², so gaps of about 1 / sqrt(ρ)."""
+    """The half-width (cells) of the closing that the map's point spacing needs on open ground:
+    from the median share f of seen cells in the FILL_WINDOW squares that hold any, a uniform
+    scatter of ρ = -ln(1 - f) / res² points per m², and a square that holds FILL_POINTS of
+    them."""
     k = max(1, round(FILL_WINDOW / res))
     ny, nx = seen.shape
     pad = np.pad(seen, ((0, -ny % k), (0, -nx % k)))
@@ -417,8 +420,8 @@ def _fill_cells(seen: npt.NDArray[np.bool_], res: float) -> int:
     f = float(np.median(share))
     if f >= 1.0:
         return 1
-    spacing = 1.0 / math.sqrt(-math.log(1.0 - f) / res**2)
-    return int(min(max(1, math.ceil(spacing / (2 * res))), math.ceil(FILL_MAX / res)))
+    side = math.sqrt(FILL_POINTS / (-math.log(1.0 - f) / res**2))
+    return int(min(max(1, math.ceil((side / res - 1) / 2)), math.ceil(FILL_MAX / res)))
 
 
 def _seen_median(a: F64, seen: npt.NDArray[np.bool_], at: npt.NDArray[np.bool_], r: int) -> F64:

@@ -278,3 +278,24 @@ def test_same_grid_in_local_coordinates(field: Field, field_run: tuple) -> None:
     assert local.shape == grid.shape
     same = np.isclose(local.cost, grid.cost, atol=1e-3)
     assert same.mean() > 0.999
+
+
+def test_gaps_filled_from_the_maps_own_spacing() -> None:
+    """A sparse map (8 returns per m², as from the air) has gaps of a few cells on open ground:
+    they are closed, a 1.2 m hole is not, and a lone return is not taken for speckle."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([0, 0], [12, 10], size=(12 * 10 * 8, 2))
+    xy = xy[np.hypot(xy[:, 0] - 6, xy[:, 1] - 5) > 0.6]
+    xyz = np.column_stack([xy, 0.05 * xy[:, 0] + rng.normal(0, 0.01, len(xy))])
+    grid, stats = compute_traverse(xyz, TraverseParams())
+    assert stats["fill_holes"] >= 2
+    assert stats["speckle_points"] < 0.01 * len(xyz)
+    iy, ix = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    c = grid.centers(iy.ravel(), ix.ravel()).reshape(*grid.shape, 2)
+    r = np.hypot(c[..., 0] - 6, c[..., 1] - 5)
+    open_ = (r > 1.5) & (c[..., 0] > 1) & (c[..., 0] < 11) & (c[..., 1] > 1) & (c[..., 1] < 9)
+    assert grid.known[open_].mean() > 0.9
+    assert (grid.cost[open_] < 1.0).mean() > 0.9
+    assert grid.obstacles()[r < 0.3].all()
+    sparse_fixed, _ = compute_traverse(xyz, TraverseParams(fill_holes=1))
+    assert sparse_fixed.known[open_].mean() < grid.known[open_].mean()
