@@ -79,7 +79,7 @@ def _three(xyz: np.ndarray, inten: Any, model: Any, png: Path | None = None) -> 
     fu = fuse(le, cl.instances)
     if png is not None:
         _heat_png(le, cl.instances, png)
-    return {"classical": (cl.instances, t1 - t), "learned": (le.instances, t2 - t1), "fused": (fu, t2 - t1),
+    return {"classical": (cl.instances, t1 - t), "learned": (le.instances, t2 - t1), "fused": (fu, t2 - t),
             "mode": cl.stats.get("mode")}
 
 
@@ -127,7 +127,13 @@ def main() -> None:
     ap.add_argument("--fine-tune", metavar="KIND", default=None,
                     help="only the fine-tuning figures: label 10 plants of a KIND farm, fine-tune, score the rest")
     ap.add_argument("--fine-tune-steps", type=int, default=150)
+    ap.add_argument("--big", type=int, default=0, metavar="N",
+                    help="only the timing: learned and fused on the sample orchard tiled to N points "
+                         "(bench_detect's tiling)")
     args = ap.parse_args()
+    if args.big:
+        _big(args)
+        return
     if args.fine_tune:
         _fine_tune(args)
         return
@@ -198,6 +204,31 @@ def _agg(ss: list[dict[str, Any]]) -> str:
     ok = np.mean([s["recall"] >= PASS and s["precision"] >= PASS for s in ss])
     return (f"{rec:.2f} {prec:.2f} {np.mean(pos) if pos else float('nan'):.3f} "
             f"{np.mean(size) if size else float('nan'):.3f} pass {100 * ok:.0f}%")
+
+
+def _big(args: argparse.Namespace) -> None:
+    """Seconds of the learned detector (and the rest) on a map of ``--big`` points."""
+    import torch
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_detect import tile_offsets, tiled, tiled_truth
+
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.truth import read_truth
+    from phenocli.perception.learned.infer import load_model
+
+    torch.set_num_threads(1)
+    m, d = _sample_map("orchard", args.work)
+    cloud = read_cloud(m)
+    off = tile_offsets(cloud.xyz, args.big)
+    xyz = tiled(cloud.xyz, off, np.random.default_rng(0))
+    inten = np.tile(cloud.intensity, len(off)) if cloud.intensity is not None else None
+    truth = tiled_truth(read_truth(d).plants, off)
+    r = _three(xyz, inten, load_model(args.model, "cpu"))
+    for meth in ("classical", "learned", "fused"):
+        s = _score(r[meth][0], truth)
+        print(f"{len(xyz)} points ({len(off)} copies of the sample orchard): {meth:<10} {r[meth][1]:.1f} s, recall "
+              f"{s['recall']:.3f} precision {s['precision']:.3f} position {_fmt(s['pos'])} m")
 
 
 def _fine_tune(args: argparse.Namespace) -> None:
