@@ -17,7 +17,8 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
 - λ, step: the largest gap between a cell's fitted plane and its neighbours' (those within
   ``step_reach``, a wheel's radius) beyond what the plane predicts (a ramp's own rise is no
   step, and the plane averages one cell's noise away).
-- unknown cells (no points) are negative obstacles: their cost is ``unknown_cost``. Gaps the
+- unknown cells (no points, or only overhang: the ground under a canopy seen from above) are
+  negative obstacles: their cost is ``unknown_cost``. Gaps the
   point spacing leaves (``fill_holes``) are known, and cost what the seen cells around them do.
 - Υ = θ + α_s s/s_crit + α_λ λ/λ_crit. Two rules of where a robot can be come on top: the seen
   cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden floor) are
@@ -502,7 +503,9 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     z_step = np.where(np.isfinite(planes.z) & np.isfinite(surf.z), planes.z, surf.z)
     step = _step(z_step, planes.gx, planes.gy, p.resolution, p.step_reach)
 
-    seen = (cp.count > 0).reshape(fr.shape)
+    # seen: the ground (or what stands on it) is in view; a cell with only overhang above the
+    # robot (a canopy seen from above) is as unknown as an empty one
+    seen = np.isfinite(surf.z_cell) | ((cp.count > 0).reshape(fr.shape) & ~surf.overhang)
     fill = _fill_cells(seen, p.resolution) if p.fill_holes is None else p.fill_holes
     stats["fill_holes"] = fill
     known = seen

@@ -149,6 +149,7 @@ class Surface:
     solid : raised and seen as a solid top (enough returns on it, or a raised neighbour at
         its height): an object, where a lone raised return is ground cover
     speckle : (n,) per point in the caller's order, dropped as speckle below the ground
+    overhang : the cell's lowest kept return is higher than the robot above the CSF terrain
     """
 
     z_cell: F64
@@ -157,6 +158,7 @@ class Surface:
     raised: B
     solid: B
     speckle: B
+    overhang: B
 
 
 def wheel_surface(cp: CellPoints, terrain_z: F64, *, band: float, speckle_gap: float,
@@ -175,7 +177,8 @@ def wheel_surface(cp: CellPoints, terrain_z: F64, *, band: float, speckle_gap: f
     z_sum = np.bincount(cp.cell[top], weights=cp.z[top], minlength=cp.n_cells)
     with np.errstate(invalid="ignore", divide="ignore"):
         z_cell = np.where(n_top > 0, z_sum / np.maximum(n_top, 1), np.nan).reshape(ny, nx)
-    z_cell[z_low.reshape(ny, nx) - terrain_z > robot_height] = np.nan  # overhang, ground unseen
+    overhang = z_low.reshape(ny, nx) - terrain_z > robot_height  # the ground unseen
+    z_cell[overhang] = np.nan
     opened = consistent_surface(z_cell, open_cells)
     raised = np.isfinite(z_cell) & (z_cell - opened > band)
     # a cell that is not raised keeps its own surface (at the grid's and at unknown cells'
@@ -190,4 +193,4 @@ def wheel_surface(cp: CellPoints, terrain_z: F64, *, band: float, speckle_gap: f
     solid = raised & ((n_top_g >= solid_min_points) | company)
     speckle = np.zeros(len(cp.z), dtype=bool)
     speckle[cp.order[spk]] = True
-    return Surface(z_cell, e, n_top_g, raised, solid, speckle)
+    return Surface(z_cell, e, n_top_g, raised, solid, speckle, overhang)
