@@ -16,6 +16,7 @@ All work is done about the registry's centroid, so UTM-sized coordinates keep th
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +36,8 @@ MIN_PLANTS = 3
 """Fewer plants than this on either side cannot fix a rotation and a translation with any check."""
 ANGLE_CHUNK = 64
 """Headings voted at once (bounds the memory of the vote to ANGLE_CHUNK * n * m translations)."""
+PERMUTATIONS = 200
+"""Shuffles of the registry's traits that estimate the agreement of unrelated plants."""
 PROCRUSTES_ITERATIONS = 8
 """Nearest-neighbour / Procrustes rounds per hypothesis; it settles in three or four."""
 
@@ -57,9 +60,13 @@ class AlignParams:
     growth is removed: plants grow at different rates, and detection measures them within ~10 %."""
     min_overlap: float = 0.5
     """Share of the smaller side's plants that must align, else the visit is refused (another farm)."""
-    min_agreement: float = 0.65
-    """Mean trait agreement (0..1) of the aligned plants below which the visit is refused: the same
-    planting grid on another farm aligns, but its plants are not these plants."""
+    min_agreement: float = 0.5
+    """Mean trait agreement (0..1) of the aligned plants below which the visit is refused."""
+    min_agreement_z: float = 5.0
+    """How many standard deviations the aligned plants' trait agreement must stand above chance
+    (the same pairs with the registry's traits shuffled) for them to be these plants: the same
+    planting grid on another farm aligns as well, but its plants agree about as well as shuffled
+    ones (1 to 3.6 standard deviations on the synthetic seasons), a visit of this farm 6 to 13 above."""
     ambiguity: float = 0.1
     """Hypotheses scoring within this share of the best are compared on the maps (ICP) when given."""
     icp_voxel: float = 0.1
@@ -80,6 +87,8 @@ class AlignParams:
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise InputError(f"{name} must be in [0, 1], got {v}")
+        if self.min_agreement_z < 0:
+            raise InputError(f"min_agreement_z must be >= 0, got {self.min_agreement_z}")
         if self.hypotheses < 1 or self.trait_sigma <= 0 or self.icp_voxel <= 0:
             raise InputError("hypotheses must be >= 1, trait_sigma and icp_voxel > 0")
 
@@ -97,6 +106,10 @@ class Alignment:
     score: float
     runner_up: float
     """Score of the best hypothesis that is not this one (0 when none)."""
+    chance: float = 0.0
+    """The trait agreement of the same pairs with the registry's traits shuffled."""
+    chance_z: float = 0.0
+    """How many standard deviations of the shuffles the agreement stands above chance."""
     method: str = "layout"
     icp: dict[str, Any] = field(default_factory=dict)
     n_min: int = 0
@@ -104,7 +117,8 @@ class Alignment:
 
     def to_json(self) -> dict[str, Any]:
         return {"method": self.method, "gate_m": self.gate, "inliers": self.inliers, "overlap": self.overlap,
-                "trait_agreement": self.agreement, "score": self.score, "runner_up_score": self.runner_up,
+                "trait_agreement": self.agreement, "trait_agreement_by_chance": self.chance,
+                "trait_agreement_z": self.chance_z, "score": self.score, "runner_up_score": self.runner_up,
                 "icp": self.icp}
 
 
@@ -179,6 +193,24 @@ def _evaluate(h: _Hyp, P: F64, tree: cKDTree, gate: float, fp: F64, fq: F64, sig
     h.agreement = float(agree.mean())
     h.score = float((close * agree).sum())
     return h
+
+
+def _chance_agreement(h: _Hyp, fp: F64, fq: F64, sigma: float) -> tuple[float, float]:
+    """The trait agreement the same plant positions would show if the plants were others, as the
+    mean and standard deviation over shuffles of the registry's traits among the inlier pairs
+    (PERMUTATIONS of them, a fixed seed)."""
+    i, j = h.pairs[:, 0], h.pairs[:, 1]
+    if len(i) < 2 or not np.isfinite(fp[i]).any() or not np.isfinite(fq[j]).any():
+        return 0.0, 0.0
+    rng = np.random.default_rng(0)
+    perm = np.argsort(rng.random((PERMUTATIONS, len(j))), axis=1)
+    diff = fp[i][None] - fq[j][perm]  # (K, n, 2)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a trait unknown everywhere: all-NaN medians
+        growth = np.nan_to_num(np.nanmedian(diff, axis=1, keepdims=True))
+    r = np.nan_to_num((diff - growth) / sigma)
+    agree = np.exp(-0.5 * (r**2).sum(axis=2)).mean(axis=1)
+    return float(agree.mean()), float(agree.std())
 
 
 def _vote(P: F64, Q: F64, angles: F64, cell: float, top: int) -> list[_Hyp]:
@@ -258,13 +290,18 @@ def align_layouts(P3: F64, Q3: F64, params: AlignParams, p_heights: F64 | None =
     best = distinct[0]
     overlap = best.inliers / min(n, m)
     T = _to_T(best, p_shift, origin)
+    chance, chance_sd = _chance_agreement(best, fp, fq, params.trait_sigma)
+    z = (best.agreement - chance) / max(chance_sd, 1e-9)
     al = Alignment(T, gate, best.inliers, overlap, best.agreement, best.score,
-                   distinct[1].score if len(distinct) > 1 else 0.0, n_min=min(n, m))
-    if best.inliers < MIN_PLANTS or overlap < params.min_overlap or best.agreement < params.min_agreement:
+                   distinct[1].score if len(distinct) > 1 else 0.0, chance, z, n_min=min(n, m))
+    traits_known = bool(np.isfinite(fp).any() and np.isfinite(fq).any())
+    if (best.inliers < MIN_PLANTS or overlap < params.min_overlap or best.agreement < params.min_agreement
+            or (traits_known and z < params.min_agreement_z)):
         raise InputError(
             f"no plausible alignment of this visit to the registry: the best aligns {best.inliers} of "
-            f"{min(n, m)} plants (needs {params.min_overlap:.0%}) with trait agreement {best.agreement:.2f} "
-            f"(needs {params.min_agreement:.2f}); is it a visit of another farm?")
+            f"{min(n, m)} plants (needs {params.min_overlap:.0%}) with trait agreement {best.agreement:.2f}, "
+            f"{z:.1f} standard deviations above chance ({chance:.2f}; needs {params.min_agreement:.2f} and "
+            f"{params.min_agreement_z:.1f}); is it a visit of another farm?")
     return al, distinct, p_shift, origin
 
 
@@ -317,7 +354,8 @@ def refine_with_maps(al: Alignment, hyps: list[_Hyp], p_shift: F64, origin: F64,
     results.sort(key=lambda r: (-r[0], r[1]))
     fit, rmse, T_f, T0, move, h = results[0]
     runner = max((g.score for g in hyps if g is not h), default=0.0)
-    out = Alignment(T_f, al.gate, h.inliers, h.inliers / al.n_min, h.agreement, h.score, runner, "layout+icp",
+    out = Alignment(T_f, al.gate, h.inliers, h.inliers / al.n_min, h.agreement, h.score, runner, al.chance,
+                    al.chance_z, "layout+icp",
                     {"fitness": fit, "inlier_rmse_m": rmse, "shift_at_plants_m": float(move),
                      "hypotheses_compared": len(results),
                      "fitness_of_others": [r[0] for r in results[1:]]}, al.n_min)
