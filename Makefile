@@ -126,8 +126,9 @@ bench: setup ## Benchmarks (print tables; medians)
 	$(BIN)/python bench/bench_plan.py
 	$(BIN)/python bench/bench_mesh.py
 
-model: setup ## Remake the shipped learned detector (phenocli/perception/learned/default.pt; ~35 min on a busy 2-core CPU)
+model: setup ## Remake the shipped learned detector (phenocli/perception/learned/default.pt; ~14 CPU-min of training)
 	nice -n 10 $(PHENO) train-detector -o phenocli/perception/learned/default.pt --farms 24 --farm-seed 1 --steps 1000
+	nice -n 10 $(PHENO) train-detector -o phenocli/perception/learned/default.pt --resume --steps 1800
 
 clean: ## Remove work/ (not the venv)
 	rm -rf $(WORK)
