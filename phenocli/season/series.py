@@ -26,8 +26,10 @@ __all__ = ["TRAITS", "SeasonParams", "collect_season", "plot_growth", "write_sea
 log = get_logger(__name__)
 TRAITS: tuple[tuple[str, str], ...] = (
     ("height_m", "height (m)"), ("crown_diameter_m", "crown diameter (m)"),
-    ("crown_area_m2", "crown area (m²)"), ("volume_m3", "volume (m³)"))
-"""The traits of the series: the mesh's traits.json key and the panel's label."""
+    ("crown_area_m2", "crown area (m²)"), ("volume_m3", "volume (m³)"),
+    ("hull_volume_m3", "convex hull volume (m³)"))
+"""The traits of the series: the mesh's traits.json key and the panel's label (``volume_m3`` is
+empty where the mesh is not watertight; its convex hull's volume is always there)."""
 LEGEND_MAX = 20
 """More plants than this are drawn without a legend (their colours repeat)."""
 COLUMNS = ("visit", "date", "farm_id", "instance", "status", *(k for k, _ in TRAITS), "height_detect_m")
@@ -114,18 +116,24 @@ def plot_growth(path: Path, rows: list[dict[str, Any]], title: str = "") -> int:
     dates = {r["visit"]: r["date"] for r in rows}
     use_dates = all(dates[v] for v in order)
     x_of = {v: (dt.date.fromisoformat(dates[v]) if use_dates else k) for k, v in enumerate(order)}
-    fig, axes = plt.subplots(1, len(TRAITS), figsize=(4.2 * len(TRAITS), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(TRAITS), figsize=(3.8 * len(TRAITS), 3.6), squeeze=False)
     drawn: dict[int, Any] = {}  # farm id -> a line of it, for the legend
     ids = sorted({r["farm_id"] for r in rows})
     cmap = plt.get_cmap("tab20")
     for ax, (key, label) in zip(axes[0], TRAITS, strict=True):
+        ax.set_title(label)
+        if all(r[key] is None for r in rows):
+            ax.text(0.5, 0.5, "no values\n(no watertight mesh)" if key == "volume_m3" else "no values",
+                    ha="center", va="center", transform=ax.transAxes, color="0.4")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
         for n, fid in enumerate(ids):
             pts = [(x_of[r["visit"]], r[key]) for r in rows if r["farm_id"] == fid and r[key] is not None]
             if not pts:
                 continue
             xs, ys = zip(*pts, strict=True)
             drawn[fid] = ax.plot(xs, ys, "o-", color=cmap(n % 20), lw=1.4, ms=4, label=f"{fid}")[0]
-        ax.set_title(label)
         ax.grid(alpha=0.3)
         ax.set_xticks([x_of[v] for v in order], order if not use_dates else
                       [f"{v}\n{dates[v][5:]}" for v in order], fontsize=8)
