@@ -64,3 +64,22 @@ def test_submit_and_status_scripts_run_jobs_and_report_their_end(tmp_path: Path)
     assert _wait(tmp_path / "spool", jobs["bad.sh"], env) == "failed"
     st = subprocess.run([str(PROFILE / "status.sh"), "job-never-submitted"], capture_output=True, text=True, env=env)
     assert st.stdout.strip() == "failed"
+
+
+@pytest.mark.skipif(shutil.which("setsid") is None, reason="needs setsid")
+def test_cancel_stops_a_jobs_whole_process_group(tmp_path: Path) -> None:
+    env = {**os.environ, "PHENO_CLUSTER_SPOOL": str(tmp_path / "spool")}
+    job = tmp_path / "long.sh"
+    job.write_text(f"sleep 30 & echo $! > {tmp_path}/child.pid; wait\n")
+    jid = subprocess.run([str(PROFILE / "submit.sh"), "1", str(job)], capture_output=True, text=True, env=env,
+                         check=True).stdout.strip()
+    for _ in range(50):
+        if (tmp_path / "child.pid").exists() and (tmp_path / "child.pid").read_text().strip():
+            break
+        time.sleep(0.1)
+    child = int((tmp_path / "child.pid").read_text())
+    assert _wait(tmp_path / "spool", jid, env) == "running"
+    subprocess.run([str(PROFILE / "cancel.sh"), jid], env=env, check=True)
+    assert _wait(tmp_path / "spool", jid, env) == "failed"
+    time.sleep(0.2)
+    assert not Path(f"/proc/{child}").exists() or "zombie" in Path(f"/proc/{child}/status").read_text().lower()
