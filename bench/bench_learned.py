@@ -232,7 +232,8 @@ def _big(args: argparse.Namespace) -> None:
 
 
 def _fine_tune(args: argparse.Namespace) -> None:
-    """Labels of the 10 plants nearest one corner of a farm (as a user would label a patch), the
+    """Labels of the patch round the 10 plants nearest one corner of a farm (every plant in it, as a
+    user labels a patch), the
     shipped model fine-tuned on them, both scored on the farm's other plants (out of the
     labelled hull grown by the margin)."""
     import torch
@@ -253,10 +254,13 @@ def _fine_tune(args: argparse.Namespace) -> None:
     c = truth.centers()[:, :2]
     corner = c.min(axis=0)
     near = np.argsort(np.linalg.norm(c - corner, axis=1))[:10]
-    labels = InstanceSet([truth.instances[k] for k in near], "map")
+    p = TrainParams(steps=args.fine_tune_steps)
+    ten = [truth.instances[k] for k in near]
+    hull = MultiPoint([tuple(q) for i in ten for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
+    # a user labels every plant of the patch: the labelled part counts as "no other plant here"
+    labels = InstanceSet([i for i in truth.instances if contains_xy(hull, i.center[0], i.center[1])], "map")
     lab = args.work / f"labels_{kind}.json"
     write_instances(lab, labels)
-    p = TrainParams(steps=args.fine_tune_steps)
     hull = MultiPoint([tuple(q) for i in labels.instances for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
     rest = InstanceSet([i for i in truth.instances if not contains_xy(hull, i.center[0], i.center[1])], "map")
 
@@ -273,7 +277,8 @@ def _fine_tune(args: argparse.Namespace) -> None:
     t.run()
     t.write_outputs()
     after = score(load_model(out, "cpu"))
-    print(f"fine-tuning on {kind} farm seed {args.first_seed + 100}: 10 labelled plants, {len(rest.instances)} "
+    print(f"fine-tuning on {kind} farm seed {args.first_seed + 100}: {len(labels.instances)} labelled plants (the "
+          f"patch round the 10 nearest a corner), {len(rest.instances)} "
           f"others scored; {t.step} steps in {time.perf_counter() - t0:.0f} s")
     for name, s in (("before", before), ("after", after)):
         print(f"  {name:<7} recall {s['recall']:.3f} precision {s['precision']:.3f} position {_fmt(s['pos'])} m "

@@ -350,6 +350,8 @@ class Trainer:
                 or (p.minutes is not None and self.seconds >= 60 * p.minutes))
 
     def train_step(self) -> dict[str, float]:
+        import torch
+
         from phenocli.perception.learned.model import centernet_loss
 
         b = self.batch()
@@ -357,6 +359,10 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = _cosine(self.step, total, self.lr)
         self.net.train()
+        if self.fine_tune:  # a few plants of one map: keep the batch-norm statistics of the farms
+            for mod in self.net.modules():
+                if isinstance(mod, torch.nn.BatchNorm2d):
+                    mod.eval()
         out = self.net(b["x"])
         ls = centernet_loss(out, b["heat"], b["reg"], b["reg_mask"], b["stem_mask"], b["valid"])
         self.opt.zero_grad(set_to_none=True)
