@@ -271,24 +271,46 @@ def _collision(cp: CellPoints, surf: Surface, terrain_z: F64, p: TraverseParams,
     return theta, veg.reshape(ny, nx)
 
 
+def _box_sum(M: F64, r: int) -> F64:
+    """(10, ny, nx) sums of M over the (2r+1)² window around each cell (zero outside)."""
+    k = 2 * r + 1
+    c = np.pad(M, ((0, 0), (r + 1, r), (r + 1, r))).cumsum(axis=1).cumsum(axis=2)
+    return np.asarray(c[:, k:, k:] - c[:, :-k, k:] - c[:, k:, :-k] + c[:, :-k, :-k])
+
+
 def _window_moments(M: F64, z: F64, r: int, gate: float, bend: float, gx: F64, gy: F64, res: float) -> F64:
     """Per-cell moments (10, ny, nx) summed over the (2r+1)² window around each cell, over the
     window cells on the centre's surface: within ``gate`` + ``bend`` per metre of the plane
     through the centre's surface with gradient (gx, gy). A cell without a surface of its own
-    (a filled gap, overhang) takes its whole window."""
+    (a filled gap, overhang) takes its whole window.
+
+    The plain window sums (cumulative sums) serve every cell whose window is all on its
+    surface; only the cells beside another surface (a step, an object) are summed cell by
+    cell over the window."""
     ny, nx = z.shape
-    Mp = np.pad(M, ((0, 0), (r, r), (r, r)))
     zp = np.pad(z, r, constant_values=np.nan)
-    no_own = ~np.isfinite(z)
-    S = np.zeros_like(M)
+    shifts = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
+
+    def apart(nb: F64, zc: F64, gxc: F64, gyc: F64, dy: int, dx: int) -> npt.NDArray[np.bool_]:
+        off = np.abs(nb - zc - (gxc * dx + gyc * dy) * res)
+        return np.asarray(np.isfinite(zc) & np.isfinite(nb) & ~(off <= gate + bend * res * math.hypot(dy, dx)))
+
+    mixed = np.zeros((ny, nx), dtype=bool)
     with np.errstate(invalid="ignore"):
-        for dy in range(-r, r + 1):
-            for dx in range(-r, r + 1):
-                nb = zp[r + dy:r + dy + ny, r + dx:r + dx + nx]
-                off = np.abs(nb - z - (gx * dx + gy * dy) * res)
-                same = (off <= gate + bend * res * math.hypot(dy, dx)) | no_own
-                np.add(S, Mp[:, r + dy:r + dy + ny, r + dx:r + dx + nx], out=S,
-                       where=np.broadcast_to(same, S.shape))
+        for dy, dx in shifts:
+            mixed |= apart(zp[r + dy:r + dy + ny, r + dx:r + dx + nx], z, gx, gy, dy, dx)
+    S = _box_sum(M, r)
+    iy, ix = np.nonzero(mixed)
+    if len(iy):
+        Mp = np.pad(M, ((0, 0), (r, r), (r, r)))
+        zc, gxc, gyc = z[iy, ix], gx[iy, ix], gy[iy, ix]
+        sub = np.zeros((M.shape[0], len(iy)))
+        with np.errstate(invalid="ignore"):
+            for dy, dx in shifts:
+                y, x = iy + r + dy, ix + r + dx
+                keep = ~apart(zp[y, x], zc, gxc, gyc, dy, dx)
+                sub += Mp[:, y, x] * keep
+        S[:, iy, ix] = sub
     return S
 
 
