@@ -36,6 +36,8 @@ __all__ = ["PARTIAL_NAME", "PRESETS", "NerfSettings", "Preset", "StepInfo", "Tra
 log = get_logger(__name__)
 PARTIAL_NAME = "checkpoint.partial.pt"
 METRICS_SCHEMA = "phenocli.nerf-metrics/1"
+DIST_WEIGHT = 0.01
+"""mip-NeRF 360's λ_dist, the default in contracted space."""
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
 
 PresetName = Literal["auto", "quick", "cpu", "ngp"]
@@ -69,9 +71,10 @@ class NerfSettings:
     """λ_occ of the FreeNeRF occlusion term; 0 turns it off."""
     occ_k: int = 32
     """K: the occlusion term penalises the density of the first K marching steps of each ray."""
-    dist_weight: float = 0.01
-    """λ_dist of mip-NeRF 360's distortion loss (against haze and floaters; mip-NeRF 360's 0.01);
-    0 turns it off. Ground-plane scene at 2 CPU-minutes: 20.0 -> 22.5 dB, the ghost crowns gone."""
+    dist_weight: float | None = None
+    """λ_dist of mip-NeRF 360's distortion loss (against haze and floaters); 0 turns it off; None:
+    DIST_WEIGHT where space is contract, 0 in a box (measured only on contracted scenes: the
+    ground-plane scene at 2 CPU-minutes 20.0 -> 22.5 dB, the ghost crowns gone)."""
     march_steps: int | None = None
     """Marching steps across the scene box's diagonal."""
     early_stop: float = 1e-4
@@ -130,7 +133,9 @@ class NerfSettings:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise InputError(f"{name} must be at least 1, got {v}")
-        for name in ("far_steps", "occ_weight", "dist_weight", "occ_k", "holdout", "threads", "early_stop",
+        if self.dist_weight is not None and self.dist_weight < 0:
+            raise InputError(f"dist_weight must not be negative, got {self.dist_weight}")
+        for name in ("far_steps", "occ_weight", "occ_k", "holdout", "threads", "early_stop",
                      "weight_decay"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name} must not be negative, got {getattr(self, name)}")
@@ -292,6 +297,8 @@ class Trainer:
         s.model.background = s.background if s.background != "auto" else ("random" if alpha else "learned")
         if s.space == "auto":
             s.space = "contract" if s.model.background == "learned" else "box"
+        if s.dist_weight is None:
+            s.dist_weight = DIST_WEIGHT if s.space == "contract" else 0.0
         opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k,
                              space=s.space, far_steps=s.far_steps, far=s.far,
                              distortion=s.dist_weight > 0)
@@ -377,7 +384,7 @@ class Trainer:
         mse = torch.mean((out.rgb - target) ** 2)
         loss = mse + s.occ_weight * out.occ if s.occ_weight > 0 else mse
         if out.dist is not None:
-            loss = loss + s.dist_weight * out.dist
+            loss = loss + float(s.dist_weight or 0.0) * out.dist
         for g in self.opt.param_groups:
             g["lr"] = self.lr_at(self.step)
         self.opt.zero_grad(set_to_none=True)
