@@ -187,9 +187,9 @@ def speed(data: Path, out: Path, kind: str, repeats: int, minutes: float) -> dic
     print(f"  rendering the {len(tr.test_views)} held-out views ({len(origins):,} rays, median of {repeats}):")
     print(f"  {'mode':<34}{'samples/ray':>12}{'seconds':>9}{'speed-up':>9}{'max |Δ|':>9}{'mean |Δ|':>10}")
     base = res["dense (no grid, no early stop)"]["seconds"]
-    for name, r in res.items():
-        print(f"  {name:<34}{r['samples_per_ray']:>12.1f}{r['seconds']:>9.2f}{base / r['seconds']:>8.1f}x"
-              f"{r['max_diff']:>9.4f}{r['mean_diff']:>10.5f}")
+    for name, row in res.items():
+        print(f"  {name:<34}{row['samples_per_ray']:>12.1f}{row['seconds']:>9.2f}{base / row['seconds']:>8.1f}x"
+              f"{row['max_diff']:>9.4f}{row['mean_diff']:>10.5f}")
     return {"throughput": th, "render": res}
 
 
