@@ -134,7 +134,8 @@ def run_farm(seed: int, work: Path, marks: Marks, kind: str | None = None) -> di
             "eval_traverse", ["eval", "traverse", str(d / "traverse.npz"), "--truth", str(d),
                               "-o", str(d / "traverse_eval.json"), "-q"]):
         hz = json.loads((d / "traverse_eval.json").read_text()).get("hazards", {})
-        ramps = [r["abs_err_median_deg"] for r in hz.get("ramps", []) if r["abs_err_median_deg"] is not None]
+        ramps = [r["abs_err_median_deg"] for r in hz.get("ramps", [])
+                 if r["abs_err_median_deg"] is not None and r.get("scored", True)]
         row["traverse"] = {"auc": hz.get("auc"), "safe_obstacle_fraction": hz.get("safe_obstacle_fraction"),
                            "hazard_obstacle_fraction": hz.get("hazard_obstacle_fraction"),
                            "ramp_err_deg": ramps, "hazard_cells": hz.get("hazard_cells"),
