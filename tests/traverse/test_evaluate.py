@@ -37,6 +37,7 @@ def _truth(tmp_path: Path) -> tuple[Truth, np.ndarray, np.ndarray]:
     safe = ~hazard
     safe[8:22, 8:22] = False  # the margin round the hazard is neither
     slope = np.zeros((ny, nx), np.float32)
+    slope[10:30, 30:50] = 15.0  # the ramp's surface (2 x 2 m from x0, y0 below)
     write_npz(tmp_path / "terrain.npz", {"hazard": hazard, "safe": safe, "slope_deg": slope,
                                          "origin": np.array(ORIGIN), "resolution": np.float64(0.1)})
     x0, y0 = ORIGIN[0] + 3.0, ORIGIN[1] + 1.0
@@ -63,7 +64,8 @@ def test_hazards_scored_against_the_truth_grid(tmp_path: Path) -> None:
     assert perfect["hazard_obstacle_fraction"] == 1.0 and perfect["hazard_cells"] == 100
     assert perfect["by_kind"]["boulder"]["obstacle_fraction"] == 1.0
     (ramp,) = perfect["ramps"]
-    assert ramp["abs_err_median_deg"] == pytest.approx(1.0, abs=1e-4) and ramp["cells"] > 100
+    assert ramp["abs_err_median_deg"] == pytest.approx(1.0, abs=1e-4) and ramp["cells"] > 100 and ramp["scored"]
+    assert ramp["true_median_deg"] == pytest.approx(15.0)
     # a grid that marks a tenth of the safe ground obstacle, and misses half the hazard
     cost = np.where(hazard, 2.0, 0.1)
     cost[:4] = 1.5
