@@ -14,7 +14,7 @@ SAMPLE := sample_data
 SCENES := orchard greenhouse
 STAMP  := $(VENV)/.installed
 
-.PHONY: help setup sample-data demo test lint bench clean season season-cluster
+.PHONY: help setup sample-data demo test lint bench bench-farms bench-learned bench-nerf clean season season-cluster
 .SECONDARY:  # keep the chain's intermediate files
 
 help: ## Show the targets
@@ -119,12 +119,25 @@ lint: setup ## ruff and mypy
 	$(BIN)/ruff check phenocli tests bench
 	$(BIN)/mypy
 
-bench: setup ## Benchmarks (print tables; medians)
+# every benchmark makes or finds its own inputs; the ones that need ../shared/data skip with a line
+bench: setup ## Benchmarks (print tables; medians); the 30-farm matrix is `make bench-farms`, the NeRF one `make bench-nerf`
 	$(BIN)/python bench/bench_map.py
 	$(BIN)/python bench/bench_detect.py
+	$(BIN)/python bench/bench_canopy.py
 	$(BIN)/python bench/bench_traverse.py
 	$(BIN)/python bench/bench_plan.py
+	$(BIN)/python bench/bench_frames.py
 	$(BIN)/python bench/bench_mesh.py
+	$(BIN)/python bench/bench_farms.py --quick
+
+bench-farms: setup ## The farm matrix: 30 drawn farms through map, detect, graph, traverse, plan (about 25 min)
+	nice -n 10 $(BIN)/python bench/bench_farms.py --farms 30 --work $(WORK)/farms
+
+bench-learned: setup ## Learned vs classical vs fused detection on unseen drawn farms and the real plots
+	nice -n 10 $(BIN)/python bench/bench_learned.py
+
+bench-nerf: setup ## NeRF: PSNR/SSIM over time on the plant datasets (long: minutes of training per run)
+	nice -n 10 $(BIN)/python bench/bench_nerf.py
 
 model: setup ## Remake the shipped learned detector (phenocli/perception/learned/default.pt; ~14 CPU-min of training)
 	nice -n 10 $(PHENO) train-detector -o phenocli/perception/learned/default.pt --farms 24 --farm-seed 1 --steps 1000
