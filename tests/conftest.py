@@ -32,7 +32,7 @@ def run_pheno(*args: str | Path, check: bool = False,
         from phenocli.cli.main import main
 
         out, err = io.StringIO(), io.StringIO()
-        cwd = os.getcwd()
+        cwd = Path.cwd()
         os.chdir(ROOT)
         try:
             with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
