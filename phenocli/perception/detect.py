@@ -81,6 +81,11 @@ class DetectParams:
     """Lowest plant kept by the stem path (m)."""
     min_crown: float = 0.2
     """Narrowest crown width of a plant (m); posts and poles are thinner."""
+    post_concentration: float = 2.0
+    """A stem is a bare post, not a plant, where from the stem zone's top to the top of what
+    stands around it its thin section (within ``min_crown``/2 of its axis) holds at least this
+    many times the returns per m² of the ring out to ``min_spacing``, at most heights: a pole
+    with no crown on it (a crown spreads over the ring, a trunk ends under its crown); 0: off."""
     min_points: int = 20
     """Fewer points than this are stray returns, not a plant (stem path)."""
     min_spacing: float = 0.3
@@ -119,6 +124,8 @@ class DetectParams:
         for name in ("min_height", "min_plant_height", "min_crown", "min_tree_height", "stem_floor"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.post_concentration >= 0:
+            raise InputError(f"post_concentration must be >= 0, got {self.post_concentration!r}")
         if self.min_points < 1:
             raise InputError(f"min_points must be >= 1, got {self.min_points}")
         if self.stem_band is not None:

@@ -32,7 +32,8 @@ from phenocli.io.instances import Instance
 from phenocli.perception.bev import Grid, dominant_direction, footprint_markers, split_footprint
 from phenocli.perception.detect import DetectParams, MethodResult, Scene, timed
 
-__all__ = ["Circles", "StemBands", "Stems", "detect_stems", "fit_circles", "stem_band", "stem_bands"]
+__all__ = ["Circles", "Poles", "StemBands", "Stems", "bare_posts", "detect_stems", "fit_circles",
+           "stem_band", "stem_bands"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -404,6 +405,84 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     return Stems(stems[keep], seeds[keep], radius[keep])
 
 
+POST_SLICE = 0.1
+"""Height slices (m) in which a post's thin section is compared with the ring around it."""
+POST_CROWN_SHARE = 0.5
+"""A plant's crown, above the top of its stem's thin section, holds at least this share of its
+region's returns; the foliage a post stands in (a hedge, a neighbour's edge) reaches little
+above the post's top."""
+POST_TOP_QUANTILE = 98.0
+"""The top of what stands around a stem: this percentile of the heights near it (a stray
+return above does not raise it)."""
+
+
+class Poles(NamedTuple):
+    pole: npt.NDArray[np.bool_]
+    """(k,) the stem's thin section goes on above the stem zone (``bare_posts``)."""
+    top: F64
+    """(k,) height of the top of that section (m; the stem zone's top where it has none)."""
+
+
+def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach: float,
+               concentration: float) -> Poles:
+    """Which stems go on above the stem zone as a bare pole, and the pole's top.
+
+    xy, h : (n, 2), (n,) points and heights above ground; stems : (k, 2); zone_top : the stem
+    zone's top (m); core : radius of a pole's thin section (m); reach : outer radius of the
+    ring around it (m). From ``zone_top`` up to the top of the points within ``reach`` (the
+    ``POST_TOP_QUANTILE``), in slices of ``POST_SLICE``, the returns per m² within ``core`` of
+    the axis are compared with those of the ring out to ``reach``; where the section holds at
+    least ``concentration`` times the ring's density in most slices (the median), the stem
+    is a pole. A plant's trunk ends under its crown (its core is empty above), or its crown
+    fills the ring around the axis as densely as the axis; a post's section goes on, thin, to
+    its top, even inside a hedge of foliage. Stems with nothing above the zone are not poles.
+    Whether a crown stands above the pole's top is the caller's test (``_instances``).
+    """
+    from scipy.spatial import cKDTree
+
+    k = len(stems)
+    pole = np.zeros(k, dtype=bool)
+    pole_top = np.full(k, zone_top)
+    up = h > zone_top
+    if k == 0 or concentration <= 0 or up.sum() < 3 or not 0 < core < reach:
+        return Poles(pole, pole_top)
+    pxy, ph = xy[up], h[up]
+    lists = cKDTree(pxy).query_ball_point(stems, reach)
+    cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=k)
+    if cnt.sum() == 0:
+        return Poles(pole, pole_top)
+    owner = np.repeat(np.arange(k), cnt)
+    idx = np.concatenate([np.asarray(q, dtype=np.int64) for q in lists])
+    hh = ph[idx]
+    r = np.hypot(*(pxy[idx] - stems[owner]).T)
+    in_core = r < core
+
+    def top_of(sel: npt.NDArray[np.bool_]) -> F64:  # per stem, by one lexsort
+        n = np.bincount(owner[sel], minlength=k)
+        o = np.lexsort((hh[sel], owner[sel]))
+        starts = np.r_[0, np.cumsum(n)[:-1]]
+        out = np.full(k, zone_top)
+        has = n > 0
+        out[has] = hh[sel][o][starts[has] + np.floor(POST_TOP_QUANTILE / 100 * (n[has] - 1)).astype(np.int64)]
+        return out
+
+    top = top_of(np.ones(len(hh), dtype=bool))
+    pole_top = top_of(in_core)
+    n_sl = np.ceil((top - zone_top) / POST_SLICE).astype(np.int64)
+    ns = max(int(n_sl.max()), 1)
+    sl = np.floor((hh - zone_top) / POST_SLICE).astype(np.int64)
+    ok = sl < n_sl[owner]
+    key = owner[ok] * ns + sl[ok]
+    n_core = np.bincount(key[in_core[ok]], minlength=k * ns).reshape(k, ns).astype(np.float64)
+    n_ring = np.bincount(key[~in_core[ok]], minlength=k * ns).reshape(k, ns).astype(np.float64)
+    ratio = n_core * (reach ** 2 - core ** 2) / (core ** 2 * (n_ring + 1.0))
+    ratio[np.arange(ns)[None, :] >= n_sl[:, None]] = np.nan
+    tall = n_sl >= 2  # something stands above the zone
+    if tall.any():
+        pole[tall] = np.nanmedian(ratio[tall], axis=1) >= concentration
+    return Poles(pole, pole_top)
+
+
 def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
     """Plants from their stems and the vegetation footprint (the module's steps 1-4)."""
     from scipy import ndimage as ndi
@@ -427,6 +506,9 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     found = _stems(xyz[col, :2], h[col], band, p.resolution, p.min_spacing,
                    locate=band_core[1], ring=band_core if p.stem_fit else None)
     stems, stem_r = found.positions, found.radii
+    poles = bare_posts(xyz[col, :2], h[col], stems, band[1], 0.5 * p.min_crown, p.min_spacing,
+                       p.post_concentration)
+    stats["stem_poles"] = int(poles.pole.sum())
     stats["stem_circles"] = int(np.isfinite(stem_r).sum())
     stats["stem_candidates"] = len(stems)
     t = timed(stats, "stems", t)
@@ -440,6 +522,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     stem_pix = np.column_stack([siy, six]).astype(np.float64)
     in_occ = occ[siy, six]
     stem_pix, stems, stem_r = stem_pix[in_occ], stems[in_occ], stem_r[in_occ]
+    poles = Poles(poles.pole[in_occ], poles.top[in_occ])
     peaks, radius = footprint_markers(occ, comp, fixed=stem_pix,
                                       min_depth_px=0.5 * p.min_crown / p.resolution)
     if len(stem_pix) and len(peaks):
@@ -454,15 +537,20 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
         return none
     lab = split_footprint(occ, markers)
     t = timed(stats, "watershed", t)
-    out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, terrain, origin, p, stats)
+    out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, poles, terrain, origin, p,
+                             stats)
     return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=stems)
 
 
 def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,
-               stem_r: F64, terrain: Any, origin: F64, p: DetectParams,
+               stem_r: F64, poles: Poles, terrain: Any, origin: F64,
+               p: DetectParams,
                stats: dict[str, Any]) -> tuple[list[Instance], npt.NDArray[np.int32]]:
     """Each watershed region's vegetation points: box, height, score; regions that are stray
-    returns, grass or posts dropped. Returns the instances and the relabelled raster."""
+    returns, grass or posts (too thin, or a bare pole, ``poles``, with less than
+    ``POST_CROWN_SHARE`` of its region's points above its top: no crown on it) dropped. A
+    post keeps its watershed seed, so the foliage around it is not given to its neighbours.
+    Returns the instances and the relabelled raster."""
     iy, ix = grid.index(vxy)
     pl = lab[iy, ix].astype(np.int64)
     sel = pl > 0
@@ -495,13 +583,23 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
     lab_sorted = pl[order]
     core = np.minimum(_quantile_span(u, lab_sorted, starts, counts),
                       _quantile_span(v, lab_sorted, starts, counts))
-    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height) & (core >= p.min_crown))
+    # a bare pole with no crown above its top is a post
+    post = np.zeros(len(ids), dtype=bool)
+    if len(stems):
+        stem_of = np.where(has_stem, ids - 1, 0)
+        pole_top = np.repeat(poles.top[stem_of], counts)  # per point, in region order
+        above = np.add.reduceat((ph[order] > pole_top + POST_SLICE).astype(np.float64), starts)
+        post = has_stem & poles.pole[stem_of] & (above < POST_CROWN_SHARE * counts)
+    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height) & (core >= p.min_crown)
+            & ~post)
     stats["regions"] = len(ids)
     stats["dropped"] = {
         "few_points": int((counts < p.min_points).sum()),
         "low": int(((counts >= p.min_points) & (hmax < p.min_plant_height)).sum()),
         "thin": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
                      & (core < p.min_crown)).sum()),
+        "post": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
+                     & (core >= p.min_crown) & post).sum()),
     }
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, HIDDEN_STEM_SCORE)

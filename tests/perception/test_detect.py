@@ -260,8 +260,8 @@ def _forest(rng: np.random.Generator, bushes: bool = True, radius: float = 0.1,
         parts.append(np.column_stack([xy, z0(xy) + z]))
         for zb in rng.uniform(1.0, 6.5, 6):  # dead branches: short twigs out of the trunk
             t = rng.uniform(0.15, 0.7, 150)
-            a = rng.uniform(0, 2 * np.pi)
-            xy = s + t[:, None] * [np.cos(a), np.sin(a)]
+            ab = rng.uniform(0, 2 * np.pi)
+            xy = s + t[:, None] * [np.cos(ab), np.sin(ab)]
             parts.append(np.column_stack([xy, z0(xy) + zb + 0.3 * t]))
         c = rng.uniform(-1, 1, (9000, 3))
         c = c[(np.linalg.norm(c, axis=1) <= 1) & (c[:, 2] > -0.5)][:3000] * [1.1, 1.1, 3.5]
@@ -378,3 +378,57 @@ def test_instances_record_the_detector(tmp_path: Path) -> None:
     del data["detector"]
     path.write_text(json.dumps(data))
     assert read_instances(path).detector is None
+
+
+def _vineyard_with_posts(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Three rows of vines (trunks 0.08 m wide up to 0.9 m, a continuous hedge of foliage
+    0.6 m wide from 0.9 to 1.7 m) with a bare post (0.1 m wide, 1.8 m tall, through the hedge)
+    between every third pair of vines and at each row's ends, rows at 30 degrees. Returns the
+    cloud (local frame), the vine and the post positions (k, 2)."""
+    yaw = np.radians(30.0)
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    along = np.arange(10) * 1.2
+    vines = np.array([(u, 2.5 * r) for r in range(3) for u in along])
+    posts = np.array([(u, 2.5 * r) for r in range(3) for u in [-0.6, *along[1:-1:3] + 0.6, along[-1] + 0.6]])
+    ground = rng.uniform([-3, -3], [14, 8], (50_000, 2))
+    parts = [np.column_stack([ground, np.zeros(len(ground))])]
+
+    def pole(c: np.ndarray, radius: float, top: float, n: int) -> np.ndarray:
+        a = rng.uniform(0, 2 * np.pi, n)
+        r = rng.normal(radius, 0.005, n)
+        return np.column_stack([c + r[:, None] * np.column_stack([np.cos(a), np.sin(a)]),
+                                rng.uniform(0, top, n)])
+
+    for v in vines:
+        parts.append(pole(v, 0.04, 0.9, 800))
+    for q in posts:
+        parts.append(pole(q, 0.05, 1.8, 1500))
+    for r in range(3):  # the hedge: foliage all along each row
+        n = 30_000
+        u = rng.uniform(-0.5, along[-1] + 0.5, n)
+        parts.append(np.column_stack([u, 2.5 * r + rng.uniform(-0.3, 0.3, n), rng.uniform(0.9, 1.7, n)]))
+    xyz = np.vstack(parts)
+    xyz[:, :2] = xyz[:, :2] @ rot.T
+    return xyz, vines @ rot.T, posts @ rot.T
+
+
+def test_bare_posts_are_not_plants() -> None:
+    """Posts standing in a hedge of vines (their watershed regions hold the foliage round
+    them, so they are not too thin) are dropped: a thin section that goes on to the top with
+    no crown above; every vine is found. With the post test off they come back as plants, so
+    the test can fail."""
+    rng = np.random.default_rng(7)
+    xyz, vines, posts = _vineyard_with_posts(rng)
+    off = np.array([500_000.0, 4_000_000.0, 120.0])  # far from the origin, as UTM maps are
+
+    def found(p: DetectParams) -> tuple[np.ndarray, np.ndarray]:
+        c = detect(xyz + off, p).instances.centers()[:, :2] - off[:2]
+        to_vine = np.linalg.norm(vines[:, None] - c[None], axis=2).min(axis=1)
+        to_post = np.linalg.norm(posts[:, None] - c[None], axis=2).min(axis=1)
+        return to_vine, to_post
+
+    to_vine, to_post = found(DetectParams())
+    assert to_vine.max() < 0.1, to_vine  # every vine, at its trunk
+    assert to_post.min() > 0.3, to_post  # no instance on a post
+    _, off_post = found(DetectParams(post_concentration=0.0))
+    assert (off_post < 0.1).sum() >= len(posts) // 2, off_post
