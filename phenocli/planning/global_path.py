@@ -10,12 +10,19 @@ Feasibility (III-B-3): the graph's edges are kept only when (i) the orientation 
 nodes differs by at most π/3 (no turn-round in a narrow aisle; access nodes in the headland
 are where turns happen) and (ii) the connection is traversable on the risk grid (the straight
 segment, or an A* path not much longer, in free space for the robot).
+
+The route only enters nodes it can drive on from: the nodes reachable from the start but with
+no way back (a one-way aisle cut by an obstacle, a corner whose only exit is blocked) are dead
+ends, and a greedy step into one would strand the route there and skip every target left.
+Γ is planned on the start's strongly connected part of the feasible graph, then, last, goes
+on into the dead ends for the targets left (the route may end there); the targets it still
+misses there are skipped and named as lying in a dead end.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -183,6 +190,8 @@ class GlobalPlan:
     """Target id -> why it was skipped."""
     order: list[int]
     """Rows (subgroups) in the order they were planned."""
+    dead_end: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """(n,) nodes reachable from the start that the route could not drive on from (left out of Γ)."""
 
 
 def find_parent(gm: GraphMap, target: int) -> int:
@@ -275,8 +284,29 @@ def _plan_connection(fg: FeasibleGraph, cov: _Coverage, path: list[int], v: list
     return new
 
 
+def round_trip(fg: FeasibleGraph, start: int) -> tuple[FeasibleGraph, npt.NDArray[np.bool_]]:
+    """``fg`` reduced to the nodes that can be reached from ``start`` and lead back to it (its
+    strongly connected component), and the dead ends: reachable from ``start``, no way back."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    _, label = connected_components(fg.matrix, directed=True, connection="strong")
+    keep = np.asarray(label == label[start])
+    reach = np.zeros(len(keep), dtype=bool)
+    reach[breadth_first_order(fg.matrix, start, directed=True, return_predecessors=False)] = True
+    if keep.all():
+        return fg, ~keep
+    M = fg.matrix.tocoo()
+    on = keep[M.row] & keep[M.col]
+    pruned = sp.csr_matrix((M.data[on], (M.row[on], M.col[on])), shape=M.shape)
+    return replace(fg, matrix=pruned), reach & ~keep
+
+
 def plan_global(gm: GraphMap, fg: FeasibleGraph, targets: list[int], start: int) -> GlobalPlan:
-    """Algorithm 1: the global path Γ (node indices) from node ``start`` through ``targets``."""
+    """Algorithm 1: the global path Γ (node indices) from node ``start`` through ``targets``,
+    on the part of the graph the route can always drive on from (``round_trip``)."""
+    full = fg
+    fg, dead_end = round_trip(fg, start)
     cov = _Coverage(fg)
     V: dict[int, list[int]] = {}
     for t in targets:  # FindParent
@@ -294,8 +324,13 @@ def plan_global(gm: GraphMap, fg: FeasibleGraph, targets: list[int], start: int)
         order.append(best_row)
         path.extend(_plan_connection(fg, cov, path, V[best_row]))
         del V[best_row]
+    if cov.skipped and dead_end.any():  # last, one drive into a dead end: the route may end there
+        rest = [t for t in targets if t in cov.skipped]
+        for t in rest:
+            del cov.skipped[t]
+        path.extend(_plan_connection(full, cov, path, rest))
     covered = [t for t in targets if cov.fully_covered(t)]
     for t in targets:
         if t not in covered and t not in cov.skipped:
             cov.skipped[t] = "not fully covered"
-    return GlobalPlan(path, covered, cov.skipped, order)
+    return GlobalPlan(path, covered, cov.skipped, order, dead_end)

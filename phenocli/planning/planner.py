@@ -148,18 +148,30 @@ def _instances_of(gm: GraphMap) -> list[int]:
 
 
 def _start_node(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid,
-                start: tuple[float, float, float] | None) -> tuple[int, F64 | None] | None:
+                start: tuple[float, float, float] | None, targets: list[int] | None = None
+                ) -> tuple[int, F64 | None] | None:
     """The node Γ starts at, and the A* lead-in from the start pose when one was given; None
-    when no start pose is given and no access node is in free space."""
+    when no start pose is given and no access node is in free space.
+
+    Without a start pose: the first row's first access node, unless another free access node
+    lies in another part of the graph (reachable there and back) from which more targets can
+    be covered, e.g. the farm is split by a terrace step or a wall the robot cannot cross."""
     if start is None:
-        first = gm.rows[0]["ends"][0] if gm.rows else fg.ids[0]
-        k = fg.index[first]
-        if not fg.feasible_node[k]:
-            ok = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
-            if not ok:
-                return None
-            k = ok[0]
-        return k, None
+        first = fg.index[gm.rows[0]["ends"][0] if gm.rows else fg.ids[0]]
+        ok = [j for j, kind in enumerate(fg.kind) if kind == "access" and fg.feasible_node[j]]
+        if not ok:
+            return None
+        ok.sort(key=lambda j: j != first)  # stable: the first row's start wins ties
+        from scipy.sparse.csgraph import connected_components
+
+        _, label = connected_components(fg.matrix, directed=True, connection="strong")
+        first_of: dict[int, int] = {}
+        for j in ok:  # one access node for each part, the first row's start first
+            first_of.setdefault(int(label[j]), j)
+        parts = list(first_of.values())
+        if len(parts) == 1 or targets is None:
+            return parts[0], None
+        return max(parts, key=lambda j: len(plan_global(gm, fg, targets, j).covered)), None
     p = np.array(start[:2], dtype=np.float64)
     if not pg.inside(p[None])[0]:
         raise InputError(f"--start {p[0]:.2f},{p[1]:.2f} lies outside the grid")
@@ -462,7 +474,7 @@ def _skip_unreachable(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, gp: Glo
                       targets: list[int]) -> list[Unreachable]:
     """Name in ``gp.skipped`` what blocks each skipped target; warn with a count and the first few
     (plan.json lists them all); fail, in one short line, when nothing can be covered."""
-    corners = reachability.explain(gm, fg, pg, list(gp.skipped), gp.path)
+    corners = reachability.explain(gm, fg, pg, list(gp.skipped), gp.path, gp.dead_end)
     for t in gp.skipped:
         gp.skipped[t] = reachability.target_reason(corners[t], gp.skipped[t])
     if gp.skipped:
@@ -672,7 +684,7 @@ def plan_route(gm: GraphMap, grid: TraverseGrid, targets: list[int] | None,
         pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
     with clock.stage("feasibility"):
         fg = build_feasible_graph(gm, pg, p.snap)
-    start_at = _start_node(gm, fg, pg, start)
+    start_at = _start_node(gm, fg, pg, start, targets)
     if start_at is None:
         raise _no_start(gm, fg, pg, targets)
     s_node, lead = start_at
@@ -707,7 +719,7 @@ def plan_baseline(gm: GraphMap, grid: TraverseGrid, targets: list[int],
     clock = _Timer()
     pg = pg or PlanningGrid(grid, p.robot, p.risk_weight)
     fg = build_feasible_graph(gm, pg, p.snap)  # the same free view positions as the planner
-    start_at = _start_node(gm, fg, pg, start)  # checks the start pose like the planner does
+    start_at = _start_node(gm, fg, pg, start, targets)  # checks the start pose like the planner does
     if start_at is None:
         raise _no_start(gm, fg, pg, targets)
     pos = fg.xy[start_at[0]] if start is None else np.array(start[:2], dtype=np.float64)

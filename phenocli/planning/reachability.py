@@ -64,9 +64,10 @@ def _narrowest(pg: PlanningGrid, fg: FeasibleGraph, gm: GraphMap, k: int) -> F64
     return pts[int(np.argmin(pg.distance(pts)))]
 
 
-def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int], path: list[int]
-            ) -> dict[int, list[Unreachable]]:
-    """For each skipped target, its corners that the global path ``path`` (node indices) misses."""
+def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int], path: list[int],
+            dead_end: npt.NDArray[np.bool_] | None = None) -> dict[int, list[Unreachable]]:
+    """For each skipped target, its corners that the global path ``path`` (node indices) misses;
+    ``dead_end`` marks the nodes the route could reach but not drive on from."""
     on_path = {fg.corner_key[q] for q in path}
     wanted = set(skipped)
     first: dict[tuple[int, str, int], int] = {}  # a corner has a node per heading: the first of them
@@ -93,6 +94,9 @@ def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int
             d = max(float(pg.distance(fg.xy[k][None])[0]), 0.0)
             reason = (f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) is {d:.2f} m from {c}{there}, "
                       f"the robot needs {need:.2f} m")
+        elif dead_end is not None and k < len(dead_end) and dead_end[k]:
+            reason = (f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) lies in a dead end (the route could not "
+                      f"drive on from it): {c}{there}")
         else:
             reason = f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) has no drivable connection: {c}{there}"
         out[key[0]].append(Unreachable(key[0], name, xy, at, c, reason))

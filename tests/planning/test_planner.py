@@ -364,3 +364,38 @@ def test_config_sets_plan_and_robot_params(small: tuple, tmp_path: Path) -> None
     r = run_pheno("plan", tmp_path / "graph.json", "--traverse", tmp_path / "t.npz", "--targets", "1", "-o", out,
                   "--width", "0")
     assert r.returncode == 2 and "robot width must be > 0" in r.stderr
+
+
+def _wall(grid: TraverseGrid, x: tuple[float, float], y: tuple[float, float]) -> None:
+    c = grid.centers(*np.mgrid[0:grid.shape[0], 0:grid.shape[1]].reshape(2, -1)).reshape(*grid.shape, 2)
+    w = (c[..., 0] > x[0]) & (c[..., 0] < x[1]) & (c[..., 1] > y[0]) & (c[..., 1] < y[1])
+    grid.cost[w] = grid.collision[w] = 1.0
+
+
+def test_a_dead_end_aisle_does_not_strand_the_route() -> None:
+    # row 0 is a hedge (no way between its plants) and a wall crosses its outer aisle at plants
+    # 2 | 3: that aisle is a dead end from either end (no turning round in it). The route used
+    # to drive into it first, stop there and skip every target left; now it covers the rest
+    # and ends with one drive into a dead end.
+    inst, grid = farm()
+    gm = build_graph(inst, clearance=0.45)
+    _wall(grid, (-0.5, 8.5), (-0.1, 0.1))
+    _wall(grid, (4.9, 5.1), (-5.0, 0.0))
+    r = plan_route(gm, grid, None)
+    assert set(range(5, 15)).isdisjoint(r.skipped)  # rows 1 and 2: all covered
+    assert {2, 3} <= set(r.skipped)  # their outer corners touch the wall
+    stranded = {0, 1, 4} & set(r.skipped)
+    assert len(stranded) < 3 and r.stats["covered"] == r.stats["fully_covered_by_trajectory"] == 13 - len(stranded)
+    assert all("dead end" in r.skipped[t] for t in stranded), r.skipped
+
+
+def test_start_is_in_the_part_of_the_farm_that_holds_most_targets() -> None:
+    # a wall the robot cannot cross between rows 0 and 1, through both headlands: the first
+    # row's access node reaches 5 plants, the other side 10; the route starts there
+    inst, grid = farm()
+    gm = build_graph(inst, clearance=0.45)
+    _wall(grid, (-6.0, 20.0), (1.4, 1.6))
+    r = plan_route(gm, grid, None)
+    assert set(r.skipped) == {0, 1, 2, 3, 4}
+    assert r.stats["covered"] == r.stats["fully_covered_by_trajectory"] == 10
+    assert not r.global_path[0].startswith("row0.")
