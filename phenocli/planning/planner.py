@@ -480,7 +480,8 @@ def _skip_unreachable(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, gp: Glo
     if gp.skipped:
         line = reachability.summary(gp.skipped, len(targets))
         if not gp.covered:
-            raise RunError(f"no target can be planned: {line}")
+            narrow = reachability.narrow_aisles(gm, 2 * pg.robot.radius)
+            raise RunError(f"no target can be planned: {narrow + '; ' if narrow else ''}{line}")
         log.warning(f"{line} (skipped; plan.json lists every reason)")
     return [u for t in gp.skipped for u in corners[t]]
 

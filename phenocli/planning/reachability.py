@@ -126,3 +126,35 @@ def summary(reasons: dict[int, str], total: int) -> str:
     if len(parts) < len(reasons):
         line += f"; and {len(reasons) - len(parts)} more"
     return line
+
+
+def aisle_widths(gm: GraphMap) -> F64:
+    """(rows - 1,) free width (m) of each aisle between neighbouring rows: the rows' spacing less
+    half the median width of the plants on each side (their boxes, without the clearance)."""
+    G = gm.graph
+    if len(gm.rows) < 2:
+        return np.zeros(0)
+    theta = float(gm.meta.get("direction", 0.0))
+    nrm = np.array([-np.sin(theta), np.cos(theta)])
+    clearance = float(gm.meta.get("clearance", 0.0))
+    half: dict[int, list[float]] = {}
+    sides: dict[tuple[int, str], list[float]] = {}
+    for _, d in G.nodes(data=True):
+        if d["kind"] == "corner":
+            sides.setdefault((int(d["instance"]), str(d["side"])), []).append(float(np.dot(d["xy"], nrm)))
+    for (inst, side), v in sides.items():
+        other = sides.get((inst, "left" if side == "right" else "right"))
+        if side == "left" and other:
+            half.setdefault(inst, []).append(abs(float(np.mean(v)) - float(np.mean(other))) / 2 - clearance)
+    hw = [float(np.median([h for i in r["instances"] for h in half.get(int(i), [])] or [0.0])) for r in gm.rows]
+    off = np.array([float(r["offset"]) for r in gm.rows])
+    return np.abs(np.diff(off)) - np.array(hw[:-1]) - np.array(hw[1:])
+
+
+def narrow_aisles(gm: GraphMap, robot_width: float) -> str | None:
+    """A short note when every aisle is narrower between the plants than the robot needs."""
+    w = aisle_widths(gm)
+    if len(w) == 0 or float(w.max()) >= robot_width:
+        return None
+    return (f"every aisle is narrower between the plants than the robot needs (at most {float(w.max()):.2f} m, "
+            f"it needs {robot_width:.2f} m)")

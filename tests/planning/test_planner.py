@@ -399,3 +399,16 @@ def test_start_is_in_the_part_of_the_farm_that_holds_most_targets() -> None:
     assert set(r.skipped) == {0, 1, 2, 3, 4}
     assert r.stats["covered"] == r.stats["fully_covered_by_trajectory"] == 10
     assert not r.global_path[0].startswith("row0.")
+
+
+def test_aisles_narrower_than_the_robot_are_named() -> None:
+    from phenocli.errors import RunError
+    from phenocli.planning.reachability import aisle_widths
+
+    inst, grid = farm(spacing=1.0, row_gap=1.2)  # rows of 0.8 m plants 1.2 m apart: 0.4 m between them
+    gm = build_graph(inst, clearance=0.45)
+    assert np.allclose(aisle_widths(gm), 0.4, atol=0.02)
+    with pytest.raises(RunError, match=r"every aisle is narrower between the plants than the robot needs "
+                                       r"\(at most 0\.4\d m, it needs 0\.80 m\)"):
+        plan_route(gm, grid, None)
+    assert np.allclose(aisle_widths(build_graph(*farm()[:1], clearance=0.45)), 2.2, atol=0.02)
