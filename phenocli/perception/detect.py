@@ -86,6 +86,11 @@ class DetectParams:
     stands around it its thin section (within ``min_crown``/2 of its axis) holds at least this
     many times the returns per m² of the ring out to ``min_spacing``, at most heights: a pole
     with no crown on it (a crown spreads over the ring, a trunk ends under its crown); 0: off."""
+    post_brightness: float = 1.5
+    """A bare pole is a post only where its returns are at least this many times as bright
+    (median intensity) as those of everything above the stem zone: posts are metal, concrete
+    or treated wood, a maize stalk or a vine trunk returns as its leaves do. Without an
+    intensity no stem is taken for a post; 0: geometry alone."""
     min_points: int = 20
     """Fewer points than this are stray returns, not a plant (stem path)."""
     min_spacing: float = 0.3
@@ -124,6 +129,8 @@ class DetectParams:
         for name in ("min_height", "min_plant_height", "min_crown", "min_tree_height", "stem_floor"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.post_brightness >= 0:
+            raise InputError(f"post_brightness must be >= 0, got {self.post_brightness!r}")
         if not self.post_concentration >= 0:
             raise InputError(f"post_concentration must be >= 0, got {self.post_concentration!r}")
         if self.min_points < 1:
@@ -164,6 +171,8 @@ class Scene(NamedTuple):
     """(3,) local origin subtracted from the map (map frame)."""
     ground: str
     """How the ground was found: ``csf``, ``normalised`` (z is the height) or ``lowest``."""
+    intensity: F64 | None = None
+    """(n,) return intensity (sensor units), or None where the cloud has none."""
 
 
 class MethodResult(NamedTuple):
@@ -295,7 +304,11 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
         log.warning(g.why)
     h = g.terrain.above(xyz)
     stats["vegetation_points"] = int((h > p.min_height).sum())
-    scene = Scene(xyz, h, g.terrain, origin, g.kind)
+    inten = None if intensity is None else np.asarray(intensity, dtype=np.float64).ravel()
+    if inten is not None and (len(inten) != len(xyz) or not np.isfinite(inten).all()):
+        log.warning("intensity ignored: not one finite value per point")
+        inten = None
+    scene = Scene(xyz, h, g.terrain, origin, g.kind, inten)
     t = timed(stats, "ground (CSF + terrain)", t)
 
     mode, res = choose_mode(scene, p, stats) if p.mode == "auto" else (p.mode, None)

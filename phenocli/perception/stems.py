@@ -13,8 +13,10 @@
    from those seeds, plus one seed per crown where no stem is seen (a footprint peak with a
    neck between it and every stem), so canopies that touch along a row part at their neck.
 4. Each region's points give the oriented box (along the row direction estimated from the
-   plant layout), the height (top minus ground under the centre) and a score. Posts (too thin),
-   grass (too low) and stray returns (too few points) are dropped.
+   plant layout), the height (top minus ground under the centre) and a score. Posts (too thin,
+   or, standing in foliage, a bare pole: a thin section that goes on above the stem zone to a
+   top with no crown above it, ``bare_posts``), grass (too low) and stray returns (too few
+   points) are dropped.
 
 Every step is vectorised over points; loops run over plants only.
 """
@@ -411,6 +413,9 @@ POST_CROWN_SHARE = 0.5
 """A plant's crown, above the top of its stem's thin section, holds at least this share of its
 region's returns; the foliage a post stands in (a hedge, a neighbour's edge) reaches little
 above the post's top."""
+POST_BRIGHT_QUANTILE = 0.75
+"""A pole's brightness: this quantile of the intensities in its thin section, where foliage
+that grows into the section (a post in a hedge) is at most half of the returns."""
 POST_TOP_QUANTILE = 98.0
 """The top of what stands around a stem: this percentile of the heights near it (a stray
 return above does not raise it)."""
@@ -424,7 +429,8 @@ class Poles(NamedTuple):
 
 
 def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach: float,
-               concentration: float) -> Poles:
+               concentration: float, intensity: F64 | None = None,
+               brightness: float = 0.0) -> Poles:
     """Which stems go on above the stem zone as a bare pole, and the pole's top.
 
     xy, h : (n, 2), (n,) points and heights above ground; stems : (k, 2); zone_top : the stem
@@ -436,7 +442,11 @@ def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach:
     is a pole. A plant's trunk ends under its crown (its core is empty above), or its crown
     fills the ring around the axis as densely as the axis; a post's section goes on, thin, to
     its top, even inside a hedge of foliage. Stems with nothing above the zone are not poles.
-    Whether a crown stands above the pole's top is the caller's test (``_instances``).
+    With ``brightness`` > 0 a pole must also return at least that many times the median
+    ``intensity`` (n,) of the points above the zone (a maize stalk is as bright as its leaves,
+    a post of metal, concrete or treated wood brighter); without ``intensity`` no stem is a
+    pole then. Whether a crown stands above the pole's top is the caller's test
+    (``_instances``).
     """
     from scipy.spatial import cKDTree
 
@@ -444,7 +454,8 @@ def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach:
     pole = np.zeros(k, dtype=bool)
     pole_top = np.full(k, zone_top)
     up = h > zone_top
-    if k == 0 or concentration <= 0 or up.sum() < 3 or not 0 < core < reach:
+    if (k == 0 or concentration <= 0 or up.sum() < 3 or not 0 < core < reach
+            or (brightness > 0 and intensity is None)):
         return Poles(pole, pole_top)
     pxy, ph = xy[up], h[up]
     lists = cKDTree(pxy).query_ball_point(stems, reach)
@@ -457,17 +468,19 @@ def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach:
     r = np.hypot(*(pxy[idx] - stems[owner]).T)
     in_core = r < core
 
-    def top_of(sel: npt.NDArray[np.bool_]) -> F64:  # per stem, by one lexsort
+    def quantile(val: F64, sel: npt.NDArray[np.bool_], q: float, empty: float) -> F64:
+        """Per stem, the q-quantile (0-1) of val over the selected points (one lexsort)."""
         n = np.bincount(owner[sel], minlength=k)
-        o = np.lexsort((hh[sel], owner[sel]))
+        o = np.lexsort((val[sel], owner[sel]))
         starts = np.r_[0, np.cumsum(n)[:-1]]
-        out = np.full(k, zone_top)
+        out = np.full(k, empty)
         has = n > 0
-        out[has] = hh[sel][o][starts[has] + np.floor(POST_TOP_QUANTILE / 100 * (n[has] - 1)).astype(np.int64)]
+        out[has] = val[sel][o][starts[has] + np.floor(q * (n[has] - 1)).astype(np.int64)]
         return out
 
-    top = top_of(np.ones(len(hh), dtype=bool))
-    pole_top = top_of(in_core)
+    everywhere = np.ones(len(hh), dtype=bool)
+    top = quantile(hh, everywhere, POST_TOP_QUANTILE / 100, zone_top)
+    pole_top = quantile(hh, in_core, POST_TOP_QUANTILE / 100, zone_top)
     n_sl = np.ceil((top - zone_top) / POST_SLICE).astype(np.int64)
     ns = max(int(n_sl.max()), 1)
     sl = np.floor((hh - zone_top) / POST_SLICE).astype(np.int64)
@@ -480,6 +493,10 @@ def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach:
     tall = n_sl >= 2  # something stands above the zone
     if tall.any():
         pole[tall] = np.nanmedian(ratio[tall], axis=1) >= concentration
+    if brightness > 0 and intensity is not None:
+        level = float(np.median(intensity[up]))
+        bright = quantile(intensity[up][idx].astype(np.float64), in_core, POST_BRIGHT_QUANTILE, 0.0)
+        pole &= bright >= brightness * level
     return Poles(pole, pole_top)
 
 
@@ -506,8 +523,9 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     found = _stems(xyz[col, :2], h[col], band, p.resolution, p.min_spacing,
                    locate=band_core[1], ring=band_core if p.stem_fit else None)
     stems, stem_r = found.positions, found.radii
+    inten = scene.intensity[col] if scene.intensity is not None else None
     poles = bare_posts(xyz[col, :2], h[col], stems, band[1], 0.5 * p.min_crown, p.min_spacing,
-                       p.post_concentration)
+                       p.post_concentration, inten, p.post_brightness)
     stats["stem_poles"] = int(poles.pole.sum())
     stats["stem_circles"] = int(np.isfinite(stem_r).sum())
     stats["stem_candidates"] = len(stems)

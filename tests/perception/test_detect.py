@@ -380,11 +380,12 @@ def test_instances_record_the_detector(tmp_path: Path) -> None:
     assert read_instances(path).detector is None
 
 
-def _vineyard_with_posts(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _vineyard_with_posts(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Three rows of vines (trunks 0.08 m wide up to 0.9 m, a continuous hedge of foliage
     0.6 m wide from 0.9 to 1.7 m) with a bare post (0.1 m wide, 1.8 m tall, through the hedge)
-    between every third pair of vines and at each row's ends, rows at 30 degrees. Returns the
-    cloud (local frame), the vine and the post positions (k, 2)."""
+    between every third pair of vines and at each row's ends, rows at 30 degrees; the posts
+    return about twice the intensity of the ground and the vines. Returns the cloud (local
+    frame), its intensity, the vine and the post positions (k, 2)."""
     yaw = np.radians(30.0)
     rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     along = np.arange(10) * 1.2
@@ -392,6 +393,7 @@ def _vineyard_with_posts(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     posts = np.array([(u, 2.5 * r) for r in range(3) for u in [-0.6, *along[1:-1:3] + 0.6, along[-1] + 0.6]])
     ground = rng.uniform([-3, -3], [14, 8], (50_000, 2))
     parts = [np.column_stack([ground, np.zeros(len(ground))])]
+    bright: list[np.ndarray] = [rng.normal(40, 8, len(ground))]
 
     def pole(c: np.ndarray, radius: float, top: float, n: int) -> np.ndarray:
         a = rng.uniform(0, 2 * np.pi, n)
@@ -401,28 +403,32 @@ def _vineyard_with_posts(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
 
     for v in vines:
         parts.append(pole(v, 0.04, 0.9, 800))
+        bright.append(rng.normal(70, 10, 800))
     for q in posts:
         parts.append(pole(q, 0.05, 1.8, 1500))
+        bright.append(rng.normal(170, 15, 1500))
     for r in range(3):  # the hedge: foliage all along each row
         n = 30_000
         u = rng.uniform(-0.5, along[-1] + 0.5, n)
         parts.append(np.column_stack([u, 2.5 * r + rng.uniform(-0.3, 0.3, n), rng.uniform(0.9, 1.7, n)]))
+        bright.append(rng.normal(70, 10, n))
     xyz = np.vstack(parts)
     xyz[:, :2] = xyz[:, :2] @ rot.T
-    return xyz, vines @ rot.T, posts @ rot.T
+    return xyz, np.concatenate(bright), vines @ rot.T, posts @ rot.T
 
 
 def test_bare_posts_are_not_plants() -> None:
     """Posts standing in a hedge of vines (their watershed regions hold the foliage round
     them, so they are not too thin) are dropped: a thin section that goes on to the top with
-    no crown above; every vine is found. With the post test off they come back as plants, so
-    the test can fail."""
+    no crown above, brighter than the vegetation; every vine is found. By geometry alone
+    (post_brightness 0) too. With the post test off, or without an intensity, they come back
+    as plants, so the test can fail."""
     rng = np.random.default_rng(7)
-    xyz, vines, posts = _vineyard_with_posts(rng)
+    xyz, inten, vines, posts = _vineyard_with_posts(rng)
     off = np.array([500_000.0, 4_000_000.0, 120.0])  # far from the origin, as UTM maps are
 
-    def found(p: DetectParams) -> tuple[np.ndarray, np.ndarray]:
-        c = detect(xyz + off, p).instances.centers()[:, :2] - off[:2]
+    def found(p: DetectParams, bright: np.ndarray | None = inten) -> tuple[np.ndarray, np.ndarray]:
+        c = detect(xyz + off, p, bright).instances.centers()[:, :2] - off[:2]
         to_vine = np.linalg.norm(vines[:, None] - c[None], axis=2).min(axis=1)
         to_post = np.linalg.norm(posts[:, None] - c[None], axis=2).min(axis=1)
         return to_vine, to_post
@@ -430,5 +436,8 @@ def test_bare_posts_are_not_plants() -> None:
     to_vine, to_post = found(DetectParams())
     assert to_vine.max() < 0.1, to_vine  # every vine, at its trunk
     assert to_post.min() > 0.3, to_post  # no instance on a post
-    _, off_post = found(DetectParams(post_concentration=0.0))
-    assert (off_post < 0.1).sum() >= len(posts) // 2, off_post
+    to_vine, to_post = found(DetectParams(post_brightness=0.0), None)
+    assert to_vine.max() < 0.1 and to_post.min() > 0.3, (to_vine, to_post)
+    for p, bright in ((DetectParams(post_concentration=0.0), inten), (DetectParams(), None)):
+        _, off_post = found(p, bright)
+        assert (off_post < 0.1).sum() >= len(posts) // 2, off_post
