@@ -77,6 +77,10 @@ def synth_command(
     view: Annotated[Optional[ViewOpt], typer.Option(
         help="With --vary: 'ground' (a survey bag) or 'airborne' (canopy-only points from above, written "
         "as OUT/map.ply instead of a survey bag).")] = None,
+    visit: Annotated[Optional[int], typer.Option(
+        help="Visit K of the farm (a season, synth/visits.py): plants grown, one or two removed and one planted, "
+        "the robot starting metres and degrees off, other drift and light; 0 is the farm itself. The truth "
+        "records each plant's farm_id and its traits on that visit.", min=0)] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Write a synthetic farm: survey bag (32-beam LiDAR, odometry, tf_static), phenotyping bag
@@ -85,6 +89,8 @@ def synth_command(
     Example: pheno synth farm/ --scene orchard --seed 1 --pheno-plants 6,11
 
     Example: pheno synth farm/ --vary --seed 7 --kind vineyard --view ground --no-phenotyping
+
+    Example: pheno synth visit2/ --scene orchard --seed 1 --visit 2
     """
     start(ctx, verbose, quiet, seed)
     from phenocli.errors import InputError
@@ -99,6 +105,8 @@ def synth_command(
         raise InputError(f"--origin needs x,y,z, got {origin!r}") from exc
     if len(o) != 3:
         raise InputError(f"--origin needs x,y,z, got {origin!r}")
+    if vary and visit is not None:
+        raise InputError("--visit makes a visit of a sample-kind farm (--scene); it does not go with --vary yet")
     if vary:
         from phenocli.synth.variety import draw_farm, sensor_models
 
@@ -127,7 +135,13 @@ def synth_command(
                         lidar_pitch_deg=lidar_pitch)
     pheno = _pheno_params(pheno_plants, plan, camera_size, camera_rate, camera_fov, blur_fraction,
                           sample_speed, jpeg_quality) if phenotyping else None
-    res = synthesize(out, params, seed, lidar, drive, format.value, pheno)  # type: ignore[arg-type]
+    if visit is not None:
+        from phenocli.synth.visits import VisitParams, synthesize_visit
+
+        res = synthesize_visit(out, params, seed, VisitParams(visit=visit), lidar, drive,
+                               format.value, pheno)  # type: ignore[arg-type]
+    else:
+        res = synthesize(out, params, seed, lidar, drive, format.value, pheno)  # type: ignore[arg-type]
     write_settings(out, ctx)
     _report(res, quiet)
 
