@@ -311,11 +311,11 @@ def detect_method(xyz_map: F64, method: str, params: Any = None, learned: Learne
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     p = params or DetectParams()
     if method == "classical":
-        return detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p)
+        return detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p, intensity=intensity)
     le = detect_learned(xyz_map, learned, intensity)
     inst, stats = le.instances, dict(le.stats)
     if method == "fused":
-        cl = detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p)
+        cl = detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p, intensity=intensity)
         inst = fuse(le, cl.instances, learned)
         stats["classical"] = cl.stats
         stats["confirmed"] = sum(bool(i.extra.get("confirmed")) for i in inst.instances)
