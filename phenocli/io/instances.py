@@ -13,7 +13,7 @@ from phenocli.errors import InputError
 from phenocli.io.artefact import check_schema, load_json, require, schema_tag
 from phenocli.io.atomic import write_json
 
-__all__ = ["DETECTORS", "SCHEMA", "Instance", "InstanceSet", "read_instances", "write_geojson",
+__all__ = ["DETECTORS", "SCHEMA", "Instance", "InstanceSet", "read_instance_labels", "read_instances", "write_geojson",
            "write_instances"]
 
 KIND, VERSION = "instances", 1
@@ -161,3 +161,48 @@ def write_geojson(path: str | Path, inst: InstanceSet, crs: str | None = None) -
     if crs:
         data["crs"] = {"type": "name", "properties": {"name": crs}}
     write_json(path, data)
+
+
+def read_instance_labels(path: str | Path) -> tuple[InstanceSet, list[Any]]:
+    """A user's labels: instances (``instances.json``, or a GeoJSON of boxes, each box's centre,
+    size and yaw from its polygon, which a GIS may have moved or drawn anew) and the polygons
+    marked ``"labelled": true`` (shapely), empty when none."""
+    from shapely.geometry import shape
+
+    p = Path(path)
+    data = load_json(p)
+    if isinstance(data, dict) and data.get("type") != "FeatureCollection":
+        return read_instances(p), []
+    if not isinstance(data, dict) or not isinstance(data.get("features"), list):
+        raise InputError("expected instances.json or a GeoJSON FeatureCollection", p)
+    inst: list[Instance] = []
+    regions: list[Any] = []
+    for k, f in enumerate(data["features"]):
+        props = f.get("properties") or {}
+        try:
+            geom = shape(f["geometry"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(f"feature {k}: no readable geometry", p) from exc
+        if geom.geom_type not in ("Polygon", "MultiPolygon") or geom.is_empty:
+            raise InputError(f"feature {k}: expected a polygon, got {geom.geom_type}", p)
+        if props.get("labelled") is True:
+            regions.append(geom)
+            continue
+        rect = geom.minimum_rotated_rectangle
+        xy = np.asarray(rect.exterior.coords)[:4]
+        e0, e1 = xy[1] - xy[0], xy[2] - xy[1]
+        c = np.asarray(rect.centroid.coords[0])
+        yaw = math.atan2(e0[1], e0[0])
+        z = float(props["center"][2]) if isinstance(props.get("center"), list) and len(props["center"]) == 3 else 0.0
+        height = props.get("height")
+        inst.append(Instance(k, (float(c[0]), float(c[1]), z), (float(np.hypot(*e0)), float(np.hypot(*e1)),
+                                                                   float(height or 0.0)),
+                             yaw, float(height) if isinstance(height, (int, float)) else float("nan")))
+    hs = np.array([i.height for i in inst])
+    fill = float(np.nanmedian(hs)) if np.isfinite(hs).any() else 1.0
+    for i in inst:
+        if not math.isfinite(i.height):  # a box drawn anew in a GIS: no height given
+            i.height, i.size = fill, (i.size[0], i.size[1], fill)
+    if not inst:
+        raise InputError("no labelled plant (polygons) in the labels", p)
+    return InstanceSet(inst, "map"), regions

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from phenocli.errors import InputError
-from phenocli.io.artefact import load_json
 from phenocli.io.atomic import atomic_path, write_text
 from phenocli.io.registry import Matched, read_matched
 from phenocli.log import get_logger
@@ -46,10 +45,9 @@ class SeasonParams:
 
 
 def _traits(path: Path) -> dict[str, Any]:
-    data = load_json(path)
-    if not isinstance(data, dict):
-        raise InputError("expected a JSON object of traits", path)
-    return data
+    from phenocli.io.meshfolder import read_traits
+
+    return read_traits(path)
 
 
 def _num(v: Any) -> float | None:

@@ -33,7 +33,8 @@ def test_the_workflow_plans_every_visit_of_the_sample(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr + r.stdout
     counts = {line.split()[0]: int(line.split()[1]) for line in r.stdout.splitlines()
               if len(line.split()) == 2 and line.split()[1].isdigit()}
-    assert counts["map"] == counts["detect"] == counts["frames"] == counts["plan"] == 2
+    assert counts["map"] == counts["detect"] == counts["frames"] == counts["traverse"] == 2
+    assert counts["plan"] == 1  # the route is planned on the first visit's map, as make demo does
     assert "eval_detect" not in counts  # no truth given
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from phenocli.errors import InputError, RunError
-from phenocli.io.instances import Instance, InstanceSet
+from phenocli.io.instances import read_instance_labels
 from phenocli.log import get_logger
 from phenocli.perception.bev import Grid
 from phenocli.perception.learned.data import (
@@ -43,6 +43,8 @@ from phenocli.perception.learned.data import (
 )
 
 __all__ = ["StepInfo", "TrainParams", "Trainer", "label_sample", "read_labels"]
+
+read_labels = read_instance_labels  # the io module is the one reader of label files
 
 log = get_logger("train-detector")
 F64 = npt.NDArray[np.float64]
@@ -112,54 +114,6 @@ class TrainParams:
 
 
 # -- labels ---------------------------------------------------------------------------------------
-def read_labels(path: str | Path) -> tuple[InstanceSet, list[Any]]:
-    """A user's labels: instances (``instances.json``, or a GeoJSON of boxes, each box's centre,
-    size and yaw from its polygon, which a GIS may have moved or drawn anew) and the polygons
-    marked ``"labelled": true`` (shapely), empty when none."""
-    from shapely.geometry import shape
-
-    from phenocli.io.artefact import load_json
-    from phenocli.io.instances import read_instances
-
-    p = Path(path)
-    data = load_json(p)
-    if isinstance(data, dict) and data.get("type") != "FeatureCollection":
-        return read_instances(p), []
-    if not isinstance(data, dict) or not isinstance(data.get("features"), list):
-        raise InputError("expected instances.json or a GeoJSON FeatureCollection", p)
-    inst: list[Instance] = []
-    regions: list[Any] = []
-    for k, f in enumerate(data["features"]):
-        props = f.get("properties") or {}
-        try:
-            geom = shape(f["geometry"])
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise InputError(f"feature {k}: no readable geometry", p) from exc
-        if geom.geom_type not in ("Polygon", "MultiPolygon") or geom.is_empty:
-            raise InputError(f"feature {k}: expected a polygon, got {geom.geom_type}", p)
-        if props.get("labelled") is True:
-            regions.append(geom)
-            continue
-        rect = geom.minimum_rotated_rectangle
-        xy = np.asarray(rect.exterior.coords)[:4]
-        e0, e1 = xy[1] - xy[0], xy[2] - xy[1]
-        c = np.asarray(rect.centroid.coords[0])
-        yaw = math.atan2(e0[1], e0[0])
-        z = float(props["center"][2]) if isinstance(props.get("center"), list) and len(props["center"]) == 3 else 0.0
-        height = props.get("height")
-        inst.append(Instance(k, (float(c[0]), float(c[1]), z), (float(np.hypot(*e0)), float(np.hypot(*e1)),
-                                                                   float(height or 0.0)),
-                             yaw, float(height) if isinstance(height, (int, float)) else float("nan")))
-    hs = np.array([i.height for i in inst])
-    fill = float(np.nanmedian(hs)) if np.isfinite(hs).any() else 1.0
-    for i in inst:
-        if not math.isfinite(i.height):  # a box drawn anew in a GIS: no height given
-            i.height, i.size = fill, (i.size[0], i.size[1], fill)
-    if not inst:
-        raise InputError("no labelled plant (polygons) in the labels", p)
-    return InstanceSet(inst, "map"), regions
-
-
 def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSample:
     """The user's map with their labels as a ``FarmSample`` whose ``labelled`` cells are the
     labelled part of the map."""
