@@ -26,7 +26,8 @@ def _season(tmp_path: Path) -> list[Path]:
         for i in range(3):  # meshes of the first three instances
             (d / "mesh" / f"plant_{i}").mkdir(parents=True)
             (d / "mesh" / f"plant_{i}" / "traits.json").write_text(json.dumps(
-                {"schema": "phenocli.traits/1", "height_m": float(h[keep][i] * g), "crown_diameter_m": float(c[keep][i] * g),
+                {"schema": "phenocli.traits/1", "height_m": float(h[keep][i] * g),
+                 "crown_diameter_m": float(c[keep][i] * g),
                  "crown_area_m2": float(c[keep][i] ** 2 * g), "volume_m3": None}))
         dirs.append(d)
     return dirs
