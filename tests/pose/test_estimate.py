@@ -11,7 +11,7 @@ import pytest
 
 from phenocli.io.transforms import read_transforms
 from phenocli.io.truth import read_truth
-from tests.conftest import run_pheno
+from tests.conftest import ROOT, run_pheno
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_sfm_fallback_greenhouse(greenhouse: Path, tmp_path: Path) -> None:
         pytest.skip("the sample has no phenotyping bag (regenerate with make sample-data)")
     plants = tmp_path / "plants"
     run_pheno("extract-frames", bag, "-o", plants, "--instances", greenhouse / "truth" / "truth.json",
-              "--max-frames", "60", "--radius", "1.5", "-q", check=True)
+              "--max-frames", "60", "--config", ROOT / "recipes" / "greenhouse.toml", "-q", check=True)
     pid = read_truth(greenhouse).meta["phenotyping"]["plants"][0]
     plant = plants / f"plant_{pid:04d}"
     out = tmp_path / "transforms.json"
