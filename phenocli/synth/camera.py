@@ -41,6 +41,14 @@ class CameraModel:
     blur_px: float = 14.0
     """Length of the blur streak in pixels."""
 
+    def __post_init__(self) -> None:
+        from phenocli.errors import InputError
+
+        if self.width < 16 or self.height < 16 or not self.rate_hz > 0 or not 10 <= self.hfov_deg < 170 \
+                or not 0 <= self.blur_fraction <= 1 or not 1 <= self.jpeg_quality <= 100:
+            raise InputError("the camera needs a size of at least 16x16, camera_rate > 0, camera_fov 10..170, "
+                             "blur_fraction 0..1 and jpeg_quality 1..100")
+
     def intrinsics(self) -> Intrinsics:
         """Intrinsics in the nerfstudio / COLMAP convention (cx = w / 2 for a centred camera)."""
         f = 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2)

@@ -30,6 +30,14 @@ class LidarModel:
     min_range: float = 0.3
     max_range: float = 40.0
 
+    def __post_init__(self) -> None:
+        from phenocli.errors import InputError
+
+        if self.beams < 1 or self.columns < 8 or not self.rate_hz > 0:
+            raise InputError("the LiDAR needs beams >= 1, lidar_columns >= 8 and lidar_rate > 0")
+        if self.range_noise < 0 or not 0 <= self.min_range < self.max_range:
+            raise InputError("the LiDAR needs range_noise >= 0 and 0 <= min_range < max_range")
+
     def directions(self, azimuth0: float) -> tuple[F64, npt.NDArray[np.uint16]]:
         """Unit ray directions in the lidar frame (beams * columns, 3) and each ray's ring."""
         el = np.radians(np.linspace(self.fov_min_deg, self.fov_max_deg, self.beams))

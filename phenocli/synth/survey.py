@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from phenocli.errors import InputError
 from phenocli.log import progress
 from phenocli.ros.writer import BagFormat, BagWriter
 from phenocli.synth.lidar import LidarModel, Raycaster
@@ -34,6 +35,10 @@ class DriveParams:
     """Downward tilt of the LiDAR, so the ground the robot drives over is seen ahead of it."""
     end_margin: float = 2.5
     """How far past the row ends (and their posts) the aisles are driven."""
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0 or not self.odom_rate_hz > 0 or self.drift < 0:
+            raise InputError("the drive needs speed > 0, odom_rate_hz > 0 and drift >= 0")
 
 
 @dataclass
