@@ -96,10 +96,12 @@ def test_drive_follows_a_plan(tmp_path: Path) -> None:
     yaw = np.full(len(t), np.arctan2(*(b - a)[::-1]))
     inst = [-1] * 5 + [row["plants"][1]] * 11 + [-1] * 5
     mode = ["sample" if i >= 0 else "transit" for i in inst]
-    plan = {"schema": "phenocli.plan/1", "targets": [row["plants"][1]],
-            "trajectory": {"t": t.tolist(), "x": xy[:, 0].tolist(), "y": xy[:, 1].tolist(), "yaw": yaw.tolist(),
-                           "v": [0.5] * len(t), "mode": mode, "instance": inst}}
-    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    # written by the plan module's own writer, as pheno plan writes it (t in integer nanoseconds)
+    from phenocli.io.plan import PlanRecord, write_plan
+
+    write_plan(tmp_path / "plan.json", PlanRecord(
+        targets=[row["plants"][1]], global_path=[], t_ns=(t * 1e9).round().astype(np.int64), x=xy[:, 0],
+        y=xy[:, 1], yaw=yaw, v=np.full(len(t), 0.5), mode=mode, instance=np.array(inst, np.int64)))
     run_pheno("synth", tmp_path / "g", "--seed", "5", *TINY, "--plan", tmp_path / "plan.json", check=True)
     ph = read_truth(tmp_path / "g").meta["phenotyping"]
     assert ph["route"] == "plan" and ph["plants"] == [row["plants"][1]]
