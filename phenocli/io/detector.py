@@ -14,7 +14,7 @@ import hashlib
 from pathlib import Path
 from typing import Any
 
-from phenocli.errors import InputError, SchemaError
+from phenocli.errors import InputError
 from phenocli.io.atomic import atomic_path
 
 __all__ = ["DEFAULT_MODEL", "SCHEMA", "checksum", "read_detector", "resolve_model", "write_detector"]
@@ -48,28 +48,11 @@ def write_detector(path: str | Path, payload: dict[str, Any]) -> None:
 def read_detector(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
     """Load a detector checkpoint; refuse a missing, corrupted or foreign file and an unknown
     version, each with a one-line reason."""
-    import pickle
-    import zipfile
-
-    import torch
+    from phenocli.io.checkpoint import load_tagged
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError("no such model file" + (" (make model remakes the shipped one)"
-                                                  if p == DEFAULT_MODEL else ""), p)
-    try:
-        data = torch.load(p, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, OSError) as exc:
-        raise InputError(f"not a readable detector model ({type(exc).__name__}: {str(exc)[:120]})", p) from exc
-    tag = data.get("schema") if isinstance(data, dict) else None
-    if not isinstance(tag, str) or not tag.startswith(f"phenocli.{KIND}/"):
-        raise SchemaError(f"schema is {tag!r}, expected phenocli.{KIND}/N (a pheno train-detector model)", p)
-    try:
-        version = int(tag.split("/", 1)[1])
-    except ValueError as exc:
-        raise SchemaError(f"schema {tag!r} has no integer version", p) from exc
-    if version not in VERSIONS:
-        raise SchemaError(f"unknown schema version {tag!r} (this phenocli reads {SCHEMA})", p)
+    data = load_tagged(p, KIND, VERSIONS, "detector model", map_location,
+                       " (make model remakes the shipped one)" if p == DEFAULT_MODEL else "")
     missing = [k for k in _REQUIRED if k not in data]
     if missing:
         raise InputError(f"detector model lacks {', '.join(missing)}", p)
