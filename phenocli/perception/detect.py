@@ -31,7 +31,7 @@ from phenocli.errors import InputError
 from phenocli.io.instances import Instance, InstanceSet
 from phenocli.log import get_logger
 from phenocli.perception.bev import Grid, dominant_direction
-from phenocli.perception.ground import CSFParams, Terrain, detection_ground
+from phenocli.perception.ground import CSFParams, Terrain, detection_ground, to_local
 from phenocli.perception.learned.infer import LearnedParams
 
 __all__ = ["DetectParams", "Detection", "MethodResult", "Scene", "choose_mode", "detect",
@@ -290,12 +290,7 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
         return detect_method(xyz_map, p.method, p, p.learned, intensity)  # type: ignore[no-any-return]
     stats: dict[str, Any] = {"points": len(xyz_map)}
     t = time.perf_counter()
-    if len(xyz_map) == 0:
-        raise InputError("the point cloud is empty")
-    if not np.isfinite(xyz_map).all():
-        raise InputError("the point cloud has NaN or infinite coordinates")
-    origin = np.floor(xyz_map.min(axis=0))
-    xyz = xyz_map - origin
+    xyz, origin = to_local(xyz_map)
     t = timed(stats, "origin", t)
 
     g = detection_ground(xyz, float(origin[2]), p.csf, p.terrain_resolution)

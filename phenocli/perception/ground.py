@@ -24,8 +24,20 @@ import numpy.typing as npt
 
 from phenocli.errors import DependencyError, InputError, RunError
 
-__all__ = ["CSFParams", "GroundResult", "Terrain", "csf_cloth", "csf_ground", "detection_ground",
-           "flat_terrain", "ground_and_terrain", "ground_problem", "low_outliers", "terrain_from_ground"]
+__all__ = [
+    "CSFParams",
+    "GroundResult",
+    "Terrain",
+    "csf_cloth",
+    "csf_ground",
+    "detection_ground",
+    "flat_terrain",
+    "ground_and_terrain",
+    "ground_problem",
+    "low_outliers",
+    "terrain_from_ground",
+    "to_local",
+]
 
 F64 = npt.NDArray[np.float64]
 
@@ -427,6 +439,18 @@ def ground_problem(xyz: F64, ground: npt.NDArray[np.bool_], terrain: Terrain,
                 f"jagged (median slope {fine:.0f} degrees at {terrain.res:g} m cells, "
                 f"{coarse:.0f} at {COARSE_CELLS * terrain.res:g} m)")
     return None
+
+
+def to_local(xyz_map: F64) -> tuple[F64, F64]:
+    """(points relative to the map's floored lower corner, that corner (3,)): detection works in
+    this local frame so UTM-sized coordinates keep their precision. Refuses an empty or non-finite
+    cloud."""
+    if len(xyz_map) == 0:
+        raise InputError("the point cloud is empty")
+    if not np.isfinite(xyz_map).all():
+        raise InputError("the point cloud has NaN or infinite coordinates")
+    origin = np.floor(xyz_map.min(axis=0))
+    return xyz_map - origin, origin
 
 
 def detection_ground(xyz: F64, z_origin: float, params: CSFParams | None = None,

@@ -144,29 +144,34 @@ class FarmSample(NamedTuple):
     label_grid: Grid | None = None
 
 
-def heights(xyz_map: F64, p: RasterParams) -> tuple[F64, F64, Any]:
-    """Local points, their height above ground and the ``GroundResult`` of the classical path's
-    ground (``detection_ground`` with ``DetectParams``' CSF settings)."""
-    from phenocli.perception.detect import DetectParams
-    from phenocli.perception.ground import detection_ground
+class LocalHeights(NamedTuple):
+    xyz: F64
+    """(n, 3) points in the local frame (``origin`` subtracted)."""
+    h: F64
+    """(n,) height above the ground."""
+    ground: Any
+    """The classical path's ``GroundResult``."""
+    origin: F64
+    """(3,) the local frame's origin in the map frame."""
 
-    if len(xyz_map) == 0:
-        raise InputError("the point cloud is empty")
-    if not np.isfinite(xyz_map).all():
-        raise InputError("the point cloud has NaN or infinite coordinates")
-    origin = np.floor(xyz_map.min(axis=0))
-    xyz = xyz_map - origin
+
+def heights(xyz_map: F64, p: RasterParams) -> LocalHeights:
+    """Local points, their height above ground and the ``GroundResult`` of the classical path's
+    ground (``detection_ground`` with ``DetectParams``' CSF settings), in detect's local frame."""
+    from phenocli.perception.detect import DetectParams
+    from phenocli.perception.ground import detection_ground, to_local
+
+    xyz, origin = to_local(xyz_map)
     g = detection_ground(xyz, float(origin[2]), DetectParams().csf, p.terrain_resolution)
     if g.kind != "csf":
         log.warning(g.why)
-    return xyz, g.terrain.above(xyz), g
+    return LocalHeights(xyz, g.terrain.above(xyz), g, origin)
 
 
 def farm_sample(xyz_map: F64, intensity: npt.ArrayLike | None, plants: Any, p: RasterParams) -> FarmSample:
     """A map and its plants (``InstanceSet``; truth instances may carry ``box_center``) as a
     ``FarmSample``."""
-    xyz, h, _ = heights(xyz_map, p)
-    origin = np.floor(xyz_map.min(axis=0))
+    xyz, h, _, origin = heights(xyz_map, p)
     inst = plants.instances
     stem = np.array([i.center[:2] for i in inst], np.float64).reshape(-1, 2) - origin[:2]
     box = np.array([i.extra.get("box_center", i.center[:2]) for i in inst], np.float64).reshape(-1, 2) - origin[:2]

@@ -230,8 +230,7 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
         torch.set_num_threads(p.threads)
     lm = model or load_model(p.model, p.device)
     rp = lm.raster
-    xyz, h, g = heights(np.asarray(xyz_map, np.float64), rp)
-    origin = np.floor(np.asarray(xyz_map).min(axis=0))
+    xyz, h, g, origin = heights(np.asarray(xyz_map, np.float64), rp)
     t1 = time.perf_counter()
     stats["seconds"]["ground"] = round(t1 - t0, 3)
     grid = Grid.around(xyz[:, :2], rp.res, pad=2)
