@@ -10,7 +10,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from phenocli import __version__
-from phenocli.io.atomic import write_json
+from phenocli.io.atomic import check_writable, write_json
 from phenocli.log import configure
 
 __all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "config_table", "start", "write_settings"]
@@ -30,9 +30,17 @@ Config = Annotated[
 ]
 
 
+OUTPUT_PARAMS = ("output", "out")
+"""The parameter names that every command uses for what it writes."""
+
+
 def start(ctx: typer.Context, verbose: int, quiet: bool, seed: int) -> dict[str, Any]:
-    """Configure logging and seeds for a subcommand; return its resolved settings."""
+    """Configure logging and seeds for a subcommand, and refuse an output that cannot be written
+    before any work is done; return its resolved settings."""
     configure(verbose, quiet)
+    for name in OUTPUT_PARAMS:
+        if isinstance(ctx.params.get(name), Path):
+            check_writable(ctx.params[name])
     random.seed(seed)
     try:
         import numpy as np

@@ -3,11 +3,20 @@
 What real bags teach: group a topic's messages by topic name, not by connection; an empty bag is
 an error, not a crash; a ROS2 bag can be a folder named ``*.bag``; old ROS2 bags carry no
 message definitions and need a default typestore.
+
+A recording cut short (the robot lost power mid-row) is read as far as it goes where the format
+allows it, with a warning naming the last time recorded: a ROS2 folder without its
+``metadata.yaml`` (written only when the recorder closes) is read from its storage files, and an
+mcap file without its summary and footer is read up to its last whole record (rosbags needs the
+footer, so a repaired copy, the records plus a footer without summary, is read from a temporary
+folder). A ROS1 bag without its index is refused with the command that rebuilds it, and a sqlite3
+file cut mid-page cannot be opened by SQLite at all.
 """
 
 from __future__ import annotations
 
 import contextlib
+import struct
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -15,6 +24,16 @@ from pathlib import Path
 from typing import Any
 
 from phenocli.errors import InputError, TopicError
+from phenocli.log import get_logger
+
+log = get_logger("ros.bag")
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MCAP_DATA_END = 0x0F
+_MCAP_FOOTER = 0x02
+_MCAP_SUMMARY_OPS = frozenset({0x08, 0x09, 0x0A, 0x0B, 0x0C, 0x0D, 0x0E})
+"""Records that only the summary section holds (chunk/attachment/metadata indexes, statistics,
+summary offsets): where they start, the data section has ended."""
 
 __all__ = ["BagInfo", "deserialize", "iter_messages", "open_bag", "pick_topic", "stamp_ns"]
 
@@ -43,22 +62,127 @@ def _reader_path(p: Path, stack: contextlib.ExitStack) -> Path:
     return p
 
 
-@contextlib.contextmanager
-def open_bag(path: str | Path, *, allow_empty: bool = False) -> Iterator[tuple[Any, BagInfo]]:
-    """Open a bag; yield ``(reader, info)``. Refuses missing, unreadable and empty bags."""
+def mcap_whole_records_end(path: Path) -> int | None:
+    """Byte offset where the last whole record of ``path``'s data section ends, or None when the
+    file has its footer (nothing to recover) or is not mcap. Walks the record headers only."""
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        if f.read(8) != MCAP_MAGIC:
+            return None
+        f.seek(size - 8)
+        if size >= 8 + 37 and f.read(8) == MCAP_MAGIC:
+            return None
+        pos = 8
+        while pos + 9 <= size:
+            f.seek(pos)
+            op, length = struct.unpack("<BQ", f.read(9))
+            if op in (_MCAP_DATA_END, _MCAP_FOOTER) or op in _MCAP_SUMMARY_OPS or pos + 9 + length > size:
+                break
+            pos += 9 + length
+    return pos
+
+
+def recover_mcap(path: Path, folder: Path) -> Path:
+    """A copy of a cut-short mcap file, its whole records then a data end and a footer without
+    summary, which rosbags reads by scanning. Returns the copy's path."""
+    end = mcap_whole_records_end(path)
+    if end is None or end <= 8:
+        raise InputError("the mcap file holds no whole record to recover", path)
+    out = folder / path.name
+    with path.open("rb") as src, out.open("wb") as dst:
+        remaining = end
+        while remaining:
+            chunk = src.read(min(remaining, 1 << 24))
+            if not chunk:
+                break
+            dst.write(chunk)
+            remaining -= len(chunk)
+        dst.write(struct.pack("<BQI", _MCAP_DATA_END, 4, 0))
+        dst.write(struct.pack("<BQQQI", _MCAP_FOOTER, 20, 0, 0, 0))
+        dst.write(MCAP_MAGIC)
+    return out
+
+
+def _recording_files(p: Path) -> list[Path]:
+    return sorted(x for x in p.iterdir() if x.suffix in (".mcap", ".db3") and x.is_file())
+
+
+def _cut_short_paths(p: Path, stack: contextlib.ExitStack) -> tuple[list[Path], str] | None:
+    """Paths to read a cut-short recording from, and what was wrong, or None when ``p`` is not one.
+
+    A ROS2 folder without ``metadata.yaml`` is read from its storage files, an mcap file (alone or
+    in a folder) without its footer from a recovered copy."""
+    files = [p] if p.is_file() and p.suffix == ".mcap" else (
+        _recording_files(p) if p.is_dir() and not (p / "metadata.yaml").exists() else [])
+    if p.is_dir() and (p / "metadata.yaml").exists():
+        cut = [f for f in _recording_files(p) if f.suffix == ".mcap" and mcap_whole_records_end(f)]
+        if not cut:
+            return None
+        files, why = _recording_files(p), "its mcap file has no footer"
+    elif p.is_dir():
+        if not files:
+            return None
+        why = "it has no metadata.yaml"
+    else:
+        if not files or mcap_whole_records_end(p) is None:
+            return None
+        why = "the mcap file has no footer"
+    tmp: Path | None = None
+    out: list[Path] = []
+    for f in files:
+        if f.suffix == ".mcap" and mcap_whole_records_end(f) is not None:
+            if tmp is None:
+                tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="phenocli-recover-")))
+            out.append(recover_mcap(f, tmp))
+        else:
+            out.append(f)
+    return out, why
+
+
+def _refusal(exc: Exception, p: Path) -> InputError:
+    text = str(exc)
+    if p.is_file() and p.suffix == ".bag" and ("index" in text.lower() or "header" in text.lower()):
+        return InputError(
+            "cannot read bag: its index is missing or damaged, as in a ROS1 bag cut short (its "
+            f"messages are kept): rebuild the index with `rosbag reindex {p}` (ROS1 tools; it keeps "
+            "a .orig.bag copy) and run again", p)
+    if "malformed" in text:
+        return InputError(f"cannot read bag: {text.strip()}; a sqlite3 file cut mid-write cannot be "
+                          "opened (SQLite's own `.recover` may save its pages)", p)
+    return InputError(f"cannot read bag: {exc}", p)
+
+
+def _open_reader(paths: list[Path], stack: contextlib.ExitStack) -> Any:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
+    reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    stack.enter_context(reader)
+    return reader
+
+
+@contextlib.contextmanager
+def open_bag(path: str | Path, *, allow_empty: bool = False) -> Iterator[tuple[Any, BagInfo]]:
+    """Open a bag; yield ``(reader, info)``. Refuses missing, unreadable and empty bags; reads a
+    recording cut short as far as it goes, with a warning (see the module's docstring)."""
     p = Path(path)
     if not p.exists():
         raise InputError("no such bag", p)
     with contextlib.ExitStack() as stack:
-        rp = _reader_path(p, stack)
         try:
-            reader = AnyReader([rp], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-            stack.enter_context(reader)
-        except Exception as exc:  # rosbags raises several unrelated error classes here
+            cut = _cut_short_paths(p, stack)
+        except (OSError, struct.error) as exc:
             raise InputError(f"cannot read bag: {exc}", p) from exc
+        try:
+            reader = _open_reader(cut[0] if cut else [_reader_path(p, stack)], stack)
+        except Exception as exc:  # rosbags raises several unrelated error classes here
+            raise _refusal(exc, p) from exc
+        if cut is not None:
+            n = sum(int(c.msgcount) for c in reader.connections)
+            last = (reader.end_time - 1 - reader.start_time) / 1e9 if n else 0.0
+            log.warning("%s: the recording was cut short (%s): using the %d messages recorded, "
+                        "up to %.3f s after its start (stamp %d ns)", p, cut[1], n, last,
+                        reader.end_time - 1 if n else 0)
         topics: dict[str, str] = {}
         counts: dict[str, int] = {}
         for c in reader.connections:

@@ -72,8 +72,22 @@ class BagWriter:
                  tb: TracebackType | None) -> None:
         try:
             self._writer.close()
+            if et is None and self.fmt != "rosbag1":
+                self._name_storage_file(self._writer.path)
         finally:
             self._ctx.__exit__(et, ev, tb)
+
+    def _name_storage_file(self, folder: Path) -> None:
+        """rosbags names the storage file after the (temporary) folder it writes: give it the
+        bag's own name, as ``ros2 bag record`` does (``survey/survey_0.mcap``)."""
+        meta = folder / "metadata.yaml"
+        text = meta.read_text()
+        for f in folder.iterdir():
+            if f.suffix in (".mcap", ".db3"):
+                name = f"{self.path.name}_0{f.suffix}"
+                f.rename(folder / name)
+                text = text.replace(f.name, name)
+        meta.write_text(text)
 
     # -- writing ---------------------------------------------------------------------------------
     def write(self, topic: str, msgtype: str, msg: Any, record_ns: int, latching: bool = False) -> None:
