@@ -13,7 +13,8 @@ from phenocli import __version__
 from phenocli.io.atomic import check_writable, write_json
 from phenocli.log import configure
 
-__all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "config_table", "start", "write_settings"]
+__all__ = ["Config", "Quiet", "Seed", "Verbose", "build_params", "config_table", "read_config", "start",
+           "write_settings"]
 
 Verbose = Annotated[
     int, typer.Option("--verbose", "-v", count=True, help="More output (-vv for debug, tracebacks).")
@@ -101,18 +102,27 @@ def check_suffix(path: Path | None, what: str, *suffixes: str) -> None:
     raise InputError(f"{what} must end in {' or '.join(suffixes)}", path)
 
 
-def _config_tables(config: Path, path: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(top-level scalar keys, the command's own table) of a ``--config`` TOML file."""
+def read_config(config: Path) -> dict[str, Any]:
+    """The parsed ``--config`` TOML file (any readable file: /dev/null is an empty config)."""
     import tomllib
 
     from phenocli.errors import InputError
 
+    if config.is_dir():
+        raise InputError("the config is a folder, not a TOML file", config)
     try:
-        data = tomllib.loads(config.read_text(encoding="utf-8"))
+        return tomllib.loads(config.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise InputError("no such config file", config) from exc
+    except OSError as exc:
+        raise InputError(f"cannot read the config: {exc.strerror or exc}", config) from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"malformed TOML: {exc}", config) from exc
+
+
+def _config_tables(config: Path, path: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(top-level scalar keys, the command's own table) of a ``--config`` TOML file."""
+    data = read_config(config)
     top = {k.replace("-", "_"): v for k, v in data.items() if not isinstance(v, dict)}
     table: Any = data
     for name in path:

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -73,15 +72,9 @@ def _config_default_map(argv: list[str]) -> dict[str, Any] | None:
             path = a.split("=", 1)[1]
     if path is None:
         return None
-    p = Path(path)
-    from phenocli.errors import InputError
+    from phenocli.cli.common import read_config
 
-    if not p.is_file():
-        raise InputError("no such config file", p)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"malformed TOML: {exc}", p) from exc
+    data = read_config(Path(path))
 
     def norm(d: dict[str, Any]) -> dict[str, Any]:
         return {k.replace("-", "_"): v for k, v in d.items() if not isinstance(v, dict)}

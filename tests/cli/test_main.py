@@ -112,3 +112,7 @@ def test_config_sets_options_and_settings_are_written(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("voxel = [")
     _assert_input_error(run_pheno("map", src, "-o", out, "--config", bad), "malformed TOML")
+    _assert_input_error(run_pheno("map", src, "-o", out, "--config", tmp_path / "none.toml"), "no such config file")
+    _assert_input_error(run_pheno("map", src, "-o", out, "--config", tmp_path), "a folder, not a TOML file")
+    # any readable file is a config: /dev/null is an empty one (the defaults)
+    assert run_pheno("map", src, "-o", out, "--config", "/dev/null", "-q").returncode == 0
