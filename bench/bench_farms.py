@@ -6,7 +6,7 @@ runs it, scored against its truth with the project's own ``pheno eval`` commands
     python bench/bench_farms.py --seeds 3,7,11       # these seeds only
     python bench/bench_farms.py --quick              # 3 farms
 
-Each farm is ``pheno synth OUT --vary --seed S --kind K``: the k-th farm's kind is kind k mod 6
+Each farm is ``pheno synth OUT --vary --seed S --kind K``: the kind of seed S is kind S mod 6
 (orchard, greenhouse, vineyard, nursery, forest, field), so all kinds are alike in the matrix
 (``--any-kind`` draws the kind from the seed too).
 
@@ -22,6 +22,12 @@ stages that need its output are skipped. Pass marks:
   an aisle, clearance kept (the share of all targets covered is reported beside it); scored
   only on farms whose aisles leave room for the robot (row spacing less the crowns' width
   across, 90th percentile, at least the robot's width plus its margins), the rest are "n/a".
+
+With ``--methods`` (default ``classical,learned,fused``) the map is also detected by each other
+method of ``pheno detect --method`` and all are scored by one ``pheno eval detect`` on the same
+truth: the table gets an R/P/pass column per method, the pass rates a line per method. The chain
+(graph, plan) runs on the classical instances. Farms whose seed and kind are among the shipped
+model's training farms are marked ``seen`` (the learned pass rate is also given without them).
 
 Prints one row per farm and the pass rate per stage, and writes every row as JSON. Columns: R, P
 and pos (mean position error, m) of ``eval detect``; AUC, safe-ob (share of safe cells marked
@@ -94,7 +100,25 @@ def _aisle_room(truth_json: Path, robot_width: float, margin: float) -> tuple[fl
     return round(free, 3), free >= robot_width + 2 * margin
 
 
-def run_farm(seed: int, work: Path, marks: Marks, kind: str | None = None) -> dict[str, Any]:
+def _training_farms(model: str = "default") -> set[tuple[int, str]]:
+    """(seed, kind) of the farms the detector model was trained on (recorded in it)."""
+    from phenocli.perception.learned.infer import load_model
+
+    farms = (load_model(model, "cpu").meta.get("training") or {}).get("farms") or []
+    return {(int(f["seed"]), str(f["kind"])) for f in farms}
+
+
+def _score(e: dict[str, Any], marks: Marks) -> dict[str, Any]:
+    out = {"recall": e["recall"], "precision": e["precision"], "position_error": e["mean_position_error"],
+           "true": e["true"], "detected": e["detected"]}
+    out["pass"] = bool(e["recall"] >= marks.recall and e["precision"] >= marks.precision
+                       and e["mean_position_error"] is not None and e["mean_position_error"] <= marks.position_error)
+    return out
+
+
+def run_farm(seed: int, work: Path, marks: Marks, kind: str | None = None,
+             methods: tuple[str, ...] = ("classical",), seen: frozenset[tuple[int, str]] = frozenset()
+             ) -> dict[str, Any]:
     spec = draw_farm(seed, kind)  # type: ignore[arg-type]
     rec = farm_record(spec)
     d = work / f"farm_{seed:03d}"
@@ -120,15 +144,19 @@ def run_farm(seed: int, work: Path, marks: Marks, kind: str | None = None) -> di
     row["features"] = placed[3:]
     m = d / "map.ply"
     map_ok = spec.sensor.view == "airborne" or stage("map", ["map", str(d / "survey.bag"), "-o", str(m), "-q"])
+    row["seen_in_training"] = (seed, spec.kind) in seen
     if map_ok and stage("detect", ["detect", str(m), "-o", str(d / "instances.json"), "-q"]):
-        if stage("eval_detect", ["eval", "detect", str(d / "instances.json"), "--truth", str(d),
+        others = [mt for mt in methods if mt != "classical"
+                  and stage(f"detect_{mt}", ["detect", str(m), "-o", str(d / f"instances_{mt}.json"),
+                                             "--method", mt, "-q"])]
+        files = [str(d / "instances.json"), *(str(d / f"instances_{mt}.json") for mt in others)]
+        if stage("eval_detect", ["eval", "detect", *files, "--truth", str(d),
                                  "-o", str(d / "detect_eval.json"), "-q"]):
             e = json.loads((d / "detect_eval.json").read_text())
-            row["detect"] = {"recall": e["recall"], "precision": e["precision"],
-                             "position_error": e["mean_position_error"], "true": e["true"], "detected": e["detected"]}
-            row["detect"]["pass"] = bool(e["recall"] >= marks.recall and e["precision"] >= marks.precision
-                                         and e["mean_position_error"] is not None
-                                         and e["mean_position_error"] <= marks.position_error)
+            runs = e.get("runs", [e])
+            row["detect"] = _score(runs[0], marks)
+            row["detect_by_method"] = {mt: _score(r, marks) for mt, r in zip(["classical", *others], runs,
+                                                                              strict=True)}
         stage("graph", ["graph", str(d / "instances.json"), "-o", str(d / "graph.json"), "-q"])
     if map_ok and stage("traverse", ["traverse", str(m), "-o", str(d / "traverse.npz"), "-q"]) and stage(
             "eval_traverse", ["eval", "traverse", str(d / "traverse.npz"), "--truth", str(d),
@@ -182,8 +210,14 @@ def _mark(ok: bool | None) -> str:
     return "n/a" if ok is None else ("ok" if ok else "FAIL")
 
 
+def _methods(rows: list[dict[str, Any]]) -> list[str]:
+    return [mt for mt in ("learned", "fused") if any(mt in r.get("detect_by_method", {}) for r in rows)]
+
+
 def print_table(rows: list[dict[str, Any]]) -> None:
+    extra = _methods(rows)
     head = (f"{'seed':>4} {'kind':<10} {'view':<8} {'rows':>4} {'R':>5} {'P':>5} {'pos':>6} {'det':>4} "
+            + "".join(f"{mt[0] + 'R':>5} {mt[0] + 'P':>5} {mt[0] + 'pos':>6} {mt[:3]:>4} " for mt in extra) +
             f"{'AUC':>6} {'safe-ob':>7} {'ramp°':>6} {'trv':>4} {'cov':>5} {'covR':>5} {'turn':>4} {'plan':>4} "
             f"{'skip':>4}  failed / features")
     print(head)
@@ -193,12 +227,17 @@ def print_table(rows: list[dict[str, Any]]) -> None:
         ramp = max(tr.get("ramp_err_deg") or [float("nan")]) if tr.get("ramp_err_deg") else None
         print(f"{r['seed']:>4} {r['kind']:<10} {r['view']:<8} {r['rows']:>4} {_fmt(dt.get('recall')):>5} "
               f"{_fmt(dt.get('precision')):>5} {_fmt(dt.get('position_error'), 3):>6} "
-              f"{_mark(dt.get('pass')) if dt else '-':>4} {_fmt(tr.get('auc'), 3):>6} "
+              f"{_mark(dt.get('pass')) if dt else '-':>4} "
+              + "".join(f"{_fmt(bm.get('recall')):>5} {_fmt(bm.get('precision')):>5} "
+                        f"{_fmt(bm.get('position_error'), 3):>6} {_mark(bm.get('pass')) if bm else '-':>4} "
+                        for bm in (r.get("detect_by_method", {}).get(mt, {}) for mt in extra))
+              + f"{_fmt(tr.get('auc'), 3):>6} "
               f"{_fmt(tr.get('safe_obstacle_fraction'), 3):>7} {_fmt(ramp, 1):>6} "
               f"{_mark(tr.get('pass')) if tr else '-':>4} {_fmt(pl.get('coverage')):>5} "
               f"{_fmt(pl.get('coverage_of_reachable')):>5} "
               f"{_fmt(pl.get('turn_rounds_in_aisles')):>4} {_mark(pl.get('pass')) if pl else '-':>4} "
               f"{_fmt(pl.get('skipped')):>4}  "
+              f"{'(seen) ' if r.get('seen_in_training') else ''}"
               f"{'; '.join(failed) if failed else ' '.join(r.get('features', []))}")
 
 
@@ -212,9 +251,20 @@ def pass_rates(rows: list[dict[str, Any]]) -> dict[str, Any]:
             scored = [r[key]["pass"] for r in rows if key in r and r[key].get("pass") is not None
                       and view in ("all", r["view"])]
             name = f"{key}_pass" + ("" if view == "all" else f"_{view}")
-            out[name] = f"{sum(scored)}/{len(scored)}" + (f" ({100 * sum(scored) / len(scored):.0f} %)"
-                                                            if scored else "")
+            out[name] = _rate(scored)
+    for mt in _methods(rows) + (["classical"] if _methods(rows) else []):
+        for view in ("all", "ground", "airborne"):
+            scored = [r["detect_by_method"][mt]["pass"] for r in rows if mt in r.get("detect_by_method", {})
+                      and view in ("all", r["view"])]
+            out[f"detect_pass_{mt}" + ("" if view == "all" else f"_{view}")] = _rate(scored)
+        unseen = [r["detect_by_method"][mt]["pass"] for r in rows
+                  if mt in r.get("detect_by_method", {}) and not r.get("seen_in_training")]
+        out[f"detect_pass_{mt}_unseen_farms"] = _rate(unseen)
     return out
+
+
+def _rate(scored: list[bool]) -> str:
+    return f"{sum(scored)}/{len(scored)}" + (f" ({100 * sum(scored) / len(scored):.0f} %)" if scored else "")
 
 
 def main() -> None:
@@ -226,13 +276,18 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="Write every row here (default WORK/farms.json).")
     ap.add_argument("--show", type=Path, help="Only print the table of a JSON this benchmark wrote.")
     ap.add_argument("--any-kind", action="store_true",
-                    help="Draw each farm's kind too; by default the k-th farm is of kind k mod 6 "
+                    help="Draw each farm's kind too; by default seed S is of kind S mod 6 "
                     f"({', '.join(FARM_KINDS)}), so every kind is in the matrix alike.")
+    ap.add_argument("--methods", default="classical,learned,fused",
+                    help="Detection methods to score side by side (pheno detect --method); the chain uses "
+                         "classical.")
     a = ap.parse_args()
+    methods = tuple(mt.strip() for mt in a.methods.split(",") if mt.strip())
+    seen = frozenset(_training_farms()) if set(methods) - {"classical"} else frozenset()
     if a.show:
-        rows = json.loads(a.show.read_text())["rows"]
-        print_table(rows)
-        print("\npass rates: " + ", ".join(f"{k} {v}" for k, v in pass_rates(rows).items()))
+        shown = json.loads(a.show.read_text())["rows"]
+        print_table(shown)
+        print("\npass rates: " + ", ".join(f"{k} {v}" for k, v in pass_rates(shown).items()))
         return
     seeds = list(QUICK_SEEDS) if a.quick else ([int(s) for s in a.seeds.split(",")] if a.seeds
                                                else list(range(a.farms)))
@@ -243,8 +298,8 @@ def main() -> None:
     t0 = time.perf_counter()
     out = a.json or work / "farms.json"
     for k, seed in enumerate(seeds):
-        kind = None if a.any_kind or a.quick else FARM_KINDS[k % len(FARM_KINDS)]
-        row = run_farm(seed, work, Marks(), kind)
+        kind = None if a.any_kind or a.quick else FARM_KINDS[seed % len(FARM_KINDS)]
+        row = run_farm(seed, work, Marks(), kind, methods, seen)
         rows.append(row)
         print(f"[{k + 1}/{len(seeds)}] seed {seed} {row['kind']} done, {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)

@@ -10,8 +10,8 @@ import numpy as np
 
 from phenocli.io.instances import Instance, InstanceSet
 
-__all__ = ["agreement", "box_size_error", "default_radius", "evaluate_detection", "match", "segment_tops",
-           "tops_f1"]
+__all__ = ["agreement", "box_size_error", "compare_detections", "default_radius", "evaluate_detection", "match",
+           "segment_tops", "tops_f1"]
 
 
 def default_radius(truth: InstanceSet) -> float:
@@ -81,6 +81,7 @@ def evaluate_detection(det: InstanceSet, truth: InstanceSet, radius: float | Non
     matched_true = {j for _, j, _ in pairs}
     return {
         "schema": "phenocli.metrics.detect/1",
+        "detector": det.detector,
         "radius": r,
         "true": n_true, "detected": n_det, "matched": tp,
         "recall": recall, "precision": precision, "f1": f1,
@@ -94,6 +95,15 @@ def evaluate_detection(det: InstanceSet, truth: InstanceSet, radius: float | Non
         "false_positives": sorted(a.id for k, a in enumerate(det.instances) if k not in matched_det),
         "pairs": per,
     }
+
+
+def compare_detections(sets: list[InstanceSet], names: list[str], truth: InstanceSet,
+                       radius: float | None = None) -> dict[str, Any]:
+    """Several detections of one map (classical, learned, fused, ...) scored on the same truth
+    with the same radius: ``runs`` holds each one's metrics, in the order given."""
+    r = default_radius(truth) if radius is None else float(radius)
+    runs = [evaluate_detection(d, truth, r) | {"instances": n} for d, n in zip(sets, names, strict=True)]
+    return {"schema": "phenocli.metrics.detect-runs/1", "radius": r, "runs": runs}
 
 
 def segment_tops(xyz: np.ndarray, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -53,6 +53,31 @@ def test_cli(orchard: Path, tmp_path: Path) -> None:
     assert proc.returncode == 2 and proc.stderr.startswith("error: ")
 
 
+def test_cli_scores_several_detectors_side_by_side(orchard: Path, tmp_path: Path) -> None:
+    """Two instance files (made by two detectors) on the same truth: one column each, the same
+    radius, and each run's figures equal to scoring that file alone."""
+    from phenocli.io.truth import read_truth
+
+    plants = read_truth(orchard / "truth").plants.instances
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    write_instances(a, InstanceSet(plants, detector="stems"))
+    write_instances(b, InstanceSet(plants[: len(plants) // 2], detector="learned"))
+    out = tmp_path / "runs.json"
+    proc = run_pheno("eval", "detect", a, b, "--truth", orchard, "-o", out)
+    assert proc.returncode == 0, proc.stderr
+    head = proc.stdout.splitlines()[0].split()
+    assert head == ["stems", "learned"]
+    m = json.loads(out.read_text())
+    assert m["schema"] == "phenocli.metrics.detect-runs/1" and len(m["runs"]) == 2
+    assert [r["detector"] for r in m["runs"]] == ["stems", "learned"]
+    assert m["runs"][0]["recall"] == 1.0 and abs(m["runs"][1]["recall"] - (len(plants) // 2) / len(plants)) < 1e-9
+    alone = tmp_path / "b_alone.json"
+    run_pheno("eval", "detect", b, "--truth", orchard, "-o", alone, check=True)
+    one = json.loads(alone.read_text())
+    assert {k: one[k] for k in ("recall", "precision", "radius", "missed")} == {
+        k: m["runs"][1][k] for k in ("recall", "precision", "radius", "missed")}
+
+
 def test_segment_tops_f1_and_agreement() -> None:
     """Tree tops of a segmented cloud (the highest point per segment id), F1 against them and
     the agreement of two sets of positions."""
