@@ -34,6 +34,13 @@ __all__ = ["SPACES", "RenderOptions", "RenderOut", "cell_scale", "contract", "di
            "render_rays", "to_field"]
 
 SPACES = ("box", "contract")
+MARCH_ROUND = 8
+"""Samples per ray per round of early-terminated marching: rays end after about 20 samples that
+the grid keeps, so a few rounds; smaller rounds evaluate fewer samples behind the end but cost a
+pass each."""
+SAMPLE_CHUNK = 2**14
+"""Samples per field evaluation when rendering: the hash encoding's (8, n, levels) index and
+weight arrays stay in cache (2^14: 540 k samples/CPU-s on one thread; 2^19 at once: 300 k)."""
 
 
 @dataclass
@@ -54,6 +61,10 @@ class RenderOptions:
     """contract: the last of them lies this many times farther than where they start."""
     distortion: bool = False
     """Compute mip-NeRF 360's distortion loss (``RenderOut.dist``; training only)."""
+    march_round: int = MARCH_ROUND
+    """Rendering: samples per ray evaluated in each round of early-terminated marching."""
+    sample_chunk: int = SAMPLE_CHUNK
+    """Rendering: the field is evaluated on at most this many samples at a time."""
 
     @property
     def dt(self) -> float:
@@ -129,29 +140,28 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
         jitter = torch.full((R,), 0.5, device=dev)
     t, delta, valid, s_mid, s_width = _sample_steps(o, d, opts, jitter)
     S = t.shape[1]
-    ray, step = valid.nonzero(as_tuple=True)
-    n_candidates = int(ray.numel())
-    ts, ds = t[ray, step], delta[ray, step]
-    x = to_field(o[ray] + ts[:, None] * d[ray], opts.space)
+    n_candidates = int(valid.sum())
+    # every candidate's point on the dense (R, S) layout, culled by the grid, then compacted once
+    xs = to_field((o[:, None, :] + t[..., None] * d[:, None, :]).view(-1, 3), opts.space)
     if grid is not None:
-        keep = grid.query(x)
-        ray, step, ts, ds, x = ray[keep], step[keep], ts[keep], ds[keep], x[keep]
+        valid = valid & grid.query(xs).view(R, S)
+    ray, step = valid.nonzero(as_tuple=True)
+    flat = ray * S + step
+    ts, ds, x = t.view(-1)[flat], delta.reshape(-1)[flat], xs[flat]
     n_after_grid = int(ray.numel())
-    # Early termination needs the densities first: a density-only pass, then colour where rays
-    # still see. When rendering, that pass is reused; when training (gradients wanted) the samples
-    # would be evaluated twice, and behind the grid's culling early termination drops only about
-    # a tenth of them, so training marches every sample the grid keeps.
+    # Early termination needs the densities first. When rendering, rays are marched a few samples
+    # at a time (_march): each round evaluates the density of the next samples of the rays still
+    # seen, so nothing behind where a ray ends is evaluated, and colour only where it still sees.
+    # When training (gradients wanted) every sample the grid keeps is marched: behind the grid's
+    # culling early termination drops only about a tenth of them.
     inference = not torch.is_grad_enabled()
     sigma = rgb = None
     if opts.early_stop > 0 and ray.numel() and inference:
-        with torch.no_grad():
-            sig, geo = field.density(x)
-            sd = torch.zeros(R, S, device=dev, dtype=sig.dtype)
-            sd[ray, step] = sig * ds
-            trans = torch.exp(-(torch.cumsum(sd, 1) - sd))  # transmittance before each sample
-            keep = trans[ray, step] > opts.early_stop
-        ray, step, ts, ds, x = ray[keep], step[keep], ts[keep], ds[keep], x[keep]
-        sigma, rgb = sig[keep], field.color(geo[keep], d[ray])
+        sel, sigma, geo = _march(field, R, ray, ds, x, opts)
+        ray, step, ts, ds = ray[sel], step[sel], ts[sel], ds[sel]
+        c = opts.sample_chunk
+        rgb = torch.cat([field.color(geo[i:i + c], d[ray[i:i + c]]) for i in range(0, len(ray), c)] or
+                        [x.new_zeros(0, 3)])
     if sigma is None or rgb is None:
         sigma, rgb = field(x, d[ray]) if ray.numel() else (x.new_zeros(0), x.new_zeros(0, 3))
     sd = torch.zeros(R, S, device=dev, dtype=sigma.dtype).index_put((ray, step), sigma * ds)
@@ -170,6 +180,47 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     if opts.distortion and R and torch.is_grad_enabled():
         dist = distortion_loss(R, S, ray, step, w, s_mid[ray, step], s_width[ray, step])
     return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid, dist)
+
+
+def _march(field: NerfField, R: int, ray: Tensor, ds: Tensor, x: Tensor,
+           opts: RenderOptions) -> tuple[Tensor, Tensor, Tensor]:
+    """Early-terminated marching without gradients: the samples ``(ray, ds, x)`` (sorted by ray,
+    then along it) are evaluated ``march_round`` per ray at a time, each round only on the rays
+    whose transmittance is still above ``early_stop``. Returns the indices of the samples seen
+    (transmittance before them above ``early_stop``), their σ and geometry features: exactly the
+    samples, and values, that evaluating every sample and dropping the rest would keep, since the
+    transmittance only falls along a ray."""
+    n, dev, k = ray.numel(), ray.device, max(1, opts.march_round)
+    counts = torch.bincount(ray, minlength=R)
+    rank = torch.arange(n, device=dev) - (torch.cumsum(counts, 0) - counts)[ray]  # index along its ray
+    depth = torch.zeros(R, device=dev, dtype=x.dtype)  # optical depth so far
+    log_stop = -math.log(opts.early_stop)
+    pending = torch.arange(n, device=dev)
+    sel, sig_out, geo_out = [], [], []
+    r0 = 0
+    while pending.numel():
+        now = pending[rank[pending] < r0 + k]
+        pending = pending[rank[pending] >= r0 + k]
+        if now.numel():
+            sig, geo = _density(field, x[now], opts.sample_chunk)
+            sd = sig * ds[now]
+            m = torch.zeros(R, k, device=dev, dtype=sd.dtype).index_put((ray[now], rank[now] - r0), sd)
+            before = (depth[ray[now]] + (torch.cumsum(m, 1) - m)[ray[now], rank[now] - r0])
+            keep = before < log_stop  # transmittance exp(-before) above early_stop
+            sel.append(now[keep])
+            sig_out.append(sig[keep])
+            geo_out.append(geo[keep])
+            depth += m.sum(1)
+        if pending.numel():
+            pending = pending[depth[ray[pending]] < log_stop]
+        r0 += k
+    return torch.cat(sel), torch.cat(sig_out), torch.cat(geo_out)
+
+
+def _density(field: NerfField, x: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
+    """The field's σ and geometry features at ``x``, ``chunk`` samples at a time."""
+    parts = [field.density(x[i:i + chunk]) for i in range(0, len(x), chunk)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
 def distortion_loss(R: int, S: int, ray: Tensor, step: Tensor, w: Tensor, m: Tensor, width: Tensor) -> Tensor:
