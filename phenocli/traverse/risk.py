@@ -14,14 +14,18 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
 - s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
   cell, leaving out the window's cells across a step (another surface); the angle between the
   plane normal and e_z. Computed for every cell at once from per-cell moments.
+- the slope term takes the steeper of s and the wheel-scale slope: the plane of the 3 x 3
+  cells (without cells across a step), less two of its standard errors. A face too short to
+  tilt the robot (a raised bed's side, a ditch's wall) is still one a wheel must climb.
 - λ, step: the largest gap between a cell's fitted plane and its neighbours' (those within
   ``step_reach``, a wheel's radius) beyond what the plane predicts (a ramp's own rise is no
   step, and the plane averages one cell's noise away).
 - unknown cells (no points, or only overhang: the ground under a canopy seen from above) are
   negative obstacles: their cost is ``unknown_cost``. Gaps the
   point spacing leaves (``fill_holes``) are known, and cost what the seen cells around them do.
-- Υ = θ + α_s s/s_crit + α_λ λ/λ_crit. Two rules of where a robot can be come on top: the seen
-  cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden floor) are
+- Υ = θ + α_s max(s, s_wheel)/s_crit + α_λ λ/λ_crit. Two rules of where a robot can be come on
+  top: the seen cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden
+  floor; only where the density of returns around it says it cannot be empty by chance) are
   obstacles; a drivable patch smaller than ``min_patch_area``, walled in by obstacles and
   unknown cells (a crate's or a boulder's top), costs as much as an unknown cell.
 
@@ -77,6 +81,15 @@ ROUND_OFF = 1e-9
 """Slack (cells) for float round-off when counting the cells within a distance."""
 SUPPORT_CELLS = 3
 """Side (cells) of the square in which a cell's obstacle returns need company."""
+VOID_RING_CELLS = 3
+"""The seen cells within this many cells of a void tell the density of returns it should hold."""
+VOID_EXPECTED = 30.0
+"""An unseen region is a void (a hole, a hidden floor) only where the returns around it promise this
+many in it: a uniform scatter would leave it empty one time in e^30; the margin is for scan lines,
+which leave elongated gaps far from the sensor that no hole makes."""
+WHEEL_SLOPE_SE = 2.0
+"""The wheel-scale (3 x 3 cells) slope counts only what its fit knows beyond this many standard
+errors: on a sparse or noisy scan nine cells' plane tilts by chance."""
 
 
 @dataclass
@@ -132,10 +145,11 @@ class TraverseParams:
     """Υ at or above this is an obstacle (polygons, planning)."""
     unknown_cost: float = 2.0
     """Υ of cells without points (negative obstacles); at least ``obstacle``."""
-    void_min_area: float = 0.5
+    void_min_area: float = 0.1
     """An unseen region at least this large (m²) inside the map (a hole, a ditch's shadowed
-    floor; not the unscanned land around the map) is a negative obstacle whose rim the wheels
-    keep off: the observed cells touching it are obstacles. 0: off."""
+    floor; not the unscanned land around the map), where the returns around it promise many in
+    it, is a negative obstacle whose rim the wheels keep off: the observed cells touching it
+    are obstacles. About the smallest hole a wheel drops into (a 0.35 m disc). 0: off."""
     min_patch_area: float = 0.5
     """Drivable patches smaller than this (m²), walled in by obstacles and unknown cells (a
     crate's top, a boulder's crown), cost ``unknown_cost``: no robot stands there (about a small
@@ -364,30 +378,40 @@ def _fit_planes(S: F64, min_points: int, res: float) -> _Planes:
     return _Planes(slope.reshape(shape), grad[:, 0].reshape(shape), grad[:, 1].reshape(shape), zc.reshape(shape))
 
 
-def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64]:
+def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64, F64]:
     """Gradient dz/dx, dz/dy of the least-squares plane z = a + gx x + gy y of each cell's summed
-    moments S (10, ny, nx) (a 2 x 2 solve per cell; enough to gate the window's cells); 0 where
-    fewer than ``min_points`` or the points lie on a line."""
+    moments S (10, ny, nx) (a 2 x 2 solve per cell; enough to gate the window's cells), and the
+    standard error of the gradient's magnitude (from the fit's residuals); 0 where fewer than
+    ``min_points`` or the points lie on a line (their error: inf)."""
     n = np.maximum(S[0], 1.0)
     mx, my, mz = S[1] / n, S[2] / n, S[3] / n
     cxx, cxy, cyy = S[4] / n - mx * mx, S[5] / n - mx * my, S[7] / n - my * my
-    cxz, cyz = S[6] / n - mx * mz, S[8] / n - my * mz
+    cxz, cyz, czz = S[6] / n - mx * mz, S[8] / n - my * mz, S[9] / n - mz * mz
     det = cxx * cyy - cxy * cxy
     ok = (S[0] >= min_points) & (det > PLANE_MIN_SPREAD**2)
     safe = np.where(ok, det, 1.0)
     gx = np.where(ok, (cyy * cxz - cxy * cyz) / safe, 0.0)
     gy = np.where(ok, (cxx * cyz - cxy * cxz) / safe, 0.0)
-    return gx, gy
+    # residual variance per point (n - 3 degrees of freedom), and the gradient's covariance
+    # sigma² / n C⁻¹ projected on the gradient's direction
+    dof = np.maximum(S[0] - 3.0, 1.0)
+    sigma2 = np.maximum(czz - gx * cxz - gy * cyz, 0.0) * n / dof
+    g2 = gx * gx + gy * gy
+    quad = np.where(g2 > 0, (cyy * gx * gx - 2 * cxy * gx * gy + cxx * gy * gy) / np.maximum(g2, 1e-30), cxx + cyy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        se = np.where(ok, np.sqrt(sigma2 / n * quad / safe), np.inf)
+    return gx, gy, se
 
 
-def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> _Planes:
+def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_Planes, F64]:
     """The fitted plane of each cell: slope (radians), gradient dz/dx, dz/dy, height.
 
     xy : (n, 2) the points' plan coordinates in sorted order (local frame)
 
     Two passes: a 3 x 3 fit whose window leaves out cells that rise faster than
     FIT_MAX_SLOPE_DEG (across a step) gives each cell a first plane; the l_s window then keeps
-    the cells near that plane, so a step 0.4 m away does not tilt it either.
+    the cells near that plane, so a step 0.4 m away does not tilt it either. Also returns the
+    first plane's slope (radians, (ny, nx)): the slope under a wheel.
     """
     ny, nx = cp.shape
     e = surf.z.ravel()
@@ -401,11 +425,12 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> _Planes
     flat = np.zeros((ny, nx))
     S1 = _window_moments(M, surf.z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat,
                          p.resolution)
-    g1x, g1y = _ls_gradient(S1, p.slope_min_points)
+    g1x, g1y, g1_se = _ls_gradient(S1, p.slope_min_points)
     r = _odd_cells(p.slope_cube, p.resolution) // 2
     S = _window_moments(M, surf.z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y,
                         p.resolution)
-    return _fit_planes(S, p.slope_min_points, p.resolution)
+    wheel = np.arctan(np.maximum(np.hypot(g1x, g1y) - WHEEL_SLOPE_SE * g1_se, 0.0))
+    return _fit_planes(S, p.slope_min_points, p.resolution), wheel
 
 
 def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
@@ -462,18 +487,34 @@ def _seen_median(a: F64, seen: npt.NDArray[np.bool_], at: npt.NDArray[np.bool_],
         return np.asarray(np.nanmedian(np.stack(vals), axis=0))
 
 
-def _void_rims(known: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
+def _void_rims(known: npt.NDArray[np.bool_], min_cells: float, count: npt.NDArray[np.int64],
+               seen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     """(ny, nx) known cells touching (8-connected) an unknown region of at least ``min_cells``
-    cells that does not reach the grid's border (the land around the map is no void)."""
-    from scipy.ndimage import binary_dilation, label
+    cells that does not reach the grid's border (the land around the map is no void) and in
+    which the returns around it promise at least VOID_EXPECTED returns (a gap of a sparse scan,
+    far from the sensor, is no void: the point spacing there leaves it empty by chance).
+
+    count : (ny, nx) returns per cell; seen : (ny, nx) the cells whose returns count as density
+    """
+    from scipy.ndimage import binary_dilation, distance_transform_edt, label
 
     eight = np.ones((3, 3), dtype=bool)
     lab, n = label(~known, structure=eight)
     if n == 0 or min_cells <= 0:
         return np.zeros_like(known)
-    big = np.bincount(lab.ravel(), minlength=n + 1) >= min_cells
+    size = np.bincount(lab.ravel(), minlength=n + 1)
+    big = size >= min_cells
     big[0] = False
     big[np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]])] = False
+    if big.any():
+        # each seen cell within VOID_RING of a void gives its returns to the nearest void
+        dist, (ny_, nx_) = distance_transform_edt(lab == 0, return_indices=True)
+        ring = seen & (lab == 0) & (dist <= VOID_RING_CELLS + ROUND_OFF)
+        near = lab[ny_[ring], nx_[ring]]
+        pts = np.bincount(near, weights=count[ring].astype(np.float64), minlength=n + 1)
+        cells = np.bincount(near, minlength=n + 1)
+        density = pts / np.maximum(cells, 1)
+        big &= density * size >= VOID_EXPECTED
     return np.asarray(binary_dilation(big[lab], structure=eight) & known)
 
 
@@ -517,7 +558,7 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
                          solid_min_points=p.solid_min_points)
     t2 = time.perf_counter()
     theta, veg = _collision(cp, surf, terrain_z, p, stats)
-    planes = _slope(cp, fr.xyz[cp.order, :2], surf, p)
+    planes, wheel_slope = _slope(cp, fr.xyz[cp.order, :2], surf, p)
     slope = planes.slope
     t3 = time.perf_counter()
     # the step between the cells' planes where fitted (one cell's noise averaged away), their
@@ -543,11 +584,12 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
         # and costs what they do when that is more (a crate's unseen inside is no free cell)
         no_plane = filled & ~np.isfinite(planes.z)
         slope[no_plane] = np.fmax(_seen_median(slope, seen, no_plane, r), 0.0)
-    cost = theta + p.alpha_s * slope / p.s_crit + p.alpha_step * step / p.step_crit
+    # the slope term: the robot's tilt, or a face too short to tilt it that a wheel must climb
+    cost = theta + p.alpha_s * np.fmax(slope, wheel_slope) / p.s_crit + p.alpha_step * step / p.step_crit
     if filled.any():
         cost[filled] = np.fmax(_seen_median(cost, seen, filled, r), cost[filled])
     cost = np.where(known, cost, p.unknown_cost)
-    rims = _void_rims(known, p.void_min_area / p.resolution**2)
+    rims = _void_rims(known, p.void_min_area / p.resolution**2, cp.count.reshape(fr.shape), seen)
     cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
     islands = _small_patches(known & (cost < p.obstacle), p.min_patch_area / p.resolution**2)
     cost = np.where(islands, np.maximum(cost, p.unknown_cost), cost)

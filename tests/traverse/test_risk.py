@@ -64,7 +64,11 @@ def test_layers_measure_the_field(field_grid: tuple) -> None:
     p = TraverseParams()
     want = grid.collision + p.alpha_s * grid.slope / p.s_crit + p.alpha_step * grid.step / p.step_crit
     ok = grid.known & (grid.cost < p.unknown_cost)  # not a walled-in patch
-    np.testing.assert_allclose(grid.cost[ok], want[ok], rtol=1e-5, atol=1e-6)
+    # the slope term is the steeper of s and the wheel-scale slope (beyond its noise): never
+    # below the formula, and on the open plane the two agree almost everywhere
+    assert (grid.cost[ok] >= want[ok] - 1e-5).all()
+    same = np.isclose(grid.cost, want, rtol=1e-5, atol=1e-6)
+    assert same[ok & open_].mean() > 0.95
     assert 0.0 < stats["known_fraction"] < 1.0
 
 
