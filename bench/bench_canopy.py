@@ -46,14 +46,15 @@ def _las(path: Path) -> tuple[np.ndarray, Any]:
 def _ours(xyz: np.ndarray, mode: str = "auto", png: Path | None = None,
           title: str = "") -> tuple[np.ndarray, str, float]:
     """(k, 4) x, y, height, at the footprint's edge (0/1) of the trees found, the mode used,
-    seconds."""
+    seconds. The position is the tree top (the canopy path's ``extra["top"]``), as the truth's
+    and the other sensors' are."""
     from phenocli.perception.detect import DetectParams, detect
 
     t = time.perf_counter()
     det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
     sec = time.perf_counter() - t
     inst = det.instances.instances
-    out = np.array([[i.center[0], i.center[1], i.height, float(i.extra.get("at_edge", False))]
+    out = np.array([[*i.extra.get("top", i.center[:2]), i.height, float(i.extra.get("at_edge", False))]
                     for i in inst]).reshape(-1, 4)
     if png is not None:
         from phenocli.io.pointcloud import Cloud

@@ -1,22 +1,30 @@
 """The canopy path of ``pheno detect``: trees from a canopy height model, for clouds in which the
 stems are not seen (airborne and drone LiDAR, a ground scan that misses the stems).
 
-1. Canopy height model (CHM): the highest return per cell above the ground
-   (``chm_resolution``); cells without a return and pits (a return that went deep into a crown)
-   are closed by a grey closing whose window holds a few returns (3 x 3 cells or more for a
-   sparse scan), so a crown seen by a sparse scan is one surface.
-2. Tree tops: a local-maximum filter whose circular window grows with the canopy height,
-   diameter a + b * h (``window``; lidR's ``lmf(ws = f(h))``); tops lower than
-   ``min_tree_height`` are not trees. A flat top (equal cells) is one top at its middle.
+Every scale follows the cloud (``canopy_scale``), unless ``DetectParams`` sets it: a farm's
+plants from above are 0.3-5 m, a forest's trees 10-30 m.
+
+1. Canopy height model (CHM): the highest return per cell above the ground, cells of the
+   cloud's point spacing (``chm_resolution``; not finer than ``CELLS_PER_HEIGHT`` cells per
+   canopy height); an empty cell takes the nearest return's height, pits (a return that went
+   deep into a crown) are closed by a grey closing whose window holds a few returns. Tops
+   are looked for on the CHM smoothed over a point spacing.
+2. Tree tops: a local-maximum filter of a circular window; tops lower than
+   ``min_tree_height`` (a share of the canopy's height, at most 2 m) are not trees. The
+   window's diameter (``window``) is found with the spacing of the tops (``top_spacing``: a
+   share of the median distance between neighbouring tops) and is at least a share of the
+   height (``WINDOW_HEIGHT_SHARE``: a tall tree's crown). A flat top is one top at its middle.
 3. Crowns: marker-controlled watershed of the inverted CHM (skimage) from the tops, masked to
    the canopy above ``min_height``; a cell lower than ``crown_ratio`` times its crown's top stays
    out (gaps, understory; Dalponte and Coomes 2016).
-4. Instances: the centre at the tree top, where a conifer's stem stands and where the peers
-   (lidR, forestry plot lists) put a tree; a crown's centroid moves whenever a neighbour cuts
-   into the crown or the map's edge crops it. The box is the crown's extent (along the plant
-   layout's direction), the height the CHM's top, the ground z the terrain under the top, the
-   score how fully the crown fills its window; ``at_edge`` marks a top at the edge of the
-   cloud's footprint (a crown the map's edge may cut, its true apex outside).
+4. Instances: the centre is the crown's centre (``crown_centres``: the height-weighted
+   centroid of its returns in its upper part, above where the neighbours cut into it), where
+   the stem of a symmetric crown stands; measured on the airborne farms, it is nearer the stem
+   than the tree top's cell (``extra["top"]`` keeps the top, where forestry plot lists put a
+   tree). The box is the crown's extent (along the plant layout's direction), the height the
+   CHM's top, the ground z the terrain under the centre, the score how fully the crown fills
+   its window; ``at_edge`` marks a top at the edge of the cloud's footprint (a crown the
+   map's edge may cut, its true apex outside).
 
 ``stem_visibility`` is ``auto``'s test: the share of the tree tops that stand over a column of
 returns running up from near the ground under the crown (a trunk): ground scans see nearly all
@@ -47,6 +55,50 @@ CLOSING_RETURNS = 5.0
 (at least 3 x 3 cells): a sparse scan's missing returns close, a gap between crowns wider
 than the window stays. At 0.5 m cells: 3 x 3 down to 5 returns per m², 5 x 5 at 1.6 (lidR's
 Megaplot)."""
+CELL_RANGE = (0.1, 1.0)
+"""The CHM's cell is the cloud's point spacing (about one return per cell), within these (m):
+finer adds cells but no detail to a crown seen from above (a drone or mobile scan's 0.05 m),
+coarser merges the plants of a farm."""
+CELLS_PER_HEIGHT = 50.0
+"""... and not finer than the canopy's height over this: a finer cell sees a tall tree's
+branches (a drone's or a mobile scan's 0.05 m), not its crown."""
+WINDOW_HEIGHT_SHARE = 0.2
+"""Automatic window: its diameter is at least this share of the height (conifers' crowns are a
+quarter of their height across, farm plants' half or more): one top per tall crown."""
+CANOPY_QUANTILE = 98.0
+"""The canopy's height is this percentile of the CHM cells above ``min_height``: the tallest
+plants, not one stray return (a bird, a pole), even where plants cover a few % of the map."""
+TREE_SHARE = 0.3
+"""Automatic ``min_tree_height``: this share of the canopy's height (the smallest plants of a
+planted farm are a third of its tallest: bushes of 0.5-1.5 m, above grass and crates of 0.3) ..."""
+TREE_HEIGHT_CAP = 2.0
+"""... and never more than this (m): the forestry default (lidR's ``hmin``), below which a
+forest's understory is no tree."""
+SPACING_RADIUS = 0.3
+"""Automatic window: its radius is this share of the median distance from each tree top to
+the nearest other: it holds the plant's own crown but never a neighbour's top."""
+SPACING_ITERATIONS = 8
+"""The window and the tops' spacing are found together (tops in a window of the spacing, the
+spacing of those tops), from a window of ``SPACING_START_PX`` cells, at most this many rounds."""
+SPACING_START_PX = 1.5
+MIN_TOPS_SPACING = 3
+"""Fewer tops than this have no spacing: the window is ``FALLBACK_WINDOW``."""
+FALLBACK_WINDOW = (3.0, 0.1)
+"""Window (a + b * h, m) where the tops give no spacing: lidR's example for conifers."""
+CAP_SHARE = 0.5
+"""A crown's centre is the centroid of its returns in its upper part: above the higher of the
+height where a neighbour's crown meets it and this share of the way from its lowest cell to its
+top (a symmetric crown's cap is centred on the stem, whichever way neighbours cut its flanks)."""
+FILL_DISTANCE = 1.5
+"""An empty cell takes the height of the nearest return within this many point spacings (a
+sparse scan's missing returns), farther it is open ground (0)."""
+SMOOTH_SPACINGS = 1.0
+"""Tops are looked for on the CHM smoothed (Gaussian sigma) over this many point spacings:
+one high return on a crown's flank is no top of its own."""
+TOP_REACH_PX = 2.0
+"""A top's height is the CHM's highest cell within this many cells of the smoothed top."""
+CAP_WEIGHT_FLOOR = 1e-3
+"""Weight (m) of a return right at the cut, so a crown of one return still has a centre."""
 EDGE_DISTANCE = 1.0
 """A tree top within this (m) of the cloud footprint's edge is flagged ``at_edge``."""
 DENSITY_CELL = 2.0
@@ -74,9 +126,35 @@ window if that is more (trees lean)."""
 class CHM(NamedTuple):
     grid: Grid
     z: F64
-    """(ny, nx) canopy height (m above ground), gaps and pits closed; 0 on open ground."""
+    """(ny, nx) canopy height (m above ground), empty cells filled; 0 on open ground."""
     raw: F64
     """(ny, nx) highest return per cell (NaN where none)."""
+    smooth: F64
+    """(ny, nx) ``z`` smoothed over about a return's spacing: where the tops are looked for."""
+
+
+class Scale(NamedTuple):
+    """The canopy path's scales, given (``DetectParams``) or found from the cloud."""
+
+    res: float
+    """CHM cell (m)."""
+    min_tree_height: float
+    """Tops lower than this are no plants (m)."""
+    window: tuple[float, float]
+    """Local-maximum window: diameter a + b * h (m) at canopy height h ..."""
+    height_share: float
+    """... and at least this share of h (a tall tree's crown is wide, whatever the spacing)."""
+    canopy_height: float
+    """The canopy's height (m; ``CANOPY_QUANTILE``), 0 where nothing stands above ``min_height``."""
+    spacing: float | None
+    """Median distance between neighbouring tree tops (m), None where not found."""
+
+    def record(self) -> dict[str, Any]:
+        return {"chm_resolution": round(self.res, 4), "min_tree_height": round(self.min_tree_height, 3),
+                "window": [round(self.window[0], 3), round(self.window[1], 3)],
+                "window_height_share": self.height_share,
+                "canopy_height": round(self.canopy_height, 3),
+                "top_spacing": None if self.spacing is None else round(self.spacing, 3)}
 
 
 class Tops(NamedTuple):
@@ -95,26 +173,42 @@ class Visibility(NamedTuple):
     stats: dict[str, Any]
 
 
+def point_density(xy: F64) -> float:
+    """Returns per m² of the cloud's footprint (cells of ``DENSITY_CELL`` holding a return)."""
+    if len(xy) == 0:
+        return 0.0
+    ij = np.floor((xy - xy.min(axis=0)) / DENSITY_CELL).astype(np.int64)
+    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    area = np.count_nonzero(np.bincount(key)) * DENSITY_CELL ** 2
+    return len(xy) / max(area, 1e-9)
+
+
+def cell_size(xy: F64) -> float:
+    """The cloud's point spacing (m): one return per cell of this side."""
+    density = point_density(xy)
+    return 1.0 / math.sqrt(density) if density > 0 else CELL_RANGE[1]
+
+
 def canopy_height_model(xy: F64, h: F64, res: float) -> CHM:
     """CHM of (n, 2) points with heights (n,) above ground, cells of ``res`` (module step 1)."""
     from scipy import ndimage as ndi
 
     grid = Grid.around(xy, res, pad=2)
     raw = grid.maximum(xy, h)
-    z = np.where(np.isfinite(raw), np.maximum(raw, 0.0), 0.0)
+    seen = np.isfinite(raw)
+    dist, (iy, ix) = ndi.distance_transform_edt(~seen, return_indices=True)
+    near = np.maximum(raw[iy, ix], 0.0)
+    z = np.where(dist * res <= FILL_DISTANCE * max(res, 1.0 / math.sqrt(max(point_density(xy), 1e-9))), near, 0.0)
     side = closing_cells(xy, res)
-    closed = ndi.grey_closing(z, size=(side, side), mode="nearest")
-    return CHM(grid, np.maximum(z, closed), raw)
+    z = np.maximum(z, ndi.grey_closing(z, size=(side, side), mode="nearest"))
+    smooth = ndi.gaussian_filter(z, SMOOTH_SPACINGS * (1.0 / math.sqrt(max(point_density(xy), 1e-9))) / res)
+    return CHM(grid, z, raw, smooth)
 
 
 def closing_cells(xy: F64, res: float) -> int:
     """Side (odd, cells) of the CHM's closing: about ``CLOSING_RETURNS`` returns at the cloud's
     density (returns per m² of its footprint)."""
-    ij = np.floor((xy - xy.min(axis=0)) / DENSITY_CELL).astype(np.int64)
-    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    area = np.count_nonzero(np.bincount(key)) * DENSITY_CELL ** 2
-    density = len(xy) / max(area, 1e-9)
-    side = math.ceil(math.sqrt(CLOSING_RETURNS / density) / res)
+    side = math.ceil(math.sqrt(CLOSING_RETURNS / max(point_density(xy), 1e-9)) / res)
     return max(3, side | 1)
 
 
@@ -124,15 +218,12 @@ def _disk(radius_px: float) -> npt.NDArray[np.bool_]:
     return np.asarray(xx * xx + yy * yy <= radius_px * radius_px + 1e-9)
 
 
-def tree_tops(chm: CHM, p: DetectParams) -> Tops:
-    """Local maxima of the CHM in a window that grows with the height (module step 2)."""
+def _maxima(z: F64, radius_px: F64, tall: npt.NDArray[np.bool_]) -> Tops:
+    """Cells of ``tall`` that are the highest within their own window radius (cells, (ny, nx)),
+    one top per flat group of such cells (its middle, its height)."""
     from scipy import ndimage as ndi
 
-    z, res = chm.z, chm.grid.res
-    a, b = p.window
-    tall = z >= p.min_tree_height
-    ws = np.minimum(a + b * z, MAX_WINDOW)
-    rq = np.maximum(np.round(ws / (2 * res) / WINDOW_STEP_PX) * WINDOW_STEP_PX, 1.0)
+    rq = np.maximum(np.round(radius_px / WINDOW_STEP_PX) * WINDOW_STEP_PX, 1.0)
     is_max = np.zeros(z.shape, dtype=bool)
     for r in np.unique(rq[tall]):  # one maximum filter per window size, not per cell
         sel = tall & (rq == r)
@@ -143,7 +234,74 @@ def tree_tops(chm: CHM, p: DetectParams) -> Tops:
     idx = np.arange(1, n + 1)
     pix = np.asarray(ndi.center_of_mass(is_max, lab, idx), dtype=np.float64).reshape(-1, 2)
     height = np.asarray(ndi.maximum(z, lab, idx), dtype=np.float64).reshape(-1)
-    return Tops(pix, height, np.minimum(a + b * height, MAX_WINDOW))
+    return Tops(pix, height, np.zeros(n))
+
+
+def _median_neighbour(pix: F64, res: float) -> float:
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(pix).query(pix, k=2)
+    return float(np.median(d[:, 1])) * res
+
+
+def top_spacing(chm: CHM, min_tree_height: float, height_share: float) -> float | None:
+    """Median distance (m) from each tree top to the nearest other, with tops in a window of
+    radius ``SPACING_RADIUS`` times that distance: from a window of ``SPACING_START_PX`` cells,
+    the window and the spacing are updated together until the window stays (the smallest
+    scale at which a crown's bumps are one top and neighbouring plants are two)."""
+    tall = chm.smooth >= min_tree_height
+    res = chm.grid.res
+    r_px = SPACING_START_PX
+    spacing = None
+    floor_px = 0.5 * height_share * chm.smooth / res
+    for _ in range(SPACING_ITERATIONS):
+        tops = _maxima(chm.smooth, np.maximum(r_px, floor_px), tall)
+        if len(tops.height) < MIN_TOPS_SPACING:
+            return spacing
+        spacing = _median_neighbour(tops.pix, res)
+        nxt = SPACING_RADIUS * spacing / res
+        if abs(nxt - r_px) < WINDOW_STEP_PX:
+            break
+        r_px = nxt
+    return spacing
+
+
+def canopy_scale(xy: F64, h: F64, p: DetectParams) -> tuple[CHM, Scale]:
+    """The CHM and the scales of the canopy path: each one ``p`` gives, else from the cloud
+    (the cell from its point spacing, the lowest tree from the canopy's height, the window
+    from the spacing of the tree tops)."""
+    veg = h[h > p.min_height]
+    canopy = float(np.percentile(veg, CANOPY_QUANTILE)) if len(veg) else 0.0
+    res = (p.chm_resolution if p.chm_resolution is not None
+           else float(np.clip(max(cell_size(xy), canopy / CELLS_PER_HEIGHT), *CELL_RANGE)))
+    chm = canopy_height_model(xy, h, res)
+    hmin = (p.min_tree_height if p.min_tree_height is not None
+            else max(min(TREE_HEIGHT_CAP, TREE_SHARE * canopy), p.min_height))
+    spacing = None
+    if p.window is not None:
+        window, share = p.window, 0.0
+    else:
+        share = WINDOW_HEIGHT_SHARE
+        spacing = top_spacing(chm, hmin, share)
+        window = FALLBACK_WINDOW if spacing is None else (2 * SPACING_RADIUS * spacing, 0.0)
+    return chm, Scale(res, hmin, window, share, canopy, spacing)
+
+
+def tree_tops(chm: CHM, scale: Scale) -> Tops:
+    """Local maxima of the CHM in a window that grows with the height (module step 2)."""
+    z, res = chm.z, chm.grid.res
+    a, b = scale.window
+    ws = np.minimum(a + b * z, MAX_WINDOW)
+    from scipy import ndimage as ndi
+
+    tops = _maxima(chm.smooth, ws / (2 * res), chm.smooth >= scale.min_tree_height)
+    if len(tops.height) == 0:
+        return tops
+    window = np.minimum(a + b * tops.height, MAX_WINDOW)
+    # the height: the highest return of the CHM within a few cells (the smoothed top is lower)
+    iy, ix = np.rint(tops.pix).astype(np.int64).T
+    high = ndi.maximum_filter(chm.z, footprint=_disk(TOP_REACH_PX), mode="nearest")
+    return Tops(tops.pix, high[iy, ix], window)
 
 
 def at_edge(chm: CHM, tops: Tops) -> npt.NDArray[np.bool_]:
@@ -162,7 +320,7 @@ def crowns(chm: CHM, tops: Tops, p: DetectParams) -> I32:
     """(ny, nx) crown of each cell, 1..k in the order of ``tops`` (0: none; module step 3)."""
     from skimage.segmentation import watershed
 
-    z = chm.z
+    z = chm.smooth
     markers = np.zeros(z.shape, dtype=np.int32)
     iy, ix = np.rint(tops.pix).astype(np.int64).T
     markers[iy, ix] = np.arange(1, len(tops.height) + 1, dtype=np.int32)
@@ -173,27 +331,64 @@ def crowns(chm: CHM, tops: Tops, p: DetectParams) -> I32:
     return lab
 
 
+def _saddles(z: F64, lab: I32, k: int) -> F64:
+    """(k,) highest cell of each crown where it touches another crown (0: touches none)."""
+    out = np.zeros(k + 1)
+    for a, b, za, zb in ((lab[1:], lab[:-1], z[1:], z[:-1]), (lab[:, 1:], lab[:, :-1], z[:, 1:], z[:, :-1])):
+        meet = (a != b) & (a > 0) & (b > 0)
+        zz = np.minimum(za, zb)[meet]
+        np.maximum.at(out, a[meet], zz)
+        np.maximum.at(out, b[meet], zz)
+    return out[1:]
+
+
+def crown_centres(chm: CHM, tops: Tops, lab: I32, xy: F64, h: F64) -> F64:
+    """(k, 2) local xy of each crown's centre: the centroid of its returns above its cut (the
+    higher of its highest cell where another crown meets it and ``CAP_SHARE`` of the way from
+    its lowest cell to its top), weighted by their height above the cut; the top where no
+    return is above it."""
+    from scipy import ndimage as ndi
+
+    grid, z = chm.grid, chm.z
+    k = len(tops.height)
+    top_xy = grid.centers(tops.pix[:, 0], tops.pix[:, 1])
+    floor = np.asarray(ndi.minimum(z, lab, np.arange(1, k + 1)), dtype=np.float64).reshape(-1)
+    cut = np.maximum(_saddles(z, lab, k), floor + CAP_SHARE * (tops.height - floor))
+    iy, ix = grid.index(xy)
+    pl = lab[iy, ix]
+    sel = pl > 0
+    sel[sel] = h[sel] >= cut[pl[sel] - 1]
+    q, pxy = pl[sel], xy[sel]
+    w = h[sel] - cut[q - 1] + CAP_WEIGHT_FLOOR
+    s = np.bincount(q, w, minlength=k + 1)[1:]
+    c = np.column_stack([np.bincount(q, w * pxy[:, 0], minlength=k + 1)[1:],
+                         np.bincount(q, w * pxy[:, 1], minlength=k + 1)[1:]]) / np.maximum(s, 1e-12)[:, None]
+    return np.where((s > 0)[:, None], c, top_xy)
+
+
 def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
     """Trees from the canopy height model (the module's steps 1-4)."""
     from scipy import ndimage as ndi
 
     t = time.perf_counter()
     xy, h, origin = scene.xyz[:, :2], scene.h, scene.origin
-    chm = canopy_height_model(xy, h, p.chm_resolution)
+    chm, scale = canopy_scale(xy, h, p)
+    stats["canopy"] = scale.record()
     t = timed(stats, "canopy height model", t)
-    tops = tree_tops(chm, p)
+    tops = tree_tops(chm, scale)
     stats["tree_tops"] = len(tops.height)
     grid = chm.grid
+    meta = {"chm_resolution": scale.res, "min_tree_height": scale.min_tree_height, "window": list(scale.window)}
     if len(tops.height) == 0:
-        return MethodResult([], grid, np.zeros(grid.shape, np.int32),
-                            {"chm_resolution": p.chm_resolution}, chm.z)
+        return MethodResult([], grid, np.zeros(grid.shape, np.int32), meta, chm.z)
     lab = crowns(chm, tops, p)
     t = timed(stats, "tops + crowns", t)
 
     k = len(tops.height)
     idx = np.arange(1, k + 1)
+    centre = crown_centres(chm, tops, lab, xy, h)
     top_xy = grid.centers(tops.pix[:, 0], tops.pix[:, 1])
-    yaw = p.yaw if p.yaw is not None else dominant_direction(top_xy)
+    yaw = p.yaw if p.yaw is not None else dominant_direction(centre)
     cu, su = math.cos(yaw), math.sin(yaw)
     cy, cx = np.nonzero(lab)
     cl = lab[cy, cx]
@@ -211,24 +406,24 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     points = np.bincount(pl[(pl > 0) & (h > p.min_height)], minlength=k + 1)[1:]
     bu, bv = 0.5 * (umin + umax), 0.5 * (vmin + vmax)
     box_c = np.column_stack([bu * cu - bv * su, bu * su + bv * cu])
-    gz = scene.terrain.height(top_xy)
+    gz = scene.terrain.height(centre)
     edge = at_edge(chm, tops)
     score = np.clip(area / (0.25 * math.pi * tops.window ** 2), 0.0, 1.0)
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     out: list[Instance] = []
     for i in range(k):  # loop over trees
-        c = top_xy[i] + origin[:2]
+        c = centre[i] + origin[:2]
         out.append(Instance(
             id=i, center=(float(c[0]), float(c[1]), float(gz[i] + origin[2])),
             size=(float(umax[i] - umin[i]), float(vmax[i] - vmin[i]), float(tops.height[i])),
             yaw=yaw_n, height=float(tops.height[i]), score=round(float(score[i]), 4),
             extra={"box_center": [float(box_c[i, 0] + origin[0]), float(box_c[i, 1] + origin[1])],
+                   "top": [float(top_xy[i, 0] + origin[0]), float(top_xy[i, 1] + origin[1])],
                    "stem_visible": False, "points": int(points[i]),
                    "crown_area": round(float(area[i]), 3), "at_edge": bool(edge[i])}))
     stats["tops_at_edge"] = int(edge.sum())
     timed(stats, "crown instances", t)
-    return MethodResult(out, grid, lab, {"chm_resolution": p.chm_resolution,
-                                         "window": list(p.window)}, chm.z)
+    return MethodResult(out, grid, lab, meta, chm.z)
 
 
 def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
@@ -238,10 +433,10 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     from scipy.spatial import cKDTree
 
     xy, h = scene.xyz[:, :2], scene.h
-    chm = canopy_height_model(xy, h, p.chm_resolution)
-    tops = tree_tops(chm, p)
+    chm, scale = canopy_scale(xy, h, p)
+    tops = tree_tops(chm, scale)
     k = len(tops.height)
-    stats: dict[str, Any] = {"tree_tops": k}
+    stats: dict[str, Any] = {"tree_tops": k, **scale.record()}
     if k == 0:
         return Visibility(0, 0, 0.0, stats)
     top_xy = chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1])
@@ -273,8 +468,8 @@ def tops_with_stems(scene: Scene, p: DetectParams, stems: F64 | None) -> float:
     """Share of the canopy's tree tops with one of (k, 2) stems (local frame) within reach."""
     from scipy.spatial import cKDTree
 
-    chm = canopy_height_model(scene.xyz[:, :2], scene.h, p.chm_resolution)
-    tops = tree_tops(chm, p)
+    chm, scale = canopy_scale(scene.xyz[:, :2], scene.h, p)
+    tops = tree_tops(chm, scale)
     if len(tops.height) == 0:
         return 1.0
     if stems is None or len(stems) == 0:
