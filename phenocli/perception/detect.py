@@ -101,14 +101,16 @@ class DetectParams:
     stem_fit: bool = True
     """Place each stem at the centre of a robust circle fit of its stem-core points where the
     fit holds (trunks wider than the placement window); False: the window's middle only."""
-    chm_resolution: float = 0.5
-    """Cell of the canopy height model of the canopy path (m)."""
-    min_tree_height: float = 2.0
-    """Tree tops lower than this above ground are not trees (canopy path, m)."""
-    window: tuple[float, float] = (3.0, 0.1)
-    """Local-maximum window of the canopy path: diameter a + b * h (m) at canopy height h (m);
-    lidR's example for conifers. Broad crowns need a wider window, closely planted small
-    trees a smaller one."""
+    chm_resolution: float | None = None
+    """Cell of the canopy height model of the canopy path (m); None: the cloud's point spacing
+    (``canopy.cell_size``)."""
+    min_tree_height: float | None = None
+    """Tree tops lower than this above ground are not trees (canopy path, m); None: from the
+    canopy's height (``canopy.canopy_scale``: 0.3 of it, at most 2 m)."""
+    window: tuple[float, float] | None = None
+    """Local-maximum window of the canopy path: diameter a + b * h (m) at canopy height h (m),
+    e.g. (3, 0.1), lidR's example for conifers; None: from the spacing of the canopy's tree
+    tops (``canopy.top_spacing``)."""
     crown_ratio: float = 0.45
     """A canopy cell belongs to a crown only if it is at least this share of the crown's top
     height (Dalponte and Coomes 2016's seed threshold): gaps and understory stay out."""
@@ -124,9 +126,11 @@ class DetectParams:
             raise InputError(f"mode must be auto, stems or canopy, got {self.mode!r}")
         for name in ("terrain_resolution", "resolution", "min_spacing", "chm_resolution"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0):
+            if not (isinstance(v, (int, float)) and v > 0) and not (v is None and name == "chm_resolution"):
                 raise InputError(f"{name} must be positive, got {v!r}")
         for name in ("min_height", "min_plant_height", "min_crown", "min_tree_height", "stem_floor"):
+            if getattr(self, name) is None and name == "min_tree_height":
+                continue
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.post_brightness >= 0:
@@ -139,9 +143,10 @@ class DetectParams:
             if len(self.stem_band) != 2 or not 0 <= self.stem_band[0] < self.stem_band[1]:
                 raise InputError(f"stem_band needs two heights 0 <= LO < HI (m), got {self.stem_band!r}")
             self.stem_band = (float(self.stem_band[0]), float(self.stem_band[1]))
-        if len(self.window) != 2 or not (self.window[0] > 0 and self.window[1] >= 0):
-            raise InputError(f"window needs a > 0 and b >= 0 (diameter a + b * h), got {self.window!r}")
-        self.window = (float(self.window[0]), float(self.window[1]))
+        if self.window is not None:
+            if len(self.window) != 2 or not (self.window[0] > 0 and self.window[1] >= 0):
+                raise InputError(f"window needs a > 0 and b >= 0 (diameter a + b * h), got {self.window!r}")
+            self.window = (float(self.window[0]), float(self.window[1]))
         if not 0 <= self.crown_ratio < 1:
             raise InputError(f"crown_ratio must be in [0, 1), got {self.crown_ratio}")
         if not 0 <= self.stem_visibility <= 1:
@@ -228,7 +233,7 @@ def choose_mode(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> tuple[L
     stats["auto"] = vis.stats
     timed(stats, "auto: trunks under the tops", t)
     if vis.tops == 0:
-        why = f"no tree top of {p.min_tree_height:g} m or more: stems"
+        why = f"no tree top of {vis.stats['min_tree_height']:g} m or more: stems"
         stats["auto"]["why"] = why
         log.info(f"mode auto: {why}")
         return "stems", None
@@ -263,7 +268,8 @@ def _warn_empty(scene: Scene, mode: str, stats: dict[str, Any], p: DetectParams)
         tries.append(f"a lower min_plant_height / min_crown / min_points in [detect] of --config "
                      f"(now {p.min_plant_height:g} m, {p.min_crown:g} m, {p.min_points})")
     else:
-        tries.append(f"a lower min_tree_height in [detect] of --config (now {p.min_tree_height:g} m; "
+        hmin = stats.get("canopy", {}).get("min_tree_height", p.min_tree_height)
+        tries.append(f"a lower min_tree_height in [detect] of --config (now {hmin:g} m; "
                      f"99 % of the points are under {hi:.2f} m)")
         tries.append("--mode stems (a ground scan in which trunks or pots are seen)")
     if scene.ground != "csf":
