@@ -11,9 +11,9 @@ plants from above are 0.3-5 m, a forest's trees 10-30 m.
    are looked for on the CHM smoothed over a point spacing.
 2. Tree tops: a local-maximum filter of a circular window; tops lower than
    ``min_tree_height`` (a share of the canopy's height, at most 2 m) are not trees. The
-   window's diameter (``window``) is found with the spacing of the tops (``top_spacing``: a
-   share of the median distance between neighbouring tops) and is at least a share of the
-   height (``WINDOW_HEIGHT_SHARE``: a tall tree's crown). A flat top is one top at its middle.
+   window's diameter (``window``) is a share of the tops' spacing (``top_spacing``: the median
+   distance between neighbouring tops, found in windows of at least ``WINDOW_HEIGHT_SHARE``
+   of the height, a tall tree's crown). A flat top is one top at its middle.
 3. Crowns: marker-controlled watershed of the inverted CHM (skimage) from the tops, masked to
    the canopy above ``min_height``; a cell lower than ``crown_ratio`` times its crown's top stays
    out (gaps, understory; Dalponte and Coomes 2016).
@@ -63,8 +63,10 @@ CELLS_PER_HEIGHT = 50.0
 """... and not finer than the canopy's height over this: a finer cell sees a tall tree's
 branches (a drone's or a mobile scan's 0.05 m), not its crown."""
 WINDOW_HEIGHT_SHARE = 0.2
-"""Automatic window: its diameter is at least this share of the height (conifers' crowns are a
-quarter of their height across, farm plants' half or more): one top per tall crown."""
+"""The spacing search's window is at least this share of the height across (conifers' crowns
+are a quarter of their height, farm plants' half or more): a tall tree's branches are no tops
+of their own, so the spacing found is the crowns'. (Applied to the final window as well, it
+lost MixedConifer trees: F1 0.831 against 0.861.)"""
 CANOPY_QUANTILE = 98.0
 """The canopy's height is this percentile of the CHM cells above ``min_height``: the tallest
 plants, not one stray return (a bird, a pole), even where plants cover a few % of the map."""
@@ -141,9 +143,9 @@ class Scale(NamedTuple):
     min_tree_height: float
     """Tops lower than this are no plants (m)."""
     window: tuple[float, float]
-    """Local-maximum window: diameter a + b * h (m) at canopy height h ..."""
+    """Local-maximum window: diameter a + b * h (m) at canopy height h."""
     height_share: float
-    """... and at least this share of h (a tall tree's crown is wide, whatever the spacing)."""
+    """The spacing search's window was at least this share of the height (0: none)."""
     canopy_height: float
     """The canopy's height (m; ``CANOPY_QUANTILE``), 0 where nothing stands above ``min_height``."""
     spacing: float | None
@@ -289,11 +291,11 @@ def canopy_scale(xy: F64, h: F64, p: DetectParams) -> tuple[CHM, Scale]:
 
 def tree_tops(chm: CHM, scale: Scale) -> Tops:
     """Local maxima of the CHM in a window that grows with the height (module step 2)."""
-    z, res = chm.z, chm.grid.res
-    a, b = scale.window
-    ws = np.minimum(a + b * z, MAX_WINDOW)
     from scipy import ndimage as ndi
 
+    z, res = chm.smooth, chm.grid.res
+    a, b = scale.window
+    ws = np.minimum(a + b * z, MAX_WINDOW)
     tops = _maxima(chm.smooth, ws / (2 * res), chm.smooth >= scale.min_tree_height)
     if len(tops.height) == 0:
         return tops

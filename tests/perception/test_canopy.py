@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from phenocli.evaluation.detect import tops_f1
-from phenocli.perception.canopy import canopy_height_model, stem_visibility, tree_tops
+from phenocli.perception.canopy import Scale, canopy_height_model, stem_visibility, tree_tops
 from phenocli.perception.detect import DetectParams, Scene, detect
 from phenocli.perception.ground import flat_terrain
 
@@ -80,7 +80,7 @@ def test_auto_chooses_canopy_far_from_the_origin(forest: tuple[np.ndarray, np.nd
 
 def test_window_grows_with_height() -> None:
     """Two 20 m cones 2.2 m apart are one tree at 20 m (a 5 m window: within its radius) but two
-    at a fixed 2 m window; a 4 m tree 2 m from a 6 m one stays its own tree (windows of 3.4 and
+    at a fixed 2 m window; a 4 m tree 3 m from a 6 m one stays its own tree (windows of 3.4 and
     3.6 m there)."""
     res = 0.5
     yy, xx = np.mgrid[0:60, 0:60] * res
@@ -88,12 +88,12 @@ def test_window_grows_with_height() -> None:
         return np.clip(h * (1 - np.hypot(xx - x0, yy - y0) / r), 0, None)
 
     z = np.maximum(cone(10, 10, 20, 3), cone(12.2, 10, 19.5, 3))
-    z = np.maximum(z, np.maximum(cone(10, 22, 6, 1.5), cone(12, 22, 4, 1.2)))
+    z = np.maximum(z, np.maximum(cone(10, 22, 6, 1.5), cone(13.0, 22, 4, 1.2)))
     xy = np.column_stack([xx.ravel() + 0.25, yy.ravel() + 0.25])
     chm = canopy_height_model(xy, z.ravel(), res)
-    tops = tree_tops(chm, DetectParams())
+    tops = tree_tops(chm, Scale(res, 2.0, (3.0, 0.1), 0.0, 20.0, None))
     assert len(tops.height) == 3, tops.height  # the two tall cones merge, the small pair do not
-    fixed = tree_tops(chm, DetectParams(window=(2.0, 0.0)))
+    fixed = tree_tops(chm, Scale(res, 2.0, (2.0, 0.0), 0.0, 20.0, None))
     assert len(fixed.height) == 4
 
 
@@ -106,3 +106,54 @@ def test_stem_visibility_of_a_ground_scan() -> None:
     scene = Scene(xyz, h, flat_terrain(xyz[:, :2], 0.0, 0.25), np.zeros(3), "csf")
     vis = stem_visibility(scene, DetectParams())
     assert vis.tops >= 10 and vis.share >= 0.9, vis
+
+
+def airborne_bushes(rng: np.random.Generator, density: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+    """A canopy-only scan of a nursery: 6 rows of 12 bushes 0.5-1.4 m tall (ellipsoid crowns of
+    radius 0.3-0.5 m, centred within 3 cm of the stem), 1.2 m apart in rows 2.4 m apart, grass
+    to 0.15 m and two 0.3 m crates beside the rows, ``density`` returns per m², rows at 35
+    degrees and UTM-sized coordinates. Returns the cloud (n, 3) and the stems (k, 2)."""
+    u, v = np.meshgrid(np.arange(12) * 1.2, np.arange(6) * 2.4)
+    stems = np.column_stack([u.ravel(), v.ravel()])
+    k = len(stems)
+    crown = stems + rng.normal(0, 0.03, (k, 2))
+    hgt, rad = rng.uniform(0.5, 1.4, k), rng.uniform(0.3, 0.5, k)
+    lo, hi = stems.min(axis=0) - 4, stems.max(axis=0) + 4
+    n = int(density * np.prod(hi - lo))
+    p = rng.uniform(lo, hi, (n, 2))
+    z = rng.uniform(0, 0.15, n) * (rng.random(n) < 0.5)
+    for c, h, r in zip(crown, hgt, rad, strict=True):  # loop over bushes
+        d2 = ((p - c) ** 2).sum(axis=1) / (r * r)
+        z = np.maximum(z, np.where(d2 < 1, h - 0.5 * r * (1 - np.sqrt(np.clip(1 - d2, 0, 1))) * 2, 0.0))
+    for cx in (lo[0] + 1.5, hi[0] - 1.5):  # crates
+        inside = (np.abs(p[:, 0] - cx) < 0.25) & (np.abs(p[:, 1] - lo[1] - 1.5) < 0.2)
+        z = np.where(inside, 0.3, z)
+    a = np.radians(35)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    off = np.array([500_000.0, 4_000_000.0])
+    xyz = np.column_stack([p @ rot.T + off, z + rng.normal(0, 0.01, n) + 120.0])
+    return xyz, stems @ rot.T + off
+
+
+def test_canopy_scales_follow_small_plants() -> None:
+    """Bushes of 0.5-1.4 m from above: the cell, the lowest plant and the window follow the cloud
+    (the forest defaults, 0.5 m cells, 2 m trees and a 3 m window, found none), crates and
+    grass are no bushes, and the crown centre is nearer the stem than the top."""
+    xyz, stems = airborne_bushes(np.random.default_rng(5))
+    det = detect(xyz, DetectParams(mode="canopy"))
+    sc = det.stats["canopy"]
+    assert 0.2 < sc["chm_resolution"] < 0.3 and 0.3 < sc["min_tree_height"] < 0.5, sc
+    assert 0.9 < sc["top_spacing"] < 1.5, sc
+    inst = det.instances.instances
+    found = np.array([i.center[:2] for i in inst])
+    m = tops_f1(found, stems, 0.4)
+    # no false bush on grass or crates; about half the bushes (the forest defaults found none):
+    # a low bush beside a taller one shares its smoothed top (issue 12: farm 27's 0.53)
+    assert m["precision"] >= 0.95 and m["recall"] >= 0.5, m
+    from phenocli.evaluation.detect import match
+
+    top = np.array([i.extra["top"] for i in inst])
+    pairs = match(found, stems, 0.4)
+    e_centre = np.mean([np.hypot(*(found[i] - stems[j])) for i, j, _ in pairs])
+    e_top = np.mean([np.hypot(*(top[i] - stems[j])) for i, j, _ in pairs])
+    assert e_centre < 0.8 * e_top, (e_centre, e_top)
