@@ -154,6 +154,10 @@ class TraverseParams:
     """Drivable patches smaller than this (m²), walled in by obstacles and unknown cells (a
     crate's top, a boulder's crown), cost ``unknown_cost``: no robot stands there (about a small
     robot's footprint). 0: off."""
+    min_patch_width: float = 0.3
+    """Drivable ground narrower than this (m) between seen obstacles (a ditch's floor between
+    its walls, a slot between a boulder and a wall) is an obstacle: no wheel track fits there
+    (every free cell must lie in a square this wide of free or unseen cells). 0: off."""
     fill_holes: int | None = None
     """Unknown gaps up to 2 x this many cells wide between observed cells count as known
     (a morphological closing): sparse scans leave empty cells on open ground that are no
@@ -177,7 +181,8 @@ class TraverseParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"traverse: {name} must be a positive number, got {v!r}")
-        for name in ("alpha_s", "alpha_step", "obstacle", "unknown_cost", "min_patch_area", "void_min_area"):
+        for name in ("alpha_s", "alpha_step", "obstacle", "unknown_cost", "min_patch_area", "void_min_area",
+                     "min_patch_width"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"traverse: {name} must be a number >= 0, got {v!r}")
@@ -593,12 +598,24 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
     islands = _small_patches(known & (cost < p.obstacle), p.min_patch_area / p.resolution**2)
     cost = np.where(islands, np.maximum(cost, p.unknown_cost), cost)
+    narrow = np.zeros_like(known)
+    if p.min_patch_width > 0:
+        from scipy.ndimage import binary_opening
+
+        # narrow between seen obstacles: an unknown cell does not wall a slot in (the gaps of a
+        # sparse scan would), the islands rule takes patches walled in by unknown cells
+        free = known & (cost < p.obstacle)
+        k = _odd_cells(p.min_patch_width, p.resolution, least=1)
+        room = binary_opening(free | ~known, structure=np.ones((k, k), bool), border_value=1)
+        narrow = free & ~room
+        cost = np.where(narrow, np.maximum(cost, p.obstacle), cost)
     t4 = time.perf_counter()
     ny, nx = fr.shape
     stats.update(grid=[ny, nx], known_fraction=float(known.mean()),
                  obstacle_fraction=float((cost >= p.obstacle).mean()),
                  speckle_points=int(surf.speckle.sum()), raised_cells=int(surf.raised.sum()),
-                 solid_cells=int(surf.solid.sum()), island_cells=int(islands.sum()), void_rim_cells=int(rims.sum()),
+                 solid_cells=int(surf.solid.sum()), island_cells=int(islands.sum()),
+                 narrow_cells=int(narrow.sum()), void_rim_cells=int(rims.sum()),
                  csf_s=t1 - t0, surface_s=t2 - t1, slope_s=t3 - t2,
                  risk_s=t4 - t1, total_s=t4 - t0)
     grid = TraverseGrid(
