@@ -250,6 +250,17 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
     return LearnedDetection(InstanceSet(inst, "map", meta, detector="learned"), origin, grid, out, g.terrain, stats)
 
 
+def _same_as_kept(c: Instance, kept: list[Instance], share: float) -> bool:
+    """A left-over classical plant nearer a kept plant than ``share`` of the larger of their
+    smaller box sides is a piece of that plant (a bush split into several 'stems'), not another."""
+    if not kept or share <= 0:
+        return False
+    xy = np.array([k.center[:2] for k in kept], dtype=float)
+    side = np.array([min(k.size[0], k.size[1]) for k in kept], dtype=float)
+    d = np.hypot(*(xy - np.asarray(c.center[:2], dtype=float)).T)
+    return bool(np.any(d < share * np.maximum(side, min(c.size[0], c.size[1]))))
+
+
 def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | None = None) -> InstanceSet:
     """Learned centres confirmed by classical stems (``--method fused``).
 
@@ -257,7 +268,8 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
     ``fuse_radius`` times its box's smaller side (one stem per plant, the pairs of least total
     distance); a learned plant no stem confirms stays when its score reaches ``alone_score``;
     a classical plant left over stays where the heatmap under it reaches ``confirm_score``
-    (the network saw a plant there, under its threshold).
+    (the network saw a plant there, under its threshold) unless it lies within a kept plant
+    (``suppress_share``, as between two peaks: a piece of that plant).
     """
     from phenocli.evaluation.detect import match
 
@@ -290,7 +302,7 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
 
         local = ndi.maximum_filter(learned.output[0], size=3)[iy, ix]
         for j, sc, ok in zip(rest, local, inside, strict=True):
-            if ok and sc >= p.confirm_score:
+            if ok and sc >= p.confirm_score and not _same_as_kept(ci[j], out, p.suppress_share):
                 c = ci[j]
                 out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, round(float(sc), 4),
                                     {"confirmed": True}))
