@@ -17,7 +17,10 @@ it makes the sample orchard's map itself (``pheno map sample_data/orchard/survey
 the temporary folder for the next run).
 
     .venv/bin/python bench/bench_detect.py [--map MAP.ply --truth TRUTH/] [--points 5000000]
-        [--repeats 1] [--steps] [--slope] [--mode auto|stems|canopy]
+        [--repeats 1] [--steps] [--slope] [--mode auto|stems|canopy] [--method classical|learned|fused]
+
+``--method learned`` or ``fused`` times ``pheno detect --method`` with the shipped model (torch
+on one thread, as ``LearnedParams.threads``), on the same tiled map.
 """
 
 from __future__ import annotations
@@ -110,12 +113,15 @@ def main() -> None:
     ap.add_argument("--steps", action="store_true",
                     help="copies at the source's height: a ground step at every seam")
     ap.add_argument("--slope", action="store_true", help="detect with the CSF slope preset")
-    ap.add_argument("--mode", default="auto", choices=["auto", "stems", "canopy"], help="detection method")
+    ap.add_argument("--mode", default="auto", choices=["auto", "stems", "canopy"], help="classical mode")
+    ap.add_argument("--method", default="classical", choices=["classical", "learned", "fused"],
+                    help="pheno detect --method")
     args = ap.parse_args()
     from phenocli.evaluation.detect import evaluate_detection
     from phenocli.io.pointcloud import read_cloud
     from phenocli.io.truth import read_truth
-    from phenocli.perception.detect import DetectParams, detect
+    from phenocli.perception.detect import DetectParams
+    from phenocli.perception.learned.infer import detect_method
 
     src, truth_dir = args.map, args.truth
     if src is None:
@@ -137,12 +143,12 @@ def main() -> None:
     for r in range(args.repeats):
         u0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime
         t0 = time.perf_counter()
-        det = detect(xyz, params)
+        det = detect_method(xyz, args.method, params)
         total = time.perf_counter() - t0
         user = resource.getrusage(resource.RUSAGE_SELF).ru_utime - u0
         walls.append(total)
         users.append(user)
-        secs = det.stats["seconds"]
+        secs = det.stats.get("seconds") or {}
         print(f"\nrun {r + 1}: {len(det.instances.instances)} instances in {total:.2f} s wall, "
               f"{user:.2f} s user CPU; mode {det.stats['mode']}, stem band {det.stats.get('stem_band')}")
         if truth is not None:
