@@ -81,6 +81,9 @@ ROUND_OFF = 1e-9
 """Slack (cells) for float round-off when counting the cells within a distance."""
 SUPPORT_CELLS = 3
 """Side (cells) of the square in which a cell's obstacle returns need company."""
+SLOPE_GROW_MAX = 4
+"""A window short of returns for a plane grows to at most this many times l_s (3.4 m at the
+defaults): beyond that the plane is no longer the robot's."""
 VOID_RING_CELLS = 3
 """The seen cells within this many cells of a void tell the density of returns it should hold."""
 VOID_EXPECTED = 30.0
@@ -408,6 +411,17 @@ def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64, F64]:
     return gx, gy, se
 
 
+def _two_pass(M: F64, z: F64, r: int, p: TraverseParams, res: float) -> tuple[F64, F64, F64, F64, F64]:
+    """The window moments S of the l_s window (radius r cells) around each cell of a grid of
+    per-cell moments M and surface z, gated by the first (3 x 3) plane; with that plane's
+    gradient and its standard error."""
+    flat = np.zeros(z.shape)
+    S1 = _window_moments(M, z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat, res)
+    g1x, g1y, g1_se = _ls_gradient(S1, p.slope_min_points)
+    S = _window_moments(M, z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y, res)
+    return S, g1x, g1y, g1_se, S1[0]
+
+
 def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_Planes, F64]:
     """The fitted plane of each cell: slope (radians), gradient dz/dx, dz/dy, height.
 
@@ -416,7 +430,14 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_
     Two passes: a 3 x 3 fit whose window leaves out cells that rise faster than
     FIT_MAX_SLOPE_DEG (across a step) gives each cell a first plane; the l_s window then keeps
     the cells near that plane, so a step 0.4 m away does not tilt it either. Also returns the
-    first plane's slope (radians, (ny, nx)): the slope under a wheel.
+    first plane's slope (radians, (ny, nx)), less WHEEL_SLOPE_SE standard errors: the slope
+    under a wheel.
+
+    A sparse map (airborne, far from the sensor) leaves windows with too few returns for a
+    plane: those cells take the plane of the whole window twice, then four times as wide (up
+    to SLOPE_GROW_MAX), not a slope of 0. That window is not gated: where the returns are this
+    sparse no step is seen between cells, and a wall or a bank shows only as the slope across
+    it. Their height stays unfitted (no step is taken from it).
     """
     ny, nx = cp.shape
     e = surf.z.ravel()
@@ -427,15 +448,21 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_
     gx, gy, gz = xy[on, 0], xy[on, 1], cp.z[on]
     cols = [np.ones_like(gx), gx, gy, gz, gx * gx, gx * gy, gx * gz, gy * gy, gy * gz, gz * gz]
     M = np.stack([np.bincount(c, weights=w, minlength=cp.n_cells).reshape(ny, nx) for w in cols]).astype(np.float64)
-    flat = np.zeros((ny, nx))
-    S1 = _window_moments(M, surf.z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat,
-                         p.resolution)
-    g1x, g1y, g1_se = _ls_gradient(S1, p.slope_min_points)
     r = _odd_cells(p.slope_cube, p.resolution) // 2
-    S = _window_moments(M, surf.z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y,
-                        p.resolution)
+    S, g1x, g1y, g1_se, _ = _two_pass(M, surf.z, r, p, p.resolution)
     wheel = np.arctan(np.maximum(np.hypot(g1x, g1y) - WHEEL_SLOPE_SE * g1_se, 0.0))
-    return _fit_planes(S, p.slope_min_points, p.resolution), wheel
+    planes = _fit_planes(S, p.slope_min_points, p.resolution)
+    need = (cp.count.reshape(ny, nx) > 0) & ~np.isfinite(planes.z)
+    grow = 2
+    while need.any() and grow <= SLOPE_GROW_MAX:
+        Sg = _box_sum(M, r * grow + grow // 2)
+        Sg[:, ~need] = 0.0
+        more = _fit_planes(Sg, p.slope_min_points, p.resolution)
+        got = need & (Sg[0] >= p.slope_min_points)
+        planes.slope[got], planes.gx[got], planes.gy[got] = more.slope[got], more.gx[got], more.gy[got]
+        need &= ~got
+        grow *= 2
+    return planes, wheel
 
 
 def _step(z: F64, gx: F64, gy: F64, res: float, reach: float) -> F64:
