@@ -2,13 +2,13 @@
 
 - ``lidr/MixedConifer.laz`` (airborne, height-normalised, lidR's own tree segmentation as a
   ``treeID`` per point): trees of 10 m or more, the truth's tree top the highest point of each
-  segment, detections matched one-to-one within 2 m (Hungarian): F1 of ours (``auto``, which
-  chooses canopy) against the peer, a plain local-maximum filter with fixed windows of 3, 4 and
+  segment, detections (their tree tops) matched one-to-one within 2 m (Hungarian): F1 of ours
+  (``auto``, which chooses canopy) against the peer, a plain local-maximum filter with fixed windows of 3, 4 and
   5 m on the same canopy height model (``bench/peers/lmf.py``).
 - ``spanner/{ALS,UAS,MLS}_Clip.laz``: one pine plot from the air, a drone and a handheld mobile
   scanner (same UTM frame; the TLS clip is in a local frame and skipped): trees of 10 m or
-  more found from each, and how each pair agrees (count difference, share matched within
-  1.5 m), with ``auto`` and with ``--mode canopy`` forced.
+  more found from each, and how each pair agrees (count difference, share of the instance
+  centres matched within 1.5 m), with ``auto`` and with ``--mode canopy`` forced.
 - ``treels/pine_plot.laz`` (terrestrial, stems seen: ``auto`` should choose stems) and
   ``lidr/Megaplot.laz`` (airborne, no truth): the count and the mode chosen.
 
@@ -44,18 +44,18 @@ def _las(path: Path) -> tuple[np.ndarray, Any]:
 
 
 def _ours(xyz: np.ndarray, mode: str = "auto", png: Path | None = None,
-          title: str = "") -> tuple[np.ndarray, str, float]:
+          title: str = "", top: bool = False) -> tuple[np.ndarray, str, float]:
     """(k, 4) x, y, height, at the footprint's edge (0/1) of the trees found, the mode used,
-    seconds. The position is the tree top (the canopy path's ``extra["top"]``), as the truth's
-    and the other sensors' are."""
+    seconds. The position is the instance's centre (the crown's centre on the canopy path), or
+    with ``top`` the tree top (``extra["top"]``: what a treeID segment's highest point is)."""
     from phenocli.perception.detect import DetectParams, detect
 
     t = time.perf_counter()
     det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
     sec = time.perf_counter() - t
     inst = det.instances.instances
-    out = np.array([[*i.extra.get("top", i.center[:2]), i.height, float(i.extra.get("at_edge", False))]
-                    for i in inst]).reshape(-1, 4)
+    out = np.array([[*(i.extra.get("top", i.center[:2]) if top else i.center[:2]), i.height,
+                     float(i.extra.get("at_edge", False))] for i in inst]).reshape(-1, 4)
     if png is not None:
         from phenocli.io.pointcloud import Cloud
         from phenocli.perception.preview import render_detection
@@ -91,7 +91,7 @@ def main() -> None:
     xyz, las = _las(pc / "lidr" / "MixedConifer.laz")
     tops, _ = segment_tops(xyz, np.asarray(las.treeID))
     truth = tops[tops[:, 2] >= MIN_TREE]
-    ours, mode, sec = _ours(xyz, png=png and png / "MixedConifer.png", title="MixedConifer")
+    ours, mode, sec = _ours(xyz, png=png and png / "MixedConifer.png", title="MixedConifer", top=True)
     m = tops_f1(ours[ours[:, 2] >= MIN_TREE], truth, RADIUS_TRUTH)
     row(rows, "MixedConifer", f"ours ({mode})", m["detected"], f"F1 {m['f1']:.3f}", f"{sec:.2f}")
     for ws in (3.0, 4.0, 5.0):

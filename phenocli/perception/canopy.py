@@ -84,9 +84,13 @@ SPACING_ITERATIONS = 8
 spacing of those tops), from a window of ``SPACING_START_PX`` cells, at most this many rounds."""
 SPACING_START_PX = 1.5
 MIN_TOPS_SPACING = 3
-"""Fewer tops than this have no spacing: the window is ``FALLBACK_WINDOW``."""
-FALLBACK_WINDOW = (3.0, 0.1)
-"""Window (a + b * h, m) where the tops give no spacing: lidR's example for conifers."""
+"""Fewer tops than this have no spacing (the window is the height's alone)."""
+CANOPY_WINDOW = 0.1
+HEIGHT_WINDOW = 0.1
+"""Automatic window: diameter ``CANOPY_WINDOW`` times the canopy's height plus
+``HEIGHT_WINDOW`` times the height, lidR's conifer example (3 + 0.1 h) scaled to the canopy
+(3 m under a 30 m canopy, 0.2 m under a 2 m vineyard), and never less than the share
+``SPACING_RADIUS`` of the tops' spacing allows."""
 CAP_SHARE = 0.5
 """A crown's centre is the centroid of its returns in its upper part: above the higher of the
 height where a neighbour's crown meets it and this share of the way from its lowest cell to its
@@ -94,11 +98,14 @@ top (a symmetric crown's cap is centred on the stem, whichever way neighbours cu
 FILL_DISTANCE = 1.5
 """An empty cell takes the height of the nearest return within this many point spacings (a
 sparse scan's missing returns), farther it is open ground (0)."""
-SMOOTH_SPACINGS = 1.0
+SMOOTH_SPACINGS = 0.5
 """Tops are looked for on the CHM smoothed (Gaussian sigma) over this many point spacings:
 one high return on a crown's flank is no top of its own."""
 TOP_REACH_PX = 2.0
 """A top's height is the CHM's highest cell within this many cells of the smoothed top."""
+MIN_CROWN_SHARE = 0.3
+"""A top whose crown covers less than this share of the median crown is no plant (module step
+3); on the airborne farms, 3 of 450 plants' crowns and half the false tops were smaller."""
 CAP_WEIGHT_FLOOR = 1e-3
 """Weight (m) of a return right at the cut, so a crown of one return still has a centre."""
 EDGE_DISTANCE = 1.0
@@ -143,9 +150,10 @@ class Scale(NamedTuple):
     min_tree_height: float
     """Tops lower than this are no plants (m)."""
     window: tuple[float, float]
-    """Local-maximum window: diameter a + b * h (m) at canopy height h."""
-    height_share: float
-    """The spacing search's window was at least this share of the height (0: none)."""
+    """Local-maximum window: diameter a + b * h (m) at canopy height h ..."""
+    window_min: float
+    """... and at least this (m; from the tops' spacing, 0 where ``DetectParams`` sets the
+    window)."""
     canopy_height: float
     """The canopy's height (m; ``CANOPY_QUANTILE``), 0 where nothing stands above ``min_height``."""
     spacing: float | None
@@ -154,7 +162,7 @@ class Scale(NamedTuple):
     def record(self) -> dict[str, Any]:
         return {"chm_resolution": round(self.res, 4), "min_tree_height": round(self.min_tree_height, 3),
                 "window": [round(self.window[0], 3), round(self.window[1], 3)],
-                "window_height_share": self.height_share,
+                "window_min": round(self.window_min, 3),
                 "canopy_height": round(self.canopy_height, 3),
                 "top_spacing": None if self.spacing is None else round(self.spacing, 3)}
 
@@ -246,7 +254,7 @@ def _median_neighbour(pix: F64, res: float) -> float:
     return float(np.median(d[:, 1])) * res
 
 
-def top_spacing(chm: CHM, min_tree_height: float, height_share: float) -> float | None:
+def top_spacing(chm: CHM, min_tree_height: float) -> float | None:
     """Median distance (m) from each tree top to the nearest other, with tops in a window of
     radius ``SPACING_RADIUS`` times that distance: from a window of ``SPACING_START_PX`` cells,
     the window and the spacing are updated together until the window stays (the smallest
@@ -255,7 +263,7 @@ def top_spacing(chm: CHM, min_tree_height: float, height_share: float) -> float 
     res = chm.grid.res
     r_px = SPACING_START_PX
     spacing = None
-    floor_px = 0.5 * height_share * chm.smooth / res
+    floor_px = 0.5 * WINDOW_HEIGHT_SHARE * chm.smooth / res
     for _ in range(SPACING_ITERATIONS):
         tops = _maxima(chm.smooth, np.maximum(r_px, floor_px), tall)
         if len(tops.height) < MIN_TOPS_SPACING:
@@ -279,14 +287,12 @@ def canopy_scale(xy: F64, h: F64, p: DetectParams) -> tuple[CHM, Scale]:
     chm = canopy_height_model(xy, h, res)
     hmin = (p.min_tree_height if p.min_tree_height is not None
             else max(min(TREE_HEIGHT_CAP, TREE_SHARE * canopy), p.min_height))
-    spacing = None
     if p.window is not None:
-        window, share = p.window, 0.0
-    else:
-        share = WINDOW_HEIGHT_SHARE
-        spacing = top_spacing(chm, hmin, share)
-        window = FALLBACK_WINDOW if spacing is None else (2 * SPACING_RADIUS * spacing, 0.0)
-    return chm, Scale(res, hmin, window, share, canopy, spacing)
+        return chm, Scale(res, hmin, p.window, 0.0, canopy, None)
+    spacing = top_spacing(chm, hmin)
+    window = (CANOPY_WINDOW * canopy, HEIGHT_WINDOW)
+    wmin = 0.0 if spacing is None else 2 * SPACING_RADIUS * spacing
+    return chm, Scale(res, hmin, window, wmin, canopy, spacing)
 
 
 def tree_tops(chm: CHM, scale: Scale) -> Tops:
@@ -295,15 +301,23 @@ def tree_tops(chm: CHM, scale: Scale) -> Tops:
 
     z, res = chm.smooth, chm.grid.res
     a, b = scale.window
-    ws = np.minimum(a + b * z, MAX_WINDOW)
-    tops = _maxima(chm.smooth, ws / (2 * res), chm.smooth >= scale.min_tree_height)
+    ws = np.minimum(np.maximum(a + b * z, scale.window_min), MAX_WINDOW)
+    tops = _maxima(z, ws / (2 * res), z >= scale.min_tree_height)
     if len(tops.height) == 0:
         return tops
-    window = np.minimum(a + b * tops.height, MAX_WINDOW)
+    window = np.minimum(np.maximum(a + b * tops.height, scale.window_min), MAX_WINDOW)
     # the height: the highest return of the CHM within a few cells (the smoothed top is lower)
     iy, ix = np.rint(tops.pix).astype(np.int64).T
     high = ndi.maximum_filter(chm.z, footprint=_disk(TOP_REACH_PX), mode="nearest")
     return Tops(tops.pix, high[iy, ix], window)
+
+
+def canopy_tops(chm: CHM, scale: Scale, p: DetectParams) -> tuple[Tops, I32]:
+    """The tree tops and their crowns (module steps 2 and 3), small crowns dropped."""
+    tops = tree_tops(chm, scale)
+    if len(tops.height) == 0:
+        return tops, np.zeros(chm.z.shape, np.int32)
+    return prune_small(chm, tops, crowns(chm, tops, p), p)
 
 
 def at_edge(chm: CHM, tops: Tops) -> npt.NDArray[np.bool_]:
@@ -344,6 +358,21 @@ def _saddles(z: F64, lab: I32, k: int) -> F64:
     return out[1:]
 
 
+def prune_small(chm: CHM, tops: Tops, lab: I32, p: DetectParams) -> tuple[Tops, I32]:
+    """Drop the tops whose crown covers less than ``MIN_CROWN_SHARE`` of the median crown (a
+    fence's rail, a post or a wall seen by a few returns, a bump on a neighbour's flank: the
+    plants of one field are alike), and share the crowns again."""
+    k = len(tops.height)
+    if k < MIN_TOPS_SPACING or MIN_CROWN_SHARE <= 0:
+        return tops, lab
+    area = np.bincount(lab.ravel(), minlength=k + 1)[1:]
+    keep = area >= MIN_CROWN_SHARE * np.median(area)
+    if keep.all():
+        return tops, lab
+    kept = Tops(tops.pix[keep], tops.height[keep], tops.window[keep])
+    return kept, crowns(chm, kept, p)
+
+
 def crown_centres(chm: CHM, tops: Tops, lab: I32, xy: F64, h: F64) -> F64:
     """(k, 2) local xy of each crown's centre: the centroid of its returns above its cut (the
     higher of its highest cell where another crown meets it and ``CAP_SHARE`` of the way from
@@ -377,19 +406,21 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     chm, scale = canopy_scale(xy, h, p)
     stats["canopy"] = scale.record()
     t = timed(stats, "canopy height model", t)
-    tops = tree_tops(chm, scale)
+    tops, lab = canopy_tops(chm, scale, p)
     stats["tree_tops"] = len(tops.height)
     grid = chm.grid
     meta = {"chm_resolution": scale.res, "min_tree_height": scale.min_tree_height, "window": list(scale.window)}
     if len(tops.height) == 0:
         return MethodResult([], grid, np.zeros(grid.shape, np.int32), meta, chm.z)
-    lab = crowns(chm, tops, p)
     t = timed(stats, "tops + crowns", t)
 
     k = len(tops.height)
     idx = np.arange(1, k + 1)
     centre = crown_centres(chm, tops, lab, xy, h)
-    top_xy = grid.centers(tops.pix[:, 0], tops.pix[:, 1])
+    # the tree top: the crown's highest cell (where the smoothed CHM peaks, a sharp apex can be a
+    # cell or two off)
+    top_pix = np.asarray(ndi.maximum_position(chm.z, lab, idx), dtype=np.float64).reshape(-1, 2)
+    top_xy = grid.centers(top_pix[:, 0], top_pix[:, 1])
     yaw = p.yaw if p.yaw is not None else dominant_direction(centre)
     cu, su = math.cos(yaw), math.sin(yaw)
     cy, cx = np.nonzero(lab)
@@ -436,7 +467,7 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
 
     xy, h = scene.xyz[:, :2], scene.h
     chm, scale = canopy_scale(xy, h, p)
-    tops = tree_tops(chm, scale)
+    tops, _ = canopy_tops(chm, scale, p)
     k = len(tops.height)
     stats: dict[str, Any] = {"tree_tops": k, **scale.record()}
     if k == 0:
@@ -471,7 +502,7 @@ def tops_with_stems(scene: Scene, p: DetectParams, stems: F64 | None) -> float:
     from scipy.spatial import cKDTree
 
     chm, scale = canopy_scale(scene.xyz[:, :2], scene.h, p)
-    tops = tree_tops(chm, scale)
+    tops, _ = canopy_tops(chm, scale, p)
     if len(tops.height) == 0:
         return 1.0
     if stems is None or len(stems) == 0:
