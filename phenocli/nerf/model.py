@@ -119,7 +119,7 @@ class NerfModel:
                for i in range(0, len(x), chunk)]
         return (torch.cat(out) if out else x.new_zeros(0, 3)).cpu().numpy()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def render_view(self, view: View, chunk: int = 2**14, bg: float | None = None) -> dict[str, npt.NDArray]:
         """Render a view's camera: ``rgb`` (h, w, 3), ``acc`` and ``depth`` (h, w; metres)."""
         o, d = view_rays(view, self.box)

@@ -190,8 +190,9 @@ def _march(field: NerfField, R: int, ray: Tensor, ds: Tensor, x: Tensor,
     (transmittance before them above ``early_stop``), their σ and geometry features: exactly the
     samples, and values, that evaluating every sample and dropping the rest would keep, since the
     transmittance only falls along a ray."""
-    n, dev, k = ray.numel(), ray.device, max(1, opts.march_round)
+    n, dev = ray.numel(), ray.device
     counts = torch.bincount(ray, minlength=R)
+    k = max(1, min(opts.march_round, int(counts.max()) if n else 1))
     rank = torch.arange(n, device=dev) - (torch.cumsum(counts, 0) - counts)[ray]  # index along its ray
     depth = torch.zeros(R, device=dev, dtype=x.dtype)  # optical depth so far
     log_stop = -math.log(opts.early_stop)

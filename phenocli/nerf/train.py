@@ -24,7 +24,7 @@ import torch
 
 from phenocli.errors import InputError, RunError
 from phenocli.log import get_logger
-from phenocli.nerf.data import RayBank, SceneBox, View, load_views, scene_box, split
+from phenocli.nerf.data import RayBank, SceneBox, View, load_views, scene_box, split, view_rays
 from phenocli.nerf.field import FieldConfig
 from phenocli.nerf.metrics import psnr, ssim
 from phenocli.nerf.model import CHECKPOINT_NAME, NerfModel, model_from_checkpoint
@@ -39,6 +39,15 @@ METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 DIST_WEIGHT = 0.01
 """mip-NeRF 360's λ_dist, the default in contracted space."""
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
+EVAL_ALLOWANCE_MIN = 1.0
+"""--minutes N with held-out views: the run, evaluation included, ends within N + this (issue 14)."""
+EVAL_PROBE_RAYS = 4096
+"""Held-out rays rendered to time the evaluation (a fraction of a second; a few thousand rays
+average over sky, ground and plant)."""
+EVAL_PROBE_SAFETY = 1.25
+"""The timed evaluation is scaled up by this (rays of the sample differ from the views' mix)."""
+EVAL_FIXED_S = 5.0
+"""Seconds the evaluation takes besides rendering (SSIM, PNGs, checkpoint, metrics)."""
 
 PresetName = Literal["auto", "quick", "cpu", "ngp"]
 BackgroundChoice = Literal["auto", "learned", "white", "black", "random"]
@@ -58,7 +67,9 @@ class NerfSettings:
     steps: int | None = None
     """Training steps (one batch of rays each); with minutes, whichever comes first."""
     minutes: float | None = None
-    """Training time limit in minutes (evaluation not counted)."""
+    """Training time limit in minutes. With held-out views the whole run (loading, training and
+    evaluating them) takes at most ``minutes + EVAL_ALLOWANCE_MIN``: training stops early when
+    evaluating the held-out views, as timed on a sample of their rays, would not fit."""
     batch_rays: int | None = None
     """Rays per step."""
     lr: float = 1e-2
@@ -258,6 +269,8 @@ class Trainer:
 
     def __init__(self, transforms: str | Path, out: str | Path, settings: NerfSettings,
                  user_model: set[str] | None = None, resume: bool = False) -> None:
+        self.started = time.perf_counter()
+        """When the run began (wall): --minutes bounds the run from here, evaluation included."""
         self.transforms = Path(transforms)
         self.out = Path(out)
         self.device = resolve_device(settings.device)
@@ -316,6 +329,11 @@ class Trainer:
         self.gen.manual_seed(s.seed)
         self.step, self.train_seconds, self.train_cpu_seconds = 0, 0.0, 0.0
         self.stop_requested = False  # a callback may set this to end the run after the current step
+        self.eval_estimate: float | None = None
+        """Seconds the held-out evaluation is expected to take (timed on a sample of its rays)."""
+        self.stopped_for_eval = False
+        self._probe = self._probe_rays(s.seed)
+        self._next_probe = 6.0 * (s.minutes or 0.0)  # a tenth of the budget: the grid has culled by then
         self.samples, self.candidates, self.after_grid, self.rays = 0, 0, 0, 0
         if ck is not None:
             self.model.load_state_dict(ck["model"])
@@ -361,8 +379,57 @@ class Trainer:
 
     def done(self) -> bool:
         s = self.settings
-        return ((s.steps is not None and self.step >= s.steps)
-                or (s.minutes is not None and self.train_seconds >= 60.0 * s.minutes))
+        if s.steps is not None and self.step >= s.steps:
+            return True
+        if s.minutes is None:
+            return False
+        return self.train_seconds >= 60.0 * s.minutes or self._out_of_time_for_eval()
+
+    def _probe_rays(self, seed: int) -> tuple[torch.Tensor, torch.Tensor, int] | None:
+        """``EVAL_PROBE_RAYS`` random held-out rays and the number of held-out rays (None: none)."""
+        if not self.test_views:
+            return None
+        rng = np.random.default_rng(seed)
+        os_, ds_ = [], []
+        n_total = sum(v.K.w * v.K.h for v in self.test_views)
+        for v in self.test_views:
+            n = v.K.w * v.K.h
+            pick = torch.from_numpy(rng.choice(n, min(n, max(1, EVAL_PROBE_RAYS * n // n_total)), replace=False))
+            o, d = view_rays(v, self.box)
+            os_.append(o[pick])
+            ds_.append(d[pick])
+        return torch.cat(os_).to(self.device), torch.cat(ds_).to(self.device), n_total
+
+    def estimate_eval_seconds(self) -> float | None:
+        """Wall seconds that evaluating the held-out views would take now: a sample of their rays
+        rendered and timed, scaled to all of them (None without held-out views)."""
+        if self._probe is None:
+            return None
+        o, d, n_total = self._probe
+        m = self.model
+        m.field.eval()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            render_rays(m.field, m.background, m.grid, o, d, m.render_options)
+        seconds = time.perf_counter() - t0
+        m.field.train()
+        return seconds * n_total / len(o) * EVAL_PROBE_SAFETY + EVAL_FIXED_S
+
+    def _out_of_time_for_eval(self) -> bool:
+        """--minutes with held-out views: would evaluating them now end the run past
+        ``minutes + EVAL_ALLOWANCE_MIN``? Timed every tenth of the training budget."""
+        s = self.settings
+        if self._probe is None or s.minutes is None:
+            return False
+        budget = 60.0 * s.minutes
+        if self.train_seconds >= self._next_probe:
+            self.eval_estimate = self.estimate_eval_seconds()
+            self._next_probe = self.train_seconds + budget / 10
+        elapsed = time.perf_counter() - self.started
+        if self.eval_estimate is not None and elapsed + self.eval_estimate >= budget + 60.0 * EVAL_ALLOWANCE_MIN:
+            self.stopped_for_eval = True
+            return True
+        return False
 
     def train_step(self) -> tuple[float, float, int]:
         """One step; returns (loss, batch PSNR, samples evaluated)."""
@@ -472,6 +539,8 @@ class Trainer:
         metrics = {"schema": METRICS_SCHEMA, "psnr_test": ev["psnr_test"], "ssim_test": ev["ssim_test"],
                    "steps": self.step, "train_seconds": self.train_seconds,
                    "train_cpu_seconds": self.train_cpu_seconds, "eval_seconds": eval_seconds,
+                   "eval_estimate_seconds": self.eval_estimate, "stopped_for_eval": self.stopped_for_eval,
+                   "run_seconds": time.perf_counter() - self.started,
                    "device": str(self.device), "threads": self.threads,
                    "threads_given": s.threads > 0, "test_frames": [v.name for v in self.test_views],
                    "train_frames": len(self.train_views), "per_frame": ev["per_frame"], **self.throughput()}

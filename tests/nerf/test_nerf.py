@@ -191,6 +191,32 @@ def test_occupancy_grid_skipping_gives_the_dense_image(device: str, space: str) 
     assert float((stop.rgb - skip.rgb).abs().max()) < 2e-4  # early termination: below 1e-4 transmittance
 
 
+@pytest.mark.parametrize("space", ["box", "contract"])
+def test_marching_in_rounds_keeps_exactly_the_samples_seen(space: str) -> None:
+    """Rendering marches a few samples per ray at a time and stops evaluating a ray once its
+    transmittance is below early_stop: the same samples and the same image as evaluating every
+    sample and dropping those behind the end (one round holding them all)."""
+    from phenocli.nerf.field import Background
+    from phenocli.nerf.render import RenderOptions, render_rays
+
+    field, bg = _Ball(), Background("black")
+    g = torch.Generator().manual_seed(2)
+    o = torch.rand(500, 3, generator=g) * 3 - 1
+    d = torch.nn.functional.normalize(torch.tensor([0.5, 0.45, 0.55]) - o + 0.2 * torch.randn(500, 3, generator=g),
+                                      dim=1)
+    with torch.no_grad():
+        outs = [render_rays(field, bg, None, o, d, RenderOptions(n_steps=256, space=space, march_round=k,
+                                                                 sample_chunk=c))
+                for k, c in ((10**6, 10**9), (3, 997), (8, 2**14))]
+        dense = render_rays(field, bg, None, o, d, RenderOptions(n_steps=256, space=space, early_stop=0.0))
+    assert float(dense.acc.max()) > 0.99  # rays do end in the ball, so there is something to stop
+    assert outs[0].n_samples < 0.8 * dense.n_samples
+    for out in outs[1:]:
+        assert out.n_samples == outs[0].n_samples
+        assert float((out.rgb - outs[0].rgb).abs().max()) < 1e-6
+        assert float((out.depth - outs[0].depth).abs().max()) < 1e-5
+
+
 def test_trained_grid_skips_most_samples(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import render_rays
@@ -389,6 +415,31 @@ def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
     proc = run_pheno("train-nerf", sphere, "-o", out, "--resume", "--steps", "9", "--threads", "1", "-q")
     assert proc.returncode == 0, proc.stderr
     assert json.loads((out / "metrics.json").read_text())["steps"] == 9
+
+
+def test_minutes_leave_time_for_the_evaluation(sphere: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--minutes N ends the run, evaluation included, within N + EVAL_ALLOWANCE_MIN: training
+    stops early when the held-out views, timed on a sample of their rays, would not fit."""
+    from phenocli.nerf import train
+
+    # plenty of allowance: the whole budget is trained, and metrics.json says what took how long
+    fast = {"steps": None, "grid_warmup": 2, "batch_rays": 256}  # past the slow all-occupied steps at once
+    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.05, **fast))
+    tr.run()
+    m = tr.write_outputs()
+    assert not m["stopped_for_eval"] and m["train_seconds"] >= 3.0
+    assert m["eval_seconds"] > 0 and m["eval_estimate_seconds"] > train.EVAL_FIXED_S
+    assert m["run_seconds"] >= m["train_seconds"] + m["eval_seconds"]
+    # no allowance and an evaluation that would take longer than the budget: training stops at
+    # the first timing, a tenth of the way in
+    monkeypatch.setattr(train, "EVAL_ALLOWANCE_MIN", 0.0)
+    monkeypatch.setattr(train, "EVAL_FIXED_S", 1000.0)
+    tr = train.Trainer(sphere, tmp_path / "b", _settings(minutes=0.05, **fast))
+    tr.run()
+    assert tr.stopped_for_eval and tr.train_seconds < 0.5 * 3.0
+    # without held-out views there is nothing to wait for
+    tr = train.Trainer(sphere, tmp_path / "c", _settings(minutes=0.05, holdout=0, **fast))
+    assert tr.estimate_eval_seconds() is None and not tr._out_of_time_for_eval()
 
 
 def test_threads_default_to_the_cores_this_process_may_use_not_the_load(
