@@ -91,6 +91,12 @@ class DetectParams:
     (median intensity) as those of everything above the stem zone: posts are metal, concrete
     or treated wood, a maize stalk or a vine trunk returns as its leaves do. Without an
     intensity no stem is taken for a post; 0: geometry alone."""
+    stem_isolation: float = 5.0
+    """A stem candidate stands free (a seen trunk, stalk or pot) where, in the stem core, the
+    returns per m² within ``min_spacing``/2 of its axis are at least this many times those of
+    the ring out to ``min_spacing``: a column of a bush's foliage has foliage beside it. Where
+    few candidates stand free (``stems.STEMS_SEEN_SHARE``) the stems are hidden and the
+    crowns seed the plants; 0: off."""
     min_points: int = 20
     """Fewer points than this are stray returns, not a plant (stem path)."""
     min_spacing: float = 0.3
@@ -133,6 +139,8 @@ class DetectParams:
                 continue
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.stem_isolation >= 0:
+            raise InputError(f"stem_isolation must be >= 0, got {self.stem_isolation!r}")
         if not self.post_brightness >= 0:
             raise InputError(f"post_brightness must be >= 0, got {self.post_brightness!r}")
         if not self.post_concentration >= 0:

@@ -9,6 +9,9 @@
    column's points, then, where the band's points around it form a trunk's ring (thin,
    hollow, upright), the centre of a robust circle fit (trunks wider than the search window,
    pines, are otherwise placed off-centre); the fitted diameter is kept as ``stem_diameter``.
+   A stem stands free under its crown (``free_stems``); where few candidates do, the stems
+   are hidden (bushes whose foliage reaches the ground), the candidates are columns of the
+   foliage and only the crowns seed the plants.
 3. The vegetation footprint (a BEV raster) is split by a watershed of its distance transform
    from those seeds, plus one seed per crown where no stem is seen (a footprint peak with a
    neck between it and every stem), so canopies that touch along a row part at their neck.
@@ -49,6 +52,17 @@ and grass at least double the footprint of the stems they stand among (``stem_ba
 CROWN_SEED_SEPARATION = 1.5
 """A footprint peak farther from every stem than this many times its own radius is the crown
 of another plant whose stem is hidden."""
+FREE_STEM_MARGIN = 0.05
+"""A fitted trunk's thin section reaches this far (m) beyond its radius: range noise and
+bark (``free_stems``)."""
+FREE_STEM_MAX_CORE = 0.8
+"""The thin section of ``free_stems`` is at most this share of the ring's outer radius, so
+a ring is left to compare with."""
+STEMS_SEEN_SHARE = 0.2
+"""Where fewer than this share of the stem candidates stand free (``free_stems``), the stems
+are hidden (bushes whose foliage reaches the ground) and the candidates are columns of the
+foliage: the crowns seed the plants. Ground scans of trees, vines, pots and crops show
+over a quarter of free stems, nurseries under a tenth."""
 HIDDEN_STEM_SCORE = 0.85
 """Score factor of a plant found by its crown alone (no stem seen): less certain."""
 
@@ -541,6 +555,16 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     in_occ = occ[siy, six]
     stem_pix, stems, stem_r = stem_pix[in_occ], stems[in_occ], stem_r[in_occ]
     poles = Poles(poles.pole[in_occ], poles.top[in_occ])
+    free = free_stems(xyz[col, :2], h[col], stems, stem_r, band_core, 0.5 * p.min_spacing,
+                      p.min_spacing, p.stem_isolation)
+    stats["stems_free"] = int(free.sum())
+    found_stems = stems
+    hidden = p.stem_isolation > 0 and len(stems) > 0 and free.mean() < STEMS_SEEN_SHARE
+    stats["stems_hidden"] = bool(hidden)
+    if hidden:  # the candidates are columns of foliage: crowns seed the plants
+        seen = poles.pole.copy()
+        stem_pix, stems, stem_r, free = stem_pix[seen], stems[seen], stem_r[seen], free[seen]
+        poles = Poles(poles.pole[seen], poles.top[seen])
     peaks, radius = footprint_markers(occ, comp, fixed=stem_pix,
                                       min_depth_px=0.5 * p.min_crown / p.resolution)
     if len(stem_pix) and len(peaks):
@@ -557,7 +581,38 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     t = timed(stats, "watershed", t)
     out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, poles, terrain, origin, p,
                              stats)
-    return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=stems)
+    return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=found_stems)
+
+
+def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float], core: float,
+               reach: float, isolation: float) -> npt.NDArray[np.bool_]:
+    """Which stems stand free: (k,) True where, in the height ``band`` (the stem core), the
+    returns per m² within ``core`` of the stem's axis (or its fitted radius ``radii`` plus
+    ``FREE_STEM_MARGIN``, where wider) are at least ``isolation`` times those of the ring out
+    to ``reach``. A trunk, a stalk or a pot stands in free space under its crown; a column
+    of a bush's foliage, found where the foliage reaches down to the ground, has more foliage
+    beside it."""
+    from scipy.spatial import cKDTree
+
+    k = len(stems)
+    sel = (h >= band[0]) & (h < band[1])
+    if k == 0 or sel.sum() == 0:
+        return np.zeros(k, dtype=bool)
+    rc = np.where(np.isfinite(radii), np.maximum(core, radii + FREE_STEM_MARGIN), core)
+    rc = np.minimum(rc, FREE_STEM_MAX_CORE * reach)
+    pxy = xy[sel]
+    lists = cKDTree(pxy).query_ball_point(stems, reach)
+    cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=k)
+    if cnt.sum() == 0:
+        return np.zeros(k, dtype=bool)
+    owner = np.repeat(np.arange(k), cnt)
+    idx = np.concatenate([np.asarray(q, dtype=np.int64) for q in lists])
+    r = np.hypot(*(pxy[idx] - stems[owner]).T)
+    n_in = np.bincount(owner[r < rc[owner]], minlength=k).astype(np.float64)
+    n_ring = cnt - n_in
+    dens_in = n_in / (np.pi * rc ** 2)
+    dens_ring = (n_ring + 1.0) / (np.pi * (reach ** 2 - rc ** 2))
+    return np.asarray(dens_in >= isolation * dens_ring)
 
 
 def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,

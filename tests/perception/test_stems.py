@@ -1,0 +1,79 @@
+"""The stem path's stems: free-standing stems against columns of a bush's foliage."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from phenocli.perception.detect import DetectParams, detect
+from phenocli.perception.stems import free_stems
+
+OFFSET = np.array([500000.0, 4000000.0, 100.0])
+
+
+def _ellipsoid(rng: np.random.Generator, c: np.ndarray, axes: tuple[float, float, float],
+               n: int) -> np.ndarray:
+    """n points on the surface of an ellipsoid (centre c, semi-axes), a bush's foliage."""
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return c + d * np.asarray(axes) + rng.normal(0, 0.01, (n, 3))
+
+
+def test_free_stems() -> None:
+    """A thin column in free space stands free; a column on a bush's surface does not."""
+    rng = np.random.default_rng(0)
+    n = 400
+    h = rng.uniform(0.2, 0.4, n)
+    ang = rng.uniform(0, 2 * math.pi, n)
+    stalk = np.column_stack([0.015 * np.cos(ang), 0.015 * np.sin(ang)]) + rng.normal(0, 0.005, (n, 2))
+    # foliage: returns spread evenly around the column out to well beyond the ring
+    foliage = rng.uniform(-0.5, 0.5, (4 * n, 2)) + np.array([3.0, 0.0])
+    xy = np.vstack([stalk, foliage])
+    hh = np.r_[h, rng.uniform(0.2, 0.4, 4 * n)]
+    stems = np.array([[0.0, 0.0], [3.0, 0.0]])
+    free = free_stems(xy, hh, stems, np.full(2, np.nan), (0.2, 0.4), 0.15, 0.3, 5.0)
+    assert free.tolist() == [True, False]
+    # a wide trunk is free too: its thin section follows the fitted radius
+    trunk = np.column_stack([0.2 * np.cos(ang), 0.2 * np.sin(ang)])
+    assert free_stems(trunk, h, np.zeros((1, 2)), np.array([0.2]), (0.2, 0.4), 0.15, 0.6, 5.0)[0]
+
+
+def _bush_rows(yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two rows of touching bushes whose foliage reaches the ground (no stem seen), on a flat
+    ground, rows at ``yaw``; returns the map points and the bush centres (map frame)."""
+    rng = np.random.default_rng(3)
+    spacing, row_gap = 1.2, 2.4
+    centres, parts = [], []
+    for r in range(2):
+        for k in range(6):
+            u, v = k * spacing, r * row_gap
+            height = rng.uniform(0.7, 1.3)
+            rz = 0.5 * (height - 0.03)
+            c = np.array([u, v, 0.03 + rz])
+            parts.append(_ellipsoid(rng, c, (0.53 * spacing, 0.45, rz), 5000))
+            centres.append([u, v])
+    g = rng.uniform([-2, -2], [8.5, 4.5], (40000, 2))
+    parts.append(np.column_stack([g, rng.normal(0, 0.005, len(g))]))
+    pts = np.vstack(parts)
+    pts = pts[pts[:, 2] >= -0.05]
+    cu, su = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[cu, -su], [su, cu]])
+    pts[:, :2] = pts[:, :2] @ rot.T
+    cen = np.asarray(centres) @ rot.T
+    return pts + OFFSET, cen + OFFSET[:2]
+
+
+def test_bushes_with_hidden_stems_are_one_plant_each() -> None:
+    """Bushes whose foliage reaches the ground: the stem candidates are columns of their
+    foliage, so the crowns seed the plants, one per bush, at its centre (rotated rows, UTM
+    offset); without the free-stem test each bush is split into several."""
+    pts, cen = _bush_rows(math.radians(33))
+    det = detect(pts)
+    assert det.stats["stems_hidden"]
+    got = np.array([i.center[:2] for i in det.instances.instances])
+    d = np.hypot(*(got[:, None, :] - cen[None, :, :]).transpose(2, 0, 1))
+    assert len(got) == len(cen)
+    assert np.all(d.min(axis=0) < 0.15)  # every bush found near its centre
+    old = detect(pts, DetectParams(stem_isolation=0.0))
+    assert len(old.instances.instances) > len(cen)
