@@ -33,18 +33,18 @@ RADIUS_TRUTH = 2.0
 RADIUS_SENSORS = 1.5
 
 
-def _farm(seed: int, kind: str, work: Path) -> tuple[Path, Path]:
+def _farm(seed: int, kind: str, work: Path, view: str | None = None) -> tuple[Path, Path]:
     """(map.ply, truth folder) of a --vary farm, synthesised and mapped once."""
     from phenocli.io.pointcloud import write_cloud
     from phenocli.mapping import map_from_bag
     from phenocli.synth import synthesize
     from phenocli.synth.variety import draw_farm, sensor_models
 
-    d = work / f"farm_{seed}_{kind}"
+    d = work / (f"farm_{seed}_{kind}" + (f"_{view}" if view else ""))
     m = d / "map.ply"
     if m.is_file() and (d / "truth" / "truth.json").is_file():
         return m, d
-    spec = draw_farm(seed, kind)  # type: ignore[arg-type]
+    spec = draw_farm(seed, kind, view)  # type: ignore[arg-type]
     lidar, drive = sensor_models(spec)
     res = synthesize(d, spec.scene_params(), seed, lidar, drive, "rosbag1", None)
     if res.map_file is None:
@@ -127,6 +127,8 @@ def main() -> None:
     ap.add_argument("--fine-tune", metavar="KIND", default=None,
                     help="only the fine-tuning figures: label 10 plants of a KIND farm, fine-tune, score the rest")
     ap.add_argument("--fine-tune-steps", type=int, default=150)
+    ap.add_argument("--fine-tune-view", choices=["ground", "airborne"], default=None,
+                    help="the fine-tuning farm's view (default: drawn from its seed)")
     ap.add_argument("--big", type=int, default=0, metavar="N",
                     help="only the timing: learned and fused on the sample orchard tiled to N points "
                          "(bench_detect's tiling)")
@@ -248,7 +250,7 @@ def _fine_tune(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(1)
     kind = args.fine_tune
-    m, d = _farm(args.first_seed + 100, kind, args.work)
+    m, d = _farm(args.first_seed + 100, kind, args.work, args.fine_tune_view)
     cloud = read_cloud(m)
     truth = read_truth(d).plants
     c = truth.centers()[:, :2]
@@ -277,7 +279,8 @@ def _fine_tune(args: argparse.Namespace) -> None:
     t.run()
     t.write_outputs()
     after = score(load_model(out, "cpu"))
-    print(f"fine-tuning on {kind} farm seed {args.first_seed + 100}: {len(labels.instances)} labelled plants (the "
+    print(f"fine-tuning on {kind} farm seed {args.first_seed + 100} ({args.fine_tune_view or 'drawn'} view): "
+          f"{len(labels.instances)} labelled plants (the "
           f"patch round the 10 nearest a corner), {len(rest.instances)} "
           f"others scored; {t.step} steps in {time.perf_counter() - t0:.0f} s")
     for name, s in (("before", before), ("after", after)):
