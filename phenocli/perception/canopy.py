@@ -26,9 +26,9 @@ plants from above are 0.3-5 m, a forest's trees 10-30 m.
    its window; ``at_edge`` marks a top at the edge of the cloud's footprint (a crown the
    map's edge may cut, its true apex outside).
 
-``stem_visibility`` is ``auto``'s test: the share of the tree tops that stand over a column of
-returns running up from near the ground under the crown (a trunk): ground scans see nearly all
-of them, airborne scans few.
+``stem_visibility`` is ``auto``'s test: the share of the tree tops that stand over a column
+(``TRUNK_CELL``) of returns running up from near the ground under the crown (a trunk): ground
+scans see nearly all of them, airborne scans few.
 """
 
 from __future__ import annotations
@@ -126,7 +126,13 @@ TRUNK_SLICES = 10
 TRUNK_SLICE_MIN = 0.1
 """... of at least this height (m): a voxelised map has a point every 5 cm or so of a stem."""
 TRUNK_CONTINUITY = 0.7
-"""A column (a CHM cell) is a trunk when this share of its band's slices hold returns."""
+"""A column is a trunk when this share of its band's slices hold returns."""
+TEST_SCALE = (0.5, 2.0, (3.0, 0.1))
+"""``auto``'s tests first look at the forest scale: CHM cells (m), lowest tree (m) and window
+(a + b * h, m) of lidR's conifer example, where its trunk test was made."""
+TRUNK_CELL = 0.5
+"""Side (m) of the trunk test's columns (or the CHM's cell if coarser): a trunk seen from one
+side with the returns about it, not split among the cells of a fine CHM."""
 TRUNK_REACH = 1.0
 """A tree top has a stem when a trunk column stands within this (m), or a quarter of its
 window if that is more (trees lean)."""
@@ -211,7 +217,7 @@ def canopy_height_model(xy: F64, h: F64, res: float) -> CHM:
     z = np.where(dist * res <= FILL_DISTANCE * max(res, 1.0 / math.sqrt(max(point_density(xy), 1e-9))), near, 0.0)
     side = closing_cells(xy, res)
     z = np.maximum(z, ndi.grey_closing(z, size=(side, side), mode="nearest"))
-    smooth = ndi.gaussian_filter(z, SMOOTH_SPACINGS * (1.0 / math.sqrt(max(point_density(xy), 1e-9))) / res)
+    smooth = ndi.gaussian_filter(z, SMOOTH_SPACINGS * max(1.0 / math.sqrt(max(point_density(xy), 1e-9)), res) / res)
     return CHM(grid, z, raw, smooth)
 
 
@@ -459,6 +465,23 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     return MethodResult(out, grid, lab, meta, chm.z)
 
 
+def test_tops(scene: Scene, p: DetectParams) -> tuple[CHM, Tops, dict[str, Any]]:
+    """The tree tops ``auto``'s tests look at: at the forest scale (``TEST_SCALE``) where that
+    finds any (a ground scan's CHM is the underside of the crowns, rims and holes, on which the
+    farm scale finds many tops per crown), else at the cloud's own scale (low plants)."""
+    xy, h = scene.xyz[:, :2], scene.h
+    if p.chm_resolution is None and p.min_tree_height is None and p.window is None:
+        res, hmin, window = TEST_SCALE
+        chm = canopy_height_model(xy, h, res)
+        scale = Scale(res, hmin, window, 0.0, 0.0, None)
+        tops, _ = canopy_tops(chm, scale, p)
+        if len(tops.height):
+            return chm, tops, {"test_scale": "forest", **scale.record()}
+    chm, scale = canopy_scale(xy, h, p)
+    tops, _ = canopy_tops(chm, scale, p)
+    return chm, tops, {"test_scale": "cloud", **scale.record()}
+
+
 def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     """How many of the canopy's tree tops stand over a trunk (see the module): a CHM cell
     within reach of the top whose returns fill most slices from ``TRUNK_LOW`` up to
@@ -466,10 +489,9 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     from scipy.spatial import cKDTree
 
     xy, h = scene.xyz[:, :2], scene.h
-    chm, scale = canopy_scale(xy, h, p)
-    tops, _ = canopy_tops(chm, scale, p)
+    chm, tops, rec = test_tops(scene, p)
     k = len(tops.height)
-    stats: dict[str, Any] = {"tree_tops": k, **scale.record()}
+    stats: dict[str, Any] = {"tree_tops": k, **rec}
     if k == 0:
         return Visibility(0, 0, 0.0, stats)
     top_xy = chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1])
@@ -484,8 +506,9 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     ok = (d <= reach[j]) & (h[band] < hi[j])
     band, j = band[ok], j[ok]
     sl = ((h[band] - TRUNK_LOW) / step[j]).astype(np.int64)
-    ncell = chm.grid.nx * chm.grid.ny
-    tc = j.astype(np.int64) * ncell + chm.grid.flat(xy[band])  # (top, cell)
+    cols = Grid.around(xy, max(TRUNK_CELL, chm.grid.res), pad=0)
+    ncell = cols.nx * cols.ny
+    tc = j.astype(np.int64) * ncell + cols.flat(xy[band])  # (top, column)
     key = np.unique(tc * int(n_sl.max()) + sl)
     pair, filled = np.unique(key // int(n_sl.max()), return_counts=True)
     owner = pair // ncell
@@ -501,8 +524,7 @@ def tops_with_stems(scene: Scene, p: DetectParams, stems: F64 | None) -> float:
     """Share of the canopy's tree tops with one of (k, 2) stems (local frame) within reach."""
     from scipy.spatial import cKDTree
 
-    chm, scale = canopy_scale(scene.xyz[:, :2], scene.h, p)
-    tops, _ = canopy_tops(chm, scale, p)
+    chm, tops, _ = test_tops(scene, p)
     if len(tops.height) == 0:
         return 1.0
     if stems is None or len(stems) == 0:
