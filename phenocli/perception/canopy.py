@@ -217,7 +217,7 @@ def canopy_height_model(xy: F64, h: F64, res: float) -> CHM:
     z = np.where(dist * res <= FILL_DISTANCE * max(res, 1.0 / math.sqrt(max(point_density(xy), 1e-9))), near, 0.0)
     side = closing_cells(xy, res)
     z = np.maximum(z, ndi.grey_closing(z, size=(side, side), mode="nearest"))
-    smooth = ndi.gaussian_filter(z, SMOOTH_SPACINGS * max(1.0 / math.sqrt(max(point_density(xy), 1e-9)), res) / res)
+    smooth = ndi.gaussian_filter(z, SMOOTH_SPACINGS / math.sqrt(max(point_density(xy), 1e-9)) / res)
     return CHM(grid, z, raw, smooth)
 
 
