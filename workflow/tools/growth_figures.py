@@ -1,6 +1,9 @@
 """Growth against the truth: for each farm plant with a mesh on two visits, the change of each
 trait between them (season.csv) against the truth's change (each visit's truth, synth/visits.py),
-as the error in % of the true change.
+as the error in % of the true change. Also the LiDAR height of every matched plant
+(``height_detect_m``, from the map's instances, for all plants and not only those with a mesh)
+against the truth's height change. Prints each pair as JSON, then a summary: per trait the
+number of plant pairs and the median absolute error in % of the true change.
 
     .venv/bin/python workflow/tools/growth_figures.py WORK/season/season.csv VISIT_DIR=TRUTH_DIR ...
 
@@ -39,21 +42,29 @@ def main() -> None:
                 truth_of[(m.visit, mi.farm_id)] = tr.plants.instances[jj].extra["traits"]
     by_plant: dict[int, list[dict]] = {}
     for r in rows:
-        if r["height_m"]:
+        if r["height_m"] or r.get("height_detect_m"):
             by_plant.setdefault(int(r["farm_id"]), []).append(r)
     out = []
+    errors: dict[str, list[float]] = {}
     for fid, rs in sorted(by_plant.items()):
         for a, b in itertools.pairwise(rs):
             ta, tb = truth_of.get((a["visit"], fid)), truth_of.get((b["visit"], fid))
             if ta is None or tb is None:
                 continue
-            rec = {"farm_id": fid, "from": a["visit"], "to": b["visit"]}
-            for k in TRAITS:
-                if a[k] and b[k] and ta.get(k) and tb.get(k):
-                    dm, dt = float(b[k]) - float(a[k]), tb[k] - ta[k]
-                    rec[k] = {"measured": dm, "true": dt, "error_pct_of_true": 100 * (dm - dt) / abs(dt)}
+            rec: dict = {"farm_id": fid, "from": a["visit"], "to": b["visit"]}
+            for k, tk in [(t, t) for t in TRAITS] + [("height_detect_m", "height_m")]:
+                if a.get(k) and b.get(k) and ta.get(tk) and tb.get(tk):
+                    dm, dt = float(b[k]) - float(a[k]), tb[tk] - ta[tk]
+                    if abs(dt) < 1e-9:
+                        continue
+                    err = 100 * (dm - dt) / abs(dt)
+                    rec[k] = {"measured": dm, "true": dt, "error_pct_of_true": err}
+                    errors.setdefault(k, []).append(err)
             out.append(rec)
     print(json.dumps(out, indent=1))
+    print(f"{'trait':<18}{'pairs':>6}{'median |error| % of true growth':>34}{'median error %':>16}")
+    for k, e in errors.items():
+        print(f"{k:<18}{len(e):>6}{float(np.median(np.abs(e))):>34.1f}{float(np.median(e)):>16.1f}")
 
 
 if __name__ == "__main__":
