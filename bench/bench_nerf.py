@@ -15,6 +15,7 @@ plain wall time. Evaluation time is never counted.
     .venv/bin/python bench/bench_nerf.py --only curve --marks 2,5,10
     .venv/bin/python bench/bench_nerf.py --only occ --occ-minutes 3
     .venv/bin/python bench/bench_nerf.py --only speed --repeats 3
+    .venv/bin/python bench/bench_nerf.py --eval work/nerf/ground --threads 1   # 8 views at 320x240
 
 The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pass) with
 ``--scene KIND`` (built into ``work/bench/nerf/scenes/KIND`` on first use), and the peer:
@@ -193,6 +194,56 @@ def speed(data: Path, out: Path, kind: str, repeats: int, minutes: float) -> dic
     return {"throughput": th, "render": res}
 
 
+EVAL_VIEWS, EVAL_SIZE = 8, (320, 240)
+"""Issue 14's evaluation goal: 8 held-out views at 320x240 in at most 30 s."""
+
+
+def eval_speed(nerf: Path, data: Path, threads: int) -> dict[str, Any]:
+    """Time the held-out evaluation of a trained NeRF folder: ``EVAL_VIEWS`` held-out views (cycled
+    when there are fewer) re-projected to ``EVAL_SIZE`` with the same field of view, rendered as
+    ``Trainer.evaluate`` renders them; and on the dataset's own held-out views, the PSNR of that
+    path against the reference that evaluates every sample the occupancy grid keeps (no early
+    termination)."""
+    from dataclasses import replace
+
+    import numpy as np
+    import torch
+
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.nerf.data import load_views, split
+    from phenocli.nerf.metrics import psnr
+    from phenocli.nerf.model import load_nerf
+
+    torch.set_num_threads(threads)
+    m = load_nerf(nerf)
+    cfg = json.loads((nerf / "config.json").read_text())
+    views = load_views(data, float(cfg["settings"].get("downscale") or 1.0))
+    test = [views[i] for i in split(len(views), int(cfg["settings"]["holdout"]))[1]]
+    w, h = EVAL_SIZE
+    big = []
+    for v in (test * EVAL_VIEWS)[:EVAL_VIEWS]:
+        K, f = v.K, EVAL_SIZE[0] / v.K.w
+        big.append(replace(v, K=Intrinsics(K.fl_x * f, K.fl_y * f, w / 2, h / 2, w, h)))
+    m.render_view(big[0])  # warm-up (allocator, first-call costs)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for v in big:
+        m.render_view(v)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    fast, slow = [], []
+    ref = replace(m.render_options)
+    for v in test:
+        fast.append(psnr(m.render_view(v)["rgb"], v.image[:, :, :3]))
+        m.render_options = replace(ref, early_stop=0.0)
+        slow.append(psnr(m.render_view(v)["rgb"], v.image[:, :, :3]))
+        m.render_options = ref
+    row = {"views": EVAL_VIEWS, "size": list(EVAL_SIZE), "threads": threads, "wall_s": wall, "cpu_s": cpu,
+           "psnr_fast": float(np.mean(fast)), "psnr_reference": float(np.mean(slow)), "n_psnr_views": len(test)}
+    print(f"\nevaluation of {nerf}: {EVAL_VIEWS} views at {w}x{h}, {threads} thread(s): {wall:.1f} s wall, "
+          f"{cpu:.1f} CPU-s; held-out PSNR {row['psnr_fast']:.3f} dB (every sample the grid keeps: "
+          f"{row['psnr_reference']:.3f} dB, {len(test)} views)")
+    return row
+
+
 PEER_TORCH = ("torch==2.14.1", "torchvision==0.29.1")
 """Installed first, so that nerfstudio's requirements do not pull another torch."""
 RUNNER = ROOT / "bench" / "peers" / "nerfacto" / "runner.py"
@@ -307,6 +358,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=ROOT / "work" / "bench" / "nerf")
     ap.add_argument("--only", choices=["curve", "occ", "speed"], action="append")
+    ap.add_argument("--eval", type=Path, metavar="NERF", help="time the held-out evaluation of this trained NeRF "
+                    "folder (8 views at 320x240; --data: its transforms.json) and nothing else")
     ap.add_argument("--marks", default="2,5,10", help="minutes at which to evaluate")
     ap.add_argument("--clock", choices=["cpu", "wall"], default="wall")
     ap.add_argument("--occ-minutes", type=float, default=3.0)
@@ -321,10 +374,17 @@ def main() -> None:
     ap.add_argument("--peer", choices=["nerfacto"], help="run this peer beside phenocli (and nothing else)")
     ap.add_argument("--peer-venv", type=Path, default=ROOT / "work" / "peers" / "nerfstudio")
     ap.add_argument("--budget", type=float, default=2.0, help="--peer: minutes of training for each method")
-    ap.add_argument("--threads", type=int, default=1, help="--peer: torch threads for both methods")
+    ap.add_argument("--threads", type=int, default=1, help="--peer: torch threads for both methods; --eval: "
+                    "torch threads")
     args = ap.parse_args()
     datasets = [args.data] if args.data else []
     datasets += [scene_data(k, args.out) for k in args.scene or []]
+    if args.eval:
+        data = datasets[0] if datasets else Path(json.loads((args.eval / "config.json").read_text())["transforms"])
+        row = eval_speed(args.eval, data, args.threads)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results_eval.json").write_text(json.dumps({str(args.eval): row}, indent=2) + "\n")
+        return
     datasets = datasets or plant_data(args.out)
     if args.peer:
         res = {str(d): peer(d, args.out / "peer" / d.parent.name, args.budget, args.clock, args.threads,

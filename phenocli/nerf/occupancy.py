@@ -46,6 +46,13 @@ class OccupancyGrid(nn.Module):
         """``(n,)`` bool: is the cell of each point occupied."""
         return self.occupied[self.cell_of(x)]
 
+    def query_dilated(self, x: Tensor) -> Tensor:
+        """``(n,)`` bool: is any cell within one cell (the 26 neighbours) of each point occupied."""
+        r = self.res
+        occ = self.occupied.view(1, 1, r, r, r).float()
+        dil = torch.nn.functional.max_pool3d(occ, 3, stride=1, padding=1).view(-1) > 0
+        return dil[self.cell_of(x)]
+
     def fraction(self) -> float:
         """Share of cells occupied."""
         return float(self.occupied.float().mean())

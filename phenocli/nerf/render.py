@@ -141,13 +141,12 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     t, delta, valid, s_mid, s_width = _sample_steps(o, d, opts, jitter)
     S = t.shape[1]
     n_candidates = int(valid.sum())
-    # every candidate's point on the dense (R, S) layout, culled by the grid, then compacted once
-    xs = to_field((o[:, None, :] + t[..., None] * d[:, None, :]).view(-1, 3), opts.space)
     if grid is not None:
-        valid = valid & grid.query(xs).view(R, S)
+        valid = _cull(grid, o, d, t, valid, opts)
     ray, step = valid.nonzero(as_tuple=True)
     flat = ray * S + step
-    ts, ds, x = t.view(-1)[flat], delta.reshape(-1)[flat], xs[flat]
+    ts, ds = t.view(-1)[flat], delta.reshape(-1)[flat]
+    x = to_field(o[ray] + ts[:, None] * d[ray], opts.space)
     n_after_grid = int(ray.numel())
     # Early termination needs the densities first. When rendering, rays are marched a few samples
     # at a time (_march): each round evaluates the density of the next samples of the rays still
@@ -180,6 +179,35 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     if opts.distortion and R and torch.is_grad_enabled():
         dist = distortion_loss(R, S, ray, step, w, s_mid[ray, step], s_width[ray, step])
     return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid, dist)
+
+
+def _cull(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor, opts: RenderOptions) -> Tensor:
+    """``valid`` ``(R, S)`` and in an occupied cell of ``grid``.
+
+    The steps inside the cube are first looked at every ``stride``-th step in the grid dilated
+    by one cell: the steps up to the next one lie within one cell of it, so a run of steps whose
+    first lies outside every occupied cell's neighbourhood holds no step in an occupied cell,
+    and only the others are looked up one by one (the same steps as looking up all of them;
+    most of space is empty, so a few times fewer lookups). The far steps of contracted space,
+    each longer than a cell, are looked up one by one."""
+    R, S = t.shape
+    n_near = S - (opts.far_steps if opts.space == "contract" and opts.far_steps >= 1 else 0)
+    # a step in the field's domain is at most half a step in the box when contracted (the
+    # contraction never stretches), a whole one otherwise
+    field_step = opts.dt * (0.5 if opts.space == "contract" else 1.0)
+    stride = 1 + math.floor((1.0 / grid.res) / field_step * (1.0 - 1e-6))
+    need = valid.clone()
+    if stride >= 2 and n_near > stride:
+        tc = t[:, :n_near:stride]
+        xc = to_field((o[:, None, :] + tc[..., None] * d[:, None, :]).reshape(-1, 3), opts.space)
+        near = grid.query_dilated(xc).view(R, -1).repeat_interleave(stride, 1)[:, :n_near]
+        need[:, :n_near] &= near
+    ray, step = need.nonzero(as_tuple=True)
+    x = to_field(o[ray] + t[ray, step][:, None] * d[ray], opts.space)
+    keep = grid.query(x)
+    out = torch.zeros_like(valid)
+    out[ray[keep], step[keep]] = True
+    return out
 
 
 def _march(field: NerfField, R: int, ray: Tensor, ds: Tensor, x: Tensor,
