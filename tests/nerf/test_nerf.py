@@ -217,6 +217,26 @@ def test_marching_in_rounds_keeps_exactly_the_samples_seen(space: str) -> None:
         assert float((out.depth - outs[0].depth).abs().max()) < 1e-5
 
 
+@pytest.mark.parametrize("space", ["box", "contract"])
+def test_coarse_then_fine_culling_keeps_every_occupied_step(space: str) -> None:
+    """The grid lookups every few steps in the dilated grid, then step by step, keep exactly the
+    steps that looking up every step keeps (sparse random cells: small ones rays graze)."""
+    from phenocli.nerf.occupancy import OccupancyGrid
+    from phenocli.nerf.render import RenderOptions, _cull, _sample_steps, to_field
+
+    grid = OccupancyGrid(32)
+    g = torch.Generator().manual_seed(3)
+    grid.occupied.copy_(torch.rand(32**3, generator=g) < 0.01)
+    o = torch.rand(2000, 3, generator=g) * 3 - 1
+    d = torch.nn.functional.normalize(0.5 - o + 0.3 * torch.randn(2000, 3, generator=g), dim=1)
+    opts = RenderOptions(n_steps=128, space=space)
+    t, _, valid, _, _ = _sample_steps(o, d, opts, torch.rand(2000, generator=g))
+    x = to_field((o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3), space)
+    every = valid & grid.query(x).view(valid.shape)
+    assert int(every.sum()) > 1000
+    assert torch.equal(_cull(grid, o, d, t, valid, opts), every)
+
+
 def test_trained_grid_skips_most_samples(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import render_rays
