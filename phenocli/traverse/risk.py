@@ -520,13 +520,14 @@ def _seen_median(a: F64, seen: npt.NDArray[np.bool_], at: npt.NDArray[np.bool_],
 
 
 def _void_rims(known: npt.NDArray[np.bool_], min_cells: float, count: npt.NDArray[np.int64],
-               seen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+               seen: npt.NDArray[np.bool_], fill: int) -> npt.NDArray[np.bool_]:
     """(ny, nx) known cells touching (8-connected) an unknown region of at least ``min_cells``
     cells that does not reach the grid's border (the land around the map is no void) and in
     which the returns around it promise at least VOID_EXPECTED returns (a gap of a sparse scan,
     far from the sensor, is no void: the point spacing there leaves it empty by chance).
 
-    count : (ny, nx) returns per cell; seen : (ny, nx) the cells whose returns count as density
+    count : (ny, nx) returns per cell; seen : (ny, nx) the cells with a surface of their own;
+    fill : the half-width (cells) of the closing that made ``known`` from ``seen``
     """
     from scipy.ndimage import binary_dilation, distance_transform_edt, label
 
@@ -539,15 +540,22 @@ def _void_rims(known: npt.NDArray[np.bool_], min_cells: float, count: npt.NDArra
     big[0] = False
     big[np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]])] = False
     if big.any():
-        # each seen cell within VOID_RING of a void gives its returns to the nearest void
+        # each known cell within VOID_RING_CELLS of a void gives its returns (none where only
+        # the closing made it known: the density of a sparse scan) to the nearest void
         dist, (ny_, nx_) = distance_transform_edt(lab == 0, return_indices=True)
-        ring = seen & (lab == 0) & (dist <= VOID_RING_CELLS + ROUND_OFF)
+        ring = (lab == 0) & (dist <= VOID_RING_CELLS + ROUND_OFF)
         near = lab[ny_[ring], nx_[ring]]
         pts = np.bincount(near, weights=count[ring].astype(np.float64), minlength=n + 1)
         cells = np.bincount(near, minlength=n + 1)
         density = pts / np.maximum(cells, 1)
         big &= density * size >= VOID_EXPECTED
-    return np.asarray(binary_dilation(big[lab], structure=eight) & known)
+    void = big[lab]
+    if fill > 0 and void.any():
+        # the closing that fills the point spacing's gaps also narrows a void: the unseen cells
+        # beside it are the void's too (one cell: on a sparse map, where the closing is wider,
+        # a void's edge is not known better than that)
+        void |= binary_dilation(void, structure=eight) & ~seen
+    return np.asarray(binary_dilation(void, structure=eight) & known)
 
 
 def _small_patches(free: npt.NDArray[np.bool_], min_cells: float) -> npt.NDArray[np.bool_]:
@@ -621,7 +629,7 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
     if filled.any():
         cost[filled] = np.fmax(_seen_median(cost, seen, filled, r), cost[filled])
     cost = np.where(known, cost, p.unknown_cost)
-    rims = _void_rims(known, p.void_min_area / p.resolution**2, cp.count.reshape(fr.shape), seen)
+    rims = _void_rims(known, p.void_min_area / p.resolution**2, cp.count.reshape(fr.shape), seen, fill)
     cost = np.where(rims, np.maximum(cost, p.obstacle), cost)
     islands = _small_patches(known & (cost < p.obstacle), p.min_patch_area / p.resolution**2)
     cost = np.where(islands, np.maximum(cost, p.unknown_cost), cost)
