@@ -13,7 +13,8 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
   single stray return is no obstacle.
 - s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
   cell, leaving out the window's cells across a step (another surface); the angle between the
-  plane normal and e_z. Computed for every cell at once from per-cell moments.
+  plane normal and e_z. Computed for every cell at once from per-cell moments. A window too
+  sparse for a plane (an airborne map) grows, up to four times as wide, rather than read 0.
 - the slope term takes the steeper of s and the wheel-scale slope: the plane of the 3 x 3
   cells (without cells across a step), less two of its standard errors. A face too short to
   tilt the robot (a raised bed's side, a ditch's wall) is still one a wheel must climb.
@@ -23,11 +24,12 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
 - unknown cells (no points, or only overhang: the ground under a canopy seen from above) are
   negative obstacles: their cost is ``unknown_cost``. Gaps the
   point spacing leaves (``fill_holes``) are known, and cost what the seen cells around them do.
-- Υ = θ + α_s max(s, s_wheel)/s_crit + α_λ λ/λ_crit. Two rules of where a robot can be come on
+- Υ = θ + α_s max(s, s_wheel)/s_crit + α_λ λ/λ_crit. Three rules of where a robot can be come on
   top: the seen cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden
   floor; only where the density of returns around it says it cannot be empty by chance) are
   obstacles; a drivable patch smaller than ``min_patch_area``, walled in by obstacles and
-  unknown cells (a crate's or a boulder's top), costs as much as an unknown cell.
+  unknown cells (a crate's or a boulder's top), costs as much as an unknown cell; and drivable
+  ground narrower than ``min_patch_width`` between obstacles (a ditch's floor) is an obstacle.
 
 Everything runs in a local frame (the map's lower-left corner and median height subtracted),
 vectorised over points and cells.
@@ -85,7 +87,7 @@ SLOPE_GROW_MAX = 4
 """A window short of returns for a plane grows to at most this many times l_s (3.4 m at the
 defaults): beyond that the plane is no longer the robot's."""
 VOID_RING_CELLS = 3
-"""The seen cells within this many cells of a void tell the density of returns it should hold."""
+"""The known cells within this many cells of a void tell the density of returns it should hold."""
 VOID_EXPECTED = 30.0
 """An unseen region is a void (a hole, a hidden floor) only where the returns around it promise this
 many in it: a uniform scatter would leave it empty one time in e^30; the margin is for scan lines,
@@ -411,7 +413,7 @@ def _ls_gradient(S: F64, min_points: int) -> tuple[F64, F64, F64]:
     return gx, gy, se
 
 
-def _two_pass(M: F64, z: F64, r: int, p: TraverseParams, res: float) -> tuple[F64, F64, F64, F64, F64]:
+def _two_pass(M: F64, z: F64, r: int, p: TraverseParams, res: float) -> tuple[F64, F64, F64, F64]:
     """The window moments S of the l_s window (radius r cells) around each cell of a grid of
     per-cell moments M and surface z, gated by the first (3 x 3) plane; with that plane's
     gradient and its standard error."""
@@ -419,7 +421,7 @@ def _two_pass(M: F64, z: F64, r: int, p: TraverseParams, res: float) -> tuple[F6
     S1 = _window_moments(M, z, 1, p.surface_band, math.tan(math.radians(FIT_MAX_SLOPE_DEG)), flat, flat, res)
     g1x, g1y, g1_se = _ls_gradient(S1, p.slope_min_points)
     S = _window_moments(M, z, r, p.surface_band, math.tan(math.radians(FIT_BEND_DEG)), g1x, g1y, res)
-    return S, g1x, g1y, g1_se, S1[0]
+    return S, g1x, g1y, g1_se
 
 
 def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_Planes, F64]:
@@ -449,7 +451,7 @@ def _slope(cp: CellPoints, xy: F64, surf: Surface, p: TraverseParams) -> tuple[_
     cols = [np.ones_like(gx), gx, gy, gz, gx * gx, gx * gy, gx * gz, gy * gy, gy * gz, gz * gz]
     M = np.stack([np.bincount(c, weights=w, minlength=cp.n_cells).reshape(ny, nx) for w in cols]).astype(np.float64)
     r = _odd_cells(p.slope_cube, p.resolution) // 2
-    S, g1x, g1y, g1_se, _ = _two_pass(M, surf.z, r, p, p.resolution)
+    S, g1x, g1y, g1_se = _two_pass(M, surf.z, r, p, p.resolution)
     wheel = np.arctan(np.maximum(np.hypot(g1x, g1y) - WHEEL_SLOPE_SE * g1_se, 0.0))
     planes = _fit_planes(S, p.slope_min_points, p.resolution)
     need = (cp.count.reshape(ny, nx) > 0) & ~np.isfinite(planes.z)
