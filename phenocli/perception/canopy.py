@@ -130,6 +130,9 @@ TRUNK_CONTINUITY = 0.7
 TEST_SCALE = (0.5, 2.0, (3.0, 0.1))
 """``auto``'s tests first look at the forest scale: CHM cells (m), lowest tree (m) and window
 (a + b * h, m) of lidR's conifer example, where its trunk test was made."""
+TEST_MIN_TOPS = 10
+"""Fewer tops than this at the forest scale are a low farm's few tallest plants or posts: the
+tests look at the cloud's own scale."""
 TRUNK_CELL = 0.5
 """Side (m) of the trunk test's columns (or the CHM's cell if coarser): a trunk seen from one
 side with the returns about it, not split among the cells of a fine CHM."""
@@ -467,7 +470,7 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
 
 def test_tops(scene: Scene, p: DetectParams) -> tuple[CHM, Tops, dict[str, Any]]:
     """The tree tops ``auto``'s tests look at: at the forest scale (``TEST_SCALE``) where that
-    finds any (a ground scan's CHM is the underside of the crowns, rims and holes, on which the
+    finds ``TEST_MIN_TOPS`` or more (a ground scan's CHM is the underside of the crowns, rims and holes, on which the
     farm scale finds many tops per crown), else at the cloud's own scale (low plants)."""
     xy, h = scene.xyz[:, :2], scene.h
     if p.chm_resolution is None and p.min_tree_height is None and p.window is None:
@@ -475,7 +478,7 @@ def test_tops(scene: Scene, p: DetectParams) -> tuple[CHM, Tops, dict[str, Any]]
         chm = canopy_height_model(xy, h, res)
         scale = Scale(res, hmin, window, 0.0, 0.0, None)
         tops, _ = canopy_tops(chm, scale, p)
-        if len(tops.height):
+        if len(tops.height) >= TEST_MIN_TOPS:
             return chm, tops, {"test_scale": "forest", **scale.record()}
     chm, scale = canopy_scale(xy, h, p)
     tops, _ = canopy_tops(chm, scale, p)
