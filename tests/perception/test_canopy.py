@@ -140,7 +140,8 @@ def test_canopy_scales_follow_small_plants() -> None:
     (the forest defaults, 0.5 m cells, 2 m trees and a 3 m window, found none), crates and
     grass are no bushes, and the crown centre is nearer the stem than the top."""
     xyz, stems = airborne_bushes(np.random.default_rng(5))
-    det = detect(xyz, DetectParams(mode="canopy"))
+    det = detect(xyz)  # auto: no trunk under the bushes (the forest scale sees no top: the cloud's)
+    assert det.stats["mode"] == "canopy" and det.stats["auto"]["test_scale"] == "cloud", det.stats["auto"]
     sc = det.stats["canopy"]
     assert 0.2 < sc["chm_resolution"] < 0.3 and 0.3 < sc["min_tree_height"] < 0.5, sc
     assert 0.9 < sc["top_spacing"] < 1.5, sc
