@@ -98,9 +98,11 @@ top (a symmetric crown's cap is centred on the stem, whichever way neighbours cu
 FILL_DISTANCE = 1.5
 """An empty cell takes the height of the nearest return within this many point spacings (a
 sparse scan's missing returns), farther it is open ground (0)."""
-SMOOTH_SPACINGS = 0.5
+SMOOTH_SPACINGS = 0.4
 """Tops are looked for on the CHM smoothed (Gaussian sigma) over this many point spacings:
-one high return on a crown's flank is no top of its own."""
+one high return on a crown's flank is no top of its own. (Measured: MixedConifer F1 0.851 /
+0.865 / 0.858 / 0.833 at 0 / 0.4 / 0.5 / 1; the airborne farms' small plants need 0.5 or
+less, their orchards 1: at 0.4 their pass counts are alike.)"""
 TOP_REACH_PX = 2.0
 """A top's height is the CHM's highest cell within this many cells of the smoothed top."""
 MIN_CROWN_SHARE = 0.3
