@@ -81,6 +81,10 @@ class DetectParams:
     """Lowest plant kept by the stem path (m)."""
     min_crown: float = 0.2
     """Narrowest crown width of a plant (m); posts and poles are thinner."""
+    leaf_span: float = 0.6
+    """A plant narrower than ``min_crown`` across (a crop's stalk with a few leaves) still
+    spreads at least ``min_crown`` and at most this far (m) along its longest side; a post
+    does not spread, a piece of fence, wall or rail spreads further."""
     post_concentration: float = 2.0
     """A stem is a bare post, not a plant, where from the stem zone's top to the top of what
     stands around it its thin section (within ``min_crown``/2 of its axis) holds at least this
@@ -139,6 +143,8 @@ class DetectParams:
                 continue
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.leaf_span >= 0:
+            raise InputError(f"leaf_span must be >= 0, got {self.leaf_span!r}")
         if not self.stem_isolation >= 0:
             raise InputError(f"stem_isolation must be >= 0, got {self.stem_isolation!r}")
         if not self.post_brightness >= 0:

@@ -16,7 +16,10 @@
    from those seeds, plus one seed per crown where no stem is seen (a footprint peak with a
    neck between it and every stem), so canopies that touch along a row part at their neck.
 4. Each region's points give the oriented box (along the row direction estimated from the
-   plant layout), the height (top minus ground under the centre) and a score. Posts (too thin,
+   plant layout), the height (top minus ground under the centre) and a score. A region
+   thinner than ``min_crown`` across is a plant only where it spreads along its longest
+   side (up to ``leaf_span``) above a thin foot: a crop's stalk and leaves, not a post or
+   a piece of fence or wall, which spreads from the ground up. Posts (too thin,
    or, standing in foliage, a bare pole: a thin section that goes on above the stem zone to a
    top with no crown above it, ``bare_posts``), grass (too low) and stray returns (too few
    points) are dropped.
@@ -580,7 +583,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     lab = split_footprint(occ, markers)
     t = timed(stats, "watershed", t)
     out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, poles, terrain, origin, p,
-                             stats)
+                             stats, foot=p.min_height + POST_SLICE)
     return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=found_stems)
 
 
@@ -617,8 +620,8 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
 
 def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,
                stem_r: F64, poles: Poles, terrain: Any, origin: F64,
-               p: DetectParams,
-               stats: dict[str, Any]) -> tuple[list[Instance], npt.NDArray[np.int32]]:
+               p: DetectParams, stats: dict[str, Any],
+               foot: float = math.inf) -> tuple[list[Instance], npt.NDArray[np.int32]]:
     """Each watershed region's vegetation points: box, height, score; regions that are stray
     returns, grass or posts (too thin, or a bare pole, ``poles``, with less than
     ``POST_CROWN_SHARE`` of its region's points above its top: no crown on it) dropped. A
@@ -654,8 +657,23 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
     # how thin an object is: its 5-95 % extent, which range noise hardly widens (a post's
     # full extent grows by a few noise sigmas, its core does not)
     lab_sorted = pl[order]
-    core = np.minimum(_quantile_span(u, lab_sorted, starts, counts),
-                      _quantile_span(v, lab_sorted, starts, counts))
+    span_u = _quantile_span(u, lab_sorted, starts, counts)
+    span_v = _quantile_span(v, lab_sorted, starts, counts)
+    core = np.minimum(span_u, span_v)
+    # thin across but spreading along one side above a thin foot (below ``foot``, m above
+    # ground), like a stalk's leaves; a fence or wall spreads from the ground up
+    longest = np.maximum(span_u, span_v)
+    low = ph[order] < foot
+    lo_starts = np.searchsorted(np.flatnonzero(low), starts)
+    lo_counts = np.diff(np.r_[lo_starts, low.sum()])
+    foot_span = np.zeros(len(ids))
+    has_foot = lo_counts > 0
+    if has_foot.any():
+        lab_low = lab_sorted[low]
+        st_low, ct_low = lo_starts[has_foot], lo_counts[has_foot]
+        foot_span[has_foot] = np.maximum(_quantile_span(u[low], lab_low, st_low, ct_low),
+                                         _quantile_span(v[low], lab_low, st_low, ct_low))
+    leafy = (longest >= p.min_crown) & (longest <= p.leaf_span) & (foot_span < p.min_crown)
     # a bare pole with no crown above its top is a post
     post = np.zeros(len(ids), dtype=bool)
     if len(stems):
@@ -663,16 +681,16 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         pole_top = np.repeat(poles.top[stem_of], counts)  # per point, in region order
         above = np.add.reduceat((ph[order] > pole_top + POST_SLICE).astype(np.float64), starts)
         post = has_stem & poles.pole[stem_of] & (above < POST_CROWN_SHARE * counts)
-    keep = ((counts >= p.min_points) & (hmax >= p.min_plant_height) & (core >= p.min_crown)
-            & ~post)
+    wide = (core >= p.min_crown) | leafy
+    keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post
     stats["regions"] = len(ids)
     stats["dropped"] = {
         "few_points": int((counts < p.min_points).sum()),
         "low": int(((counts >= p.min_points) & (hmax < p.min_plant_height)).sum()),
         "thin": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
-                     & (core < p.min_crown)).sum()),
+                     & ~wide).sum()),
         "post": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
-                     & (core >= p.min_crown) & post).sum()),
+                     & wide & post).sum()),
     }
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, HIDDEN_STEM_SCORE)

@@ -77,3 +77,50 @@ def test_bushes_with_hidden_stems_are_one_plant_each() -> None:
     assert np.all(d.min(axis=0) < 0.15)  # every bush found near its centre
     old = detect(pts, DetectParams(stem_isolation=0.0))
     assert len(old.instances.instances) > len(cen)
+
+
+def _crops_fence_post(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A row of crop plants (a stalk with two leaves in one vertical plane: thinner than
+    min_crown across), a fence beside them and a bare post, on flat ground; map points and
+    the plants' stalks."""
+    parts, stalks = [], []
+    for k in range(8):
+        c = np.array([0.5 * k, 0.0])
+        height = rng.uniform(0.8, 1.4)
+        z = rng.uniform(0.0, height, 600)
+        a = rng.uniform(0, 2 * math.pi, 600)
+        parts.append(np.column_stack([c + 0.012 * np.column_stack([np.cos(a), np.sin(a)]), z]))
+        leaf_dir = rng.uniform(0, math.pi)
+        for lz in (0.5 * height, 0.8 * height):  # two leaves, out to 0.2 m either side
+            t = rng.uniform(-0.2, 0.2, 400)
+            xy = c + np.outer(t, [math.cos(leaf_dir), math.sin(leaf_dir)])
+            parts.append(np.column_stack([xy + rng.normal(0, 0.005, xy.shape),
+                                          lz + 0.1 * np.abs(t) + rng.normal(0, 0.005, len(t))]))
+        stalks.append(c)
+    # a fence 1.5 m off the row: boards 3 m long, 1.2 m high, 4 cm thick
+    fx = rng.uniform(-0.2, 3.8, 6000)
+    parts.append(np.column_stack([fx, 1.5 + rng.uniform(-0.02, 0.02, 6000), rng.uniform(0, 1.2, 6000)]))
+    # a bare post 0.1 m square, 1.5 m high
+    parts.append(np.column_stack([rng.uniform(-0.05, 0.05, (800, 2)) + np.array([1.75, -1.5]),
+                                  rng.uniform(0, 1.5, 800)]))
+    g = rng.uniform([-1.5, -3.0], [5.0, 3.0], (30000, 2))
+    parts.append(np.column_stack([g, rng.normal(0, 0.005, len(g))]))
+    return np.vstack(parts), np.asarray(stalks)
+
+
+def test_leafy_crops_found_fence_and_post_not() -> None:
+    """Crops thinner than min_crown across, with leaves spreading along one side, are plants;
+    a fence (thin and long) and a post (thin every way) are not; with leaf_span 0 the crops
+    are dropped as too thin, so the test can fail."""
+    rng = np.random.default_rng(5)
+    pts, stalks = _crops_fence_post(rng)
+    pts = pts + OFFSET
+
+    def found(p: DetectParams) -> np.ndarray:
+        return detect(pts, p).instances.centers()[:, :2] - OFFSET[:2]
+
+    c = found(DetectParams(mode="stems"))
+    d = np.hypot(*(stalks[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+    assert np.all(d.min(axis=1) < 0.05)  # every crop, at its stalk
+    assert len(c) == len(stalks)  # nothing on the fence or the post
+    assert len(found(DetectParams(mode="stems", leaf_span=0.0))) < len(stalks) // 2
