@@ -59,6 +59,9 @@ class NerfModel:
         """Refresh the occupancy grid from the field (densities in the contracted shell are scaled
         by how much longer a marching step is there)."""
         space = self.render_options.space
+        if self.render_options.shell_density:  # σ is already per unit of contracted length
+            self.grid.update(lambda u: self.field.density(u)[0], generator, all_cells=all_cells, cull=cull)
+            return
         self.grid.update(lambda u: self.field.density(u)[0] * cell_scale(u, space), generator,
                          all_cells=all_cells, cull=cull)
 
@@ -102,7 +105,10 @@ class NerfModel:
         xi = to_field(x[inside], self.render_options.space)
         vals = [self.field.density(xi[i:i + chunk])[0] for i in range(0, len(xi), chunk)]
         if vals:
-            out[inside] = torch.cat(vals) / self.box.side
+            sigma = torch.cat(vals)
+            if self.render_options.shell_density and self.render_options.space == "contract":
+                sigma = sigma / cell_scale(xi, "contract")  # world density beyond the box
+            out[inside] = sigma / self.box.side
         return out.cpu().numpy()
 
     @torch.no_grad()
@@ -143,7 +149,7 @@ def model_from_checkpoint(ck: dict[str, Any], device: str | torch.device = "cpu"
     s = ck["settings"]
     opts = RenderOptions(n_steps=int(s["march_steps"]), early_stop=float(s["early_stop"]),
                          space=str(s.get("space") or "box"), far_steps=int(s.get("far_steps") or 48),
-                         far=float(s.get("far") or 32.0))
+                         far=float(s.get("far") or 32.0), shell_density=bool(s.get("shell_density", False)))
     model = NerfModel(FieldConfig.from_dict(ck["field_config"]), box, opts, int(s["grid_res"]), device)
     model.load_state_dict(ck["model"])
     return model

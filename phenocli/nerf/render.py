@@ -59,6 +59,10 @@ class RenderOptions:
     """contract: samples beyond the cube, evenly spaced in disparity."""
     far: float = 32.0
     """contract: the last of them lies this many times farther than where they start."""
+    shell_density: bool = False
+    """contract: the field's σ beyond the cube is per unit of contracted length (world density
+    σ / r², ``cell_scale``): the far shell starts transparent, so the background model shows
+    what lies at infinity instead of a haze laid over the shell."""
     distortion: bool = False
     """Compute mip-NeRF 360's distortion loss (``RenderOut.dist``; training only)."""
     march_round: int = MARCH_ROUND
@@ -147,6 +151,8 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     flat = ray * S + step
     ts, ds = t.view(-1)[flat], delta.reshape(-1)[flat]
     x = to_field(o[ray] + ts[:, None] * d[ray], opts.space)
+    if opts.shell_density and opts.space == "contract":
+        ds = ds / cell_scale(x, opts.space)  # σ δ / r²: the opacity of a step of contracted length
     n_after_grid = int(ray.numel())
     # Early termination needs the densities first. When rendering, rays are marched a few samples
     # at a time (_march): each round evaluates the density of the next samples of the rays still

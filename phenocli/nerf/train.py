@@ -123,6 +123,9 @@ class NerfSettings:
     far: float = 32.0
     """contract: the last far sample lies this many times farther than where the box ends; what
     lies beyond is the background's (a colour per direction)."""
+    shell_density: bool = False
+    """contract: σ beyond the box is per unit of contracted length (world density σ / r²), so
+    the far shell starts transparent and the background shows what lies at infinity."""
     checkpoint_every: int = 500
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
@@ -313,7 +316,7 @@ class Trainer:
         if s.dist_weight is None:
             s.dist_weight = DIST_WEIGHT if s.space == "contract" else 0.0
         opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k,
-                             space=s.space, far_steps=s.far_steps, far=s.far,
+                             space=s.space, far_steps=s.far_steps, far=s.far, shell_density=s.shell_density,
                              distortion=s.dist_weight > 0)
         torch.manual_seed(s.seed)  # the initial weights: the same seed gives the same run
         self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)

@@ -290,6 +290,40 @@ def test_contracted_rays_march_past_the_box() -> None:
     assert int(valid[1].sum()) >= 16  # a ray that misses the box still sees what lies beyond it
 
 
+class _Fog(torch.nn.Module):
+    """The same σ everywhere in the field's domain, white."""
+
+    def density(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.full((len(x),), 2.0), torch.ones(len(x), 3)
+
+    def color(self, geo: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        return geo
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.density(x)[0], torch.ones(len(x), 3)
+
+
+def test_shell_density_leaves_the_far_shell_to_the_background() -> None:
+    """With σ per unit of contracted length, a field of the same σ everywhere is as opaque
+    inside the box as before, and the far shell, tens of box sides deep, is no more opaque than
+    the box (not a wall), so what lies at infinity can be the background's; world σ out there
+    falls as 1 / r²."""
+    from phenocli.nerf.field import Background
+    from phenocli.nerf.render import RenderOptions, cell_scale, render_rays
+
+    o = torch.tensor([[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
+    with torch.no_grad():
+        world, shell = (render_rays(_Fog(), Background("black"), None, o, d,
+                                    RenderOptions(n_steps=128, space="contract", far_steps=16, early_stop=0.0,
+                                                  shell_density=sd)) for sd in (False, True))
+    depth = -torch.log1p(-shell.acc)  # optical depth: σ 2 over half a box side to the cube's face is 1
+    assert float(world.acc.min()) > 0.9999  # world σ: the shell, tens of box sides deep, is a wall
+    assert float(depth.min()) > 1.0 and float(depth.max()) < 3.0  # the whole shell: about the box's own
+    u = torch.tensor([[0.5, 0.5, 0.5], [0.5, 0.5, 0.95]])  # the centre, and r = 1 / (2 - 1.8) = 5
+    assert torch.allclose(cell_scale(u, "contract"), torch.tensor([1.0, 25.0]))
+
+
 def test_train_nerf_box_from_the_plant(tmp_path: Path) -> None:
     from phenocli.io.instances import Instance, InstanceSet, write_instances
     from phenocli.io.transforms import read_transforms, write_transforms
