@@ -39,7 +39,11 @@ def run_pheno(*args: str | Path, check: bool = False,
                 rc = main(argv)
         finally:
             os.chdir(cwd)
-            logging.getLogger("phenocli").handlers.clear()
+            # back to a library logger: no handler of the CLI's, records reach the root (caplog)
+            lib = logging.getLogger("phenocli")
+            lib.handlers.clear()
+            lib.propagate = True
+            lib.setLevel(logging.NOTSET)  # -q set ERROR: later tests' caplog would see nothing
         proc = subprocess.CompletedProcess([sys.executable, "-m", "phenocli.cli.main", *argv], rc,
                                            out.getvalue(), err.getvalue())
     if check and proc.returncode != 0:
