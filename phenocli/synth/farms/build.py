@@ -256,7 +256,8 @@ def _yard_parts(spec: FarmSpec, rng: np.random.Generator, terrain: Terrain,
             for h in (0.4, item.height - 0.1):
                 p = np.column_stack([us, np.full(len(us), cv), gf + h])
                 b.parts.append(_segments(p[:-1], p[1:], 0.05, "wood"))
-            b.feature("fence", np.array([[u_lo, cv - 0.06], [u_hi, cv - 0.06], [u_hi, cv + 0.06], [u_lo, cv + 0.06]]),
+            end = float(us[-1])  # the posts and rails stop at the last post, and so does the hazard
+            b.feature("fence", np.array([[u_lo, cv - 0.06], [end, cv - 0.06], [end, cv + 0.06], [u_lo, cv + 0.06]]),
                       True, height=item.height)
 
 
