@@ -7,7 +7,9 @@ map). Grids are indexed ``[iy, ix]``; cell ``[0, 0]`` spans x0..x0+res, y0..y0+r
 
 Optional float32 layers (written when present; files without them still read):
 ``surface``, the map-frame height (m) of the surface the wheels touch, NaN where none was
-seen; ``vegetation``, the height (m) of the ground cover above it, 0 where none.
+seen; ``vegetation``, the height (m) of the ground cover above it, 0 where none; ``rule``, which
+rule of where a robot can be made a cell an obstacle beyond its risk (``RULES``: 0 none, 1 the rim
+of an unseen void, 2 a patch too small to stand on, 3 ground narrower than a wheel track).
 """
 
 from __future__ import annotations
@@ -25,12 +27,14 @@ from phenocli.errors import InputError, SchemaError
 from phenocli.io.artefact import schema_tag
 from phenocli.io.npz import read_npz, write_npz
 
-__all__ = ["SCHEMA", "TraverseGrid", "read_grid", "write_grid"]
+__all__ = ["RULES", "SCHEMA", "TraverseGrid", "read_grid", "write_grid"]
 
 KIND, VERSION = "traverse", 1
 SCHEMA = schema_tag(KIND, VERSION)
 LAYERS = ("cost", "collision", "slope", "step")
-OPTIONAL_LAYERS = ("surface", "vegetation")
+OPTIONAL_LAYERS = ("surface", "vegetation", "rule")
+RULES = ("", "the rim of an unseen hole", "a patch too small to stand on", "ground narrower than a wheel track")
+"""What the codes of the ``rule`` layer say, for the planner's reasons."""
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -61,6 +65,8 @@ class TraverseGrid:
     """map-frame height (m) of the surface the wheels touch; NaN where none was seen"""
     vegetation: F32 | None = None
     """height (m) of the ground cover above the surface; 0 where none"""
+    rule: F32 | None = None
+    """the rule (index into ``RULES``) that made the cell an obstacle beyond its risk; 0 where none"""
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -15,7 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from phenocli.errors import InputError
-from phenocli.io.grid import TraverseGrid
+from phenocli.io.grid import RULES, TraverseGrid
 
 __all__ = ["PlanningGrid", "RobotParams"]
 
@@ -165,6 +165,8 @@ class PlanningGrid:
                 why[k] = "unobserved ground"
             elif g.collision[cy, cx] >= g.obstacle_threshold:
                 why[k] = "a collision cell"
+            elif g.rule is not None and 0 < int(g.rule[cy, cx]) < len(RULES):
+                why[k] = RULES[int(g.rule[cy, cx])]
             else:
                 slope, step = math.degrees(float(g.slope[cy, cx])), float(g.step[cy, cx])
                 why[k] = f"a cell of slope {slope:.0f}° and step {step:.2f} m"

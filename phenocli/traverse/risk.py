@@ -646,6 +646,10 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
         room = binary_opening(free | ~known, structure=np.ones((k, k), bool), border_value=1)
         narrow = free & ~room
         cost = np.where(narrow, np.maximum(cost, p.obstacle), cost)
+    rule = np.zeros(known.shape, np.float32)  # which rule made an obstacle (io.grid.RULES)
+    rule[rims] = 1
+    rule[islands & (rule == 0)] = 2
+    rule[narrow & (rule == 0)] = 3
     t4 = time.perf_counter()
     ny, nx = fr.shape
     stats.update(grid=[ny, nx], known_fraction=float(known.mean()),
@@ -662,5 +666,5 @@ def compute_traverse(xyz_map: F64, params: TraverseParams | None = None,
         bounds=(float(xyz_map[:, 0].min()), float(xyz_map[:, 1].min()),
                 float(xyz_map[:, 0].max()), float(xyz_map[:, 1].max())), n_points=len(xyz_map),
         params=asdict(p), surface=(surf.z + fr.z_ref).astype(np.float32),
-        vegetation=veg.astype(np.float32))
+        vegetation=veg.astype(np.float32), rule=rule)
     return grid, stats

@@ -412,3 +412,28 @@ def test_aisles_narrower_than_the_robot_are_named() -> None:
                                        r"\(at most 0\.4\d m, it needs 0\.80 m\)"):
         plan_route(gm, grid, None)
     assert np.allclose(aisle_widths(build_graph(*farm()[:1], clearance=0.45)), 2.2, atol=0.02)
+
+
+def test_blockers_name_the_rule_that_made_an_obstacle(tmp_path: Path) -> None:
+    """A cell that is an obstacle by a rule of where a robot can be (a hole's rim, a narrow slot)
+    and not by its slope or step is named by that rule, through the written grid."""
+    from phenocli.io.grid import RULES, read_grid
+    from phenocli.planning.occupancy import PlanningGrid, RobotParams
+
+    n = 20
+    z = np.zeros((n, n), np.float32)
+    cost = z.copy()
+    rule = z.copy()
+    cost[10, 5], rule[10, 5] = 1.5, 1  # a void's rim
+    cost[10, 15], rule[10, 15] = 1.5, 3  # a slot narrower than a wheel track
+    cost[2, 2] = 1.5  # a steep cell
+    slope = z.copy()
+    slope[2, 2] = math.radians(35)
+    g = TraverseGrid(cost=cost, collision=z.copy(), slope=slope, step=z.copy(), known=np.ones((n, n), bool),
+                     origin=(500_000.0, 4_000_000.0), resolution=0.1, params={"obstacle": 1.0}, rule=rule)
+    write_grid(tmp_path / "t.npz", g)
+    pg = PlanningGrid(read_grid(tmp_path / "t.npz"), RobotParams())
+    c = np.array([[500_000.0 + 0.55, 4_000_000.0 + 1.05], [500_000.0 + 1.55, 4_000_000.0 + 1.05],
+                  [500_000.0 + 0.25, 4_000_000.0 + 0.25]])
+    _, why = pg.blockers(c)
+    assert why == [RULES[1], RULES[3], "a cell of slope 35° and step 0.00 m"]
