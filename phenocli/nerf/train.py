@@ -119,13 +119,17 @@ class NerfSettings:
     space beyond it, contracted as in mip-NeRF 360: neighbours, posts and ground around the plant
     keep their parallax); auto: contract for photos (a learned background), box otherwise."""
     far_steps: int = 48
-    """contract: samples beyond the box per ray, evenly spaced in disparity."""
+    """contract: samples beyond the box per ray, evenly spaced in disparity. Fewer train and
+    render faster but were not kept (2 CPU-minutes, one thread; 48 / 24 / 16): the ground-plane
+    scene 22.24 / 23.00 / 23.24 dB, the infinity scene 17.11 / 16.36 / 15.47 dB."""
     far: float = 32.0
     """contract: the last far sample lies this many times farther than where the box ends; what
     lies beyond is the background's (a colour per direction)."""
     shell_density: bool = False
     """contract: σ beyond the box is per unit of contracted length (world density σ / r²), so
-    the far shell starts transparent and the background shows what lies at infinity."""
+    the far shell does not start as a wall and the background can show what lies at infinity.
+    Off: on the ground-plane scene at 2 CPU-minutes (far_steps 16) it cleared the sky's floaters
+    but left a haze and cost 82 samples a ray (217 steps): 22.65 dB against 23.24 dB."""
     checkpoint_every: int = 500
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
