@@ -31,7 +31,7 @@ from phenocli.errors import InputError
 from phenocli.io.instances import Instance, InstanceSet
 from phenocli.log import get_logger
 from phenocli.perception.bev import Grid, dominant_direction
-from phenocli.perception.ground import CSFParams, Terrain, detection_ground, to_local
+from phenocli.perception.ground import CSFParams, Terrain, detection_ground, raised_floors, to_local
 from phenocli.perception.learned.infer import LearnedParams
 
 __all__ = ["DetectParams", "Detection", "MethodResult", "Scene", "choose_mode", "detect",
@@ -72,6 +72,11 @@ class DetectParams:
     """Cell of the bird's-eye-view rasters of the stem path (m)."""
     min_height: float = 0.2
     """Points lower than this above the terrain are ground or grass (m)."""
+    raised_floor: float = 1.0
+    """Flat surfaces above the ground of at least this area (m²), a bench top or a platform,
+    are the ground of what stands on them (``ground.raised_floors``): a potted plant's
+    height is measured from its bench, the bench's legs and the platform's edges are no
+    plants; 0: off."""
     stem_band: tuple[float, float] | None = None
     """Heights above ground (m) where stems are looked for; None: found from the data."""
     stem_floor: float = 0.03
@@ -143,6 +148,8 @@ class DetectParams:
                 continue
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.raised_floor >= 0:
+            raise InputError(f"raised_floor must be >= 0, got {self.raised_floor!r}")
         if not self.leaf_span >= 0:
             raise InputError(f"leaf_span must be >= 0, got {self.leaf_span!r}")
         if not self.stem_isolation >= 0:
@@ -317,13 +324,16 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
     stats.update(g.stats)
     if g.kind != "csf":
         log.warning(g.why)
-    h = g.terrain.above(xyz)
+    terrain = g.terrain
+    if g.kind == "csf":
+        terrain = raised_floors(xyz, terrain, p.min_height, p.raised_floor, stats)
+    h = terrain.above(xyz)
     stats["vegetation_points"] = int((h > p.min_height).sum())
     inten = None if intensity is None else np.asarray(intensity, dtype=np.float64).ravel()
     if inten is not None and (len(inten) != len(xyz) or not np.isfinite(inten).all()):
         log.warning("intensity ignored: not one finite value per point")
         inten = None
-    scene = Scene(xyz, h, g.terrain, origin, g.kind, inten)
+    scene = Scene(xyz, h, terrain, origin, g.kind, inten)
     t = timed(stats, "ground (CSF + terrain)", t)
 
     mode, res = choose_mode(scene, p, stats) if p.mode == "auto" else (p.mode, None)
@@ -335,4 +345,4 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
         _warn_empty(scene, mode, stats, p)
     meta = {"origin": [float(v) for v in origin], "ground": g.kind, **res.meta}
     inst = InstanceSet(res.instances, "map", meta, detector=mode)
-    return Detection(inst, origin, g.terrain, res.grid, res.labels, stats, res.raster)
+    return Detection(inst, origin, terrain, res.grid, res.labels, stats, res.raster)

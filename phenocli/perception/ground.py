@@ -35,6 +35,7 @@ __all__ = [
     "ground_and_terrain",
     "ground_problem",
     "low_outliers",
+    "raised_floors",
     "terrain_from_ground",
     "to_local",
 ]
@@ -483,3 +484,78 @@ def detection_ground(xyz: F64, z_origin: float, params: CSFParams | None = None,
            f"(z = {z_low + z_origin:.2f} m), not from the ground: give a cloud with its ground, "
            "or a height-normalised one (z from 0)")
     return GroundResult(none, flat_terrain(xyz[:, :2], z_low, res), "lowest", why, stats)
+
+
+SHELF_TOL = 0.02
+"""Height tolerance (m) of a flat raised surface (a bench top, a platform, a table): its
+returns lie within range noise (a centimetre) of one level; foliage is never that flat
+over a cell."""
+SHELF_MIN_POINTS = 5
+SHELF_RIM_CELLS = 1
+"""A raised floor reaches this many terrain cells beyond its flat cells: its rim, whose cells
+hold its edge and the wall below it (not flat), is still the floor."""
+"""Returns a terrain cell needs in its lowest layer above the ground to count as a surface."""
+
+
+def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float,
+                  stats: dict[str, Any] | None = None) -> Terrain:
+    """The terrain raised onto flat surfaces above the ground that things stand on (bench
+    tops, platforms): the ground of a potted plant on a bench is the bench top, and the
+    platform's edge is no plant.
+
+    Per terrain cell, the lowest layer of returns more than ``min_height`` above the terrain
+    (within ``SHELF_TOL`` of the cell's lowest such return, at least ``SHELF_MIN_POINTS``);
+    cells whose layer lies within ``SHELF_TOL`` of that of at least two of their four
+    neighbours are flat, and connected flat cells covering at least ``min_area`` m² are a
+    raised floor (a crown's underside is curved, a crate too small). Its cells, closed over
+    what stands on it (pots) and grown by its rim (``SHELF_RIM_CELLS``), take the floor's
+    level; the rest of the terrain is kept.
+    ``min_area`` 0: the terrain as it is.
+    """
+    from scipy import ndimage as ndi
+
+    if min_area <= 0 or len(xyz) == 0:
+        return terrain
+    res = terrain.res
+    ny, nx = terrain.z.shape
+    h = terrain.above(xyz)
+    up = h > min_height
+    if up.sum() < SHELF_MIN_POINTS:
+        return terrain
+    ix = np.clip(((xyz[up, 0] - terrain.x0) / res).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((xyz[up, 1] - terrain.y0) / res).astype(np.int64), 0, ny - 1)
+    z = xyz[up, 2]
+    key = iy * nx + ix
+    low = np.full(ny * nx, np.inf)
+    np.minimum.at(low, key, z)
+    layer = z <= low[key] + SHELF_TOL
+    n_layer = np.bincount(key[layer], minlength=ny * nx)
+    level = np.full(ny * nx, np.nan)
+    s = np.bincount(key[layer], weights=z[layer], minlength=ny * nx)
+    ok = n_layer >= SHELF_MIN_POINTS
+    level[ok] = s[ok] / n_layer[ok]
+    lv = level.reshape(ny, nx)
+    pad = np.pad(lv, 1, constant_values=np.nan)
+    agree = np.zeros((ny, nx), dtype=np.int64)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):  # the four neighbours
+        nb = pad[dy:dy + ny, dx:dx + nx]
+        agree += (np.abs(nb - lv) < SHELF_TOL).astype(np.int64)
+    flat = np.isfinite(lv) & (agree >= 2)
+    comp, n = ndi.label(flat)
+    if n == 0:
+        return terrain
+    area = np.bincount(comp.ravel(), minlength=n + 1) * res * res
+    big = area >= min_area
+    big[0] = False
+    if not big.any():
+        return terrain
+    floor = big[comp]
+    region = ndi.binary_fill_holes(ndi.binary_closing(floor, structure=np.ones((3, 3)), iterations=2) | floor)
+    region = ndi.binary_dilation(region, structure=np.ones((3, 3)), iterations=SHELF_RIM_CELLS)
+    # each cell of the region takes the level of the nearest floor cell
+    _, (jy, jx) = ndi.distance_transform_edt(~floor, return_indices=True)
+    zz = terrain.z.copy()
+    zz[region] = lv[jy[region], jx[region]]
+    if stats is not None:
+        stats["raised_floor_m2"] = round(float(region.sum() * res * res), 2)
+    return Terrain(zz, terrain.x0, terrain.y0, res, terrain.known)

@@ -441,3 +441,44 @@ def test_bare_posts_are_not_plants() -> None:
     for p, bright in ((DetectParams(post_concentration=0.0), inten), (DetectParams(), None)):
         _, off_post = found(p, bright)
         assert (off_post < 0.1).sum() >= len(posts) // 2, off_post
+
+
+def _bench_with_pots(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """A greenhouse bench (a 3 x 1 m top 0.7 m up on four legs) with five potted plants on it,
+    on a flat floor; map points, the pots' centres and the bench top's height."""
+    top = 0.7
+    parts = [np.column_stack([rng.uniform(-1.0, 4.0, 40000), rng.uniform(-1.5, 2.5, 40000),
+                              rng.normal(0, 0.005, 40000)])]
+    t = np.column_stack([rng.uniform(0, 3, 20000), rng.uniform(0, 1, 20000)])
+    pots = np.column_stack([0.3 + 0.6 * np.arange(5), np.full(5, 0.5)])
+    t = t[np.hypot(*(t[:, None, :] - pots[None]).transpose(2, 0, 1)).min(axis=1) > 0.1]
+    parts.append(np.column_stack([t, top + rng.normal(0, 0.005, len(t))]))
+    for lx, ly in ((0.05, 0.05), (2.95, 0.05), (0.05, 0.95), (2.95, 0.95)):
+        parts.append(np.column_stack([lx + rng.uniform(-0.025, 0.025, 500),
+                                      ly + rng.uniform(-0.025, 0.025, 500), rng.uniform(0, top, 500)]))
+    for c in pots:
+        a = rng.uniform(0, 2 * np.pi, 800)
+        parts.append(np.column_stack([c + 0.1 * np.column_stack([np.cos(a), np.sin(a)]),
+                                      top + rng.uniform(0, 0.2, 800)]))
+        d = rng.normal(size=(1500, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        parts.append(np.r_[c, top + 0.45] + d * [0.22, 0.22, 0.2])
+    return np.vstack(parts), pots, top
+
+
+def test_potted_plants_stand_on_their_bench() -> None:
+    """Potted plants on a bench: the bench top is their ground (a raised floor), so each is
+    found at its pot with its ground z on the bench and the legs are no plants (UTM offset);
+    with raised_floor 0 the plants are measured from the floor."""
+    rng = np.random.default_rng(11)
+    xyz, pots, top = _bench_with_pots(rng)
+    off = np.array([500_000.0, 4_000_000.0, 50.0])
+    det = detect(xyz + off)
+    c = det.instances.centers() - off
+    assert len(c) == len(pots)
+    d = np.hypot(*(pots[:, None, :] - c[None, :, :2]).transpose(2, 0, 1))
+    assert np.all(d.min(axis=1) < 0.05)
+    assert np.all(np.abs(c[:, 2] - top) < 0.03)  # ground z on the bench top
+    assert det.stats["raised_floor_m2"] >= 2.5
+    flat = detect(xyz + off, DetectParams(raised_floor=0.0)).instances.centers() - off
+    assert len(flat) != len(pots) or np.all(np.abs(flat[:, 2] - top) > 0.3)
