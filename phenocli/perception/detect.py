@@ -86,6 +86,11 @@ class DetectParams:
     """Lowest plant kept by the stem path (m)."""
     min_crown: float = 0.2
     """Narrowest crown width of a plant (m); posts and poles are thinner."""
+    bush_neck: float = 0.7
+    """Where the stems are hidden (``stem_isolation``), two peaks of the footprint are two
+    bushes when its width between them drops under this share of the smaller one's: touching
+    bushes meet at a neck, and no stem tells them apart (where stems are seen, a crown with
+    no stem needs the deeper neck of ``stems.FOOTPRINT_SADDLE``, 0.6)."""
     leaf_span: float = 0.6
     """A plant narrower than ``min_crown`` across (a crop's stalk with a few leaves) still
     spreads at least ``min_crown`` and at most this far (m) along its longest side; a post
@@ -150,6 +155,8 @@ class DetectParams:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.raised_floor >= 0:
             raise InputError(f"raised_floor must be >= 0, got {self.raised_floor!r}")
+        if not 0 < self.bush_neck <= 1:
+            raise InputError(f"bush_neck must be in (0, 1], got {self.bush_neck!r}")
         if not self.leaf_span >= 0:
             raise InputError(f"leaf_span must be >= 0, got {self.leaf_span!r}")
         if not self.stem_isolation >= 0:

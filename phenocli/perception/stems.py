@@ -66,6 +66,9 @@ STEMS_SEEN_SHARE = 0.2
 are hidden (bushes whose foliage reaches the ground) and the candidates are columns of the
 foliage: the crowns seed the plants. Ground scans of trees, vines, pots and crops show
 over a quarter of free stems, nurseries under a tenth."""
+FOOTPRINT_SADDLE = 0.6
+"""Where stems are seen, a crown with no stem is another plant only past a neck narrower than
+this share of the smaller crown's half-width (``bev.footprint_markers``)."""
 HIDDEN_STEM_SCORE = 0.85
 """Score factor of a plant found by its crown alone (no stem seen): less certain."""
 
@@ -568,7 +571,8 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
         seen = poles.pole.copy()
         stem_pix, stems, stem_r, free = stem_pix[seen], stems[seen], stem_r[seen], free[seen]
         poles = Poles(poles.pole[seen], poles.top[seen])
-    peaks, radius = footprint_markers(occ, comp, fixed=stem_pix,
+    neck = p.bush_neck if hidden else FOOTPRINT_SADDLE
+    peaks, radius = footprint_markers(occ, comp, saddle=neck, fixed=stem_pix,
                                       min_depth_px=0.5 * p.min_crown / p.resolution)
     if len(stem_pix) and len(peaks):
         from scipy.spatial import cKDTree

@@ -51,7 +51,7 @@ def _bush_rows(yaw: float) -> tuple[np.ndarray, np.ndarray]:
             height = rng.uniform(0.7, 1.3)
             rz = 0.5 * (height - 0.03)
             c = np.array([u, v, 0.03 + rz])
-            parts.append(_ellipsoid(rng, c, (0.53 * spacing, 0.45, rz), 5000))
+            parts.append(_ellipsoid(rng, c, (0.56 * spacing, 0.45, rz), 5000))
             centres.append([u, v])
     g = rng.uniform([-2, -2], [8.5, 4.5], (40000, 2))
     parts.append(np.column_stack([g, rng.normal(0, 0.005, len(g))]))
@@ -67,16 +67,20 @@ def _bush_rows(yaw: float) -> tuple[np.ndarray, np.ndarray]:
 def test_bushes_with_hidden_stems_are_one_plant_each() -> None:
     """Bushes whose foliage reaches the ground: the stem candidates are columns of their
     foliage, so the crowns seed the plants, one per bush, at its centre (rotated rows, UTM
-    offset); without the free-stem test each bush is split into several."""
+    offset), parted at the neck where they touch; without the free-stem test each bush is
+    split into several."""
     pts, cen = _bush_rows(math.radians(33))
     det = detect(pts)
     assert det.stats["stems_hidden"]
     got = np.array([i.center[:2] for i in det.instances.instances])
     d = np.hypot(*(got[:, None, :] - cen[None, :, :]).transpose(2, 0, 1))
     assert len(got) == len(cen)
-    assert np.all(d.min(axis=0) < 0.15)  # every bush found near its centre
+    assert np.all(d.min(axis=0) < 0.1)  # every bush found near its centre
     old = detect(pts, DetectParams(stem_isolation=0.0))
     assert len(old.instances.instances) > len(cen)
+    # bushes overlapping by 12 % along the row: with the neck of seen stems (0.6) two of
+    # them are one plant
+    assert len(detect(pts, DetectParams(bush_neck=0.6)).instances.instances) < len(cen)
 
 
 def _crops_fence_post(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
