@@ -428,6 +428,8 @@ class Trainer:
         s = self.settings
         if self._probe is None or s.minutes is None:
             return False
+        if self.step < int(s.grid_warmup or 0) + 2 * int(s.grid_every or 16):
+            return False  # the grid still holds every cell: rendering now is far slower than at the end
         budget = 60.0 * s.minutes
         if self.train_seconds >= self._next_probe:
             self.eval_estimate = self.estimate_eval_seconds()

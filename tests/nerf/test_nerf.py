@@ -477,20 +477,21 @@ def test_minutes_leave_time_for_the_evaluation(sphere: Path, tmp_path: Path, mon
     from phenocli.nerf import train
 
     # plenty of allowance: the whole budget is trained, and metrics.json says what took how long
-    fast = {"steps": None, "grid_warmup": 2, "batch_rays": 256}  # past the slow all-occupied steps at once
-    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.05, **fast))
+    fast = {"steps": None, "grid_warmup": 2, "grid_every": 2, "batch_rays": 256}  # the grid culls at once
+    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.08, **fast))
     tr.run()
     m = tr.write_outputs()
-    assert not m["stopped_for_eval"] and m["train_seconds"] >= 3.0
+    assert not m["stopped_for_eval"] and m["train_seconds"] >= 4.8
     assert m["eval_seconds"] > 0 and m["eval_estimate_seconds"] > train.EVAL_FIXED_S
     assert m["run_seconds"] >= m["train_seconds"] + m["eval_seconds"]
     # no allowance and an evaluation that would take longer than the budget: training stops at
-    # the first timing, a tenth of the way in
+    # the first timing, a tenth of the way in, but not before the grid has culled (a young grid
+    # holds every cell and renders far slower than the trained one will)
     monkeypatch.setattr(train, "EVAL_ALLOWANCE_MIN", 0.0)
     monkeypatch.setattr(train, "EVAL_FIXED_S", 1000.0)
-    tr = train.Trainer(sphere, tmp_path / "b", _settings(minutes=0.05, **fast))
+    tr = train.Trainer(sphere, tmp_path / "b", _settings(minutes=0.1, **fast))
     tr.run()
-    assert tr.stopped_for_eval and tr.train_seconds < 0.5 * 3.0
+    assert tr.stopped_for_eval and tr.step >= 2 + 2 * 2 and tr.train_seconds < 0.5 * 6.0
     # without held-out views there is nothing to wait for
     tr = train.Trainer(sphere, tmp_path / "c", _settings(minutes=0.05, holdout=0, **fast))
     assert tr.estimate_eval_seconds() is None and not tr._out_of_time_for_eval()
