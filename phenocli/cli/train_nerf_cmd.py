@@ -24,7 +24,8 @@ def train_nerf_command(
                                                   "auto (ngp on CUDA, cpu otherwise; the default).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Training steps (default: the preset's).")] = None,
     minutes: Annotated[Optional[float], typer.Option(help="Training time limit; with --steps, whichever "
-                                                     "comes first.")] = None,
+                                                     "comes first. With held-out views the run, their "
+                                                     "evaluation included, ends within one more minute.")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu, cuda, cuda:N or auto (the default).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads (default 0: the cores this "
                                              "process may run on).")] = None,
