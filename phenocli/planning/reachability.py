@@ -64,6 +64,25 @@ def _narrowest(pg: PlanningGrid, fg: FeasibleGraph, gm: GraphMap, k: int) -> F64
     return pts[int(np.argmin(pg.distance(pts)))]
 
 
+def _cut_off(pg: PlanningGrid, fg: FeasibleGraph, path: list[int], nodes: list[int]) -> dict[int, bool]:
+    """For each node, whether it stands in a connected part of the robot's free space other than
+    the one the route starts in (no route exists at all, whatever the graph)."""
+    from scipy.ndimage import label
+
+    out = dict.fromkeys(nodes, False)
+    if not path or not nodes:
+        return out
+    parts, _ = label(pg.free)
+    pts = np.vstack([fg.xy[path[0]][None], fg.xy[nodes]])
+    ins = pg.inside(pts)
+    iy, ix = pg.cell(pts[ins])
+    comp = np.zeros(len(pts), np.int64)
+    comp[ins] = parts[iy, ix]
+    if comp[0] == 0:
+        return out
+    return {k: bool(c > 0 and c != comp[0]) for k, c in zip(nodes, comp[1:], strict=True)}
+
+
 def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int], path: list[int],
             dead_end: npt.NDArray[np.bool_] | None = None) -> dict[int, list[Unreachable]]:
     """For each skipped target, its corners that the global path ``path`` (node indices) misses;
@@ -83,6 +102,7 @@ def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int
     probe.update({k: _narrowest(pg, fg, gm, k) for k in missing if fg.feasible_node[k]})
     where, cause = pg.blockers(np.array([probe[k] for k in missing]))
     need = pg.robot.radius
+    cut_off = _cut_off(pg, fg, path, missing)
     for k, w, c in zip(missing, where, cause, strict=True):
         key = fg.corner_key[k]
         assert key is not None
@@ -97,6 +117,9 @@ def explain(gm: GraphMap, fg: FeasibleGraph, pg: PlanningGrid, skipped: list[int
         elif dead_end is not None and k < len(dead_end) and dead_end[k]:
             reason = (f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) lies in a dead end (the route could not "
                       f"drive on from it): {c}{there}")
+        elif cut_off[k]:
+            reason = (f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) lies on drivable ground that no drivable "
+                      f"path joins to the start's (the nearest obstacle: {c}{there})")
         else:
             reason = f"corner {name} ({xy[0]:.2f}, {xy[1]:.2f}) has no drivable connection: {c}{there}"
         out[key[0]].append(Unreachable(key[0], name, xy, at, c, reason))

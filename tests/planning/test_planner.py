@@ -399,6 +399,8 @@ def test_start_is_in_the_part_of_the_farm_that_holds_most_targets() -> None:
     assert set(r.skipped) == {0, 1, 2, 3, 4}
     assert r.stats["covered"] == r.stats["fully_covered_by_trajectory"] == 10
     assert not r.global_path[0].startswith("row0.")
+    # the reason says the part is cut off, not only what its corners' connections touch
+    assert all("no drivable path joins to the start's" in r.skipped[t] for t in range(5)), r.skipped
 
 
 def test_aisles_narrower_than_the_robot_are_named() -> None:
