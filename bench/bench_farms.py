@@ -22,6 +22,7 @@ stages that need its output are skipped. Pass marks:
   an aisle, clearance kept (the share of all targets covered is reported beside it); scored
   only on farms whose aisles leave room for the robot (row spacing less the crowns' width
   across, 90th percentile, at least the robot's width plus its margins), the rest are "n/a".
+  ``plan_pass_all_targets`` is the stricter rate: every detected target covered, none skipped.
 
 With ``--methods`` (default ``classical,learned,fused``) the map is also detected by each other
 method of ``pheno detect --method`` and all are scored by one ``pheno eval detect`` on the same
@@ -252,6 +253,10 @@ def pass_rates(rows: list[dict[str, Any]]) -> dict[str, Any]:
                       and view in ("all", r["view"])]
             name = f"{key}_pass" + ("" if view == "all" else f"_{view}")
             out[name] = _rate(scored)
+    # stricter: every detected target covered, none skipped as unreachable
+    strict = [bool(r["plan"]["pass"]) and r["plan"].get("coverage") == 1.0 for r in rows
+              if r.get("plan", {}).get("pass") is not None]
+    out["plan_pass_all_targets"] = _rate(strict)
     for mt in _methods(rows) + (["classical"] if _methods(rows) else []):
         for view in ("all", "ground", "airborne"):
             scored = [r["detect_by_method"][mt]["pass"] for r in rows if mt in r.get("detect_by_method", {})
