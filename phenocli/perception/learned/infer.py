@@ -63,8 +63,11 @@ class LearnedParams:
     """cpu, cuda, cuda:N or auto."""
     threads: int = 1
     """CPU threads for torch (the machine is shared; 0: torch's default)."""
-    confirm_score: float = 0.1
-    """fused: a classical plant that the network gives at least this score is kept."""
+    confirm_score: float = 0.3
+    """fused: a classical plant that the network gives at least this score is kept (just under the
+    network's own peak threshold: it nearly saw a plant there). 0.1 kept crates, boulders and posts
+    that the stem path took for plants: farm matrix ground farms passing 6 -> 9 of 20, and 2 -> 3 of
+    9 on other unseen farms (bench_learned's seeds 9001-9009), mean precision 0.75 -> 0.79."""
     alone_score: float = 0.6
     """fused: a learned plant no classical stem confirms is kept from this score up."""
     fuse_radius: float = 0.5

@@ -291,14 +291,15 @@ def test_fused_each_confirms_the_other() -> None:
     origin = np.array([500000.0, 4000000.0, 10.0])
     grid = Grid(0.0, 0.0, 0.1, 100, 100)
     out = np.zeros((10, 100, 100), np.float32)
-    out[0, 80, 80] = 0.2  # the network saw something at (8.05, 8.05), under its threshold
+    out[0, 80, 80] = 0.32  # the network nearly saw a plant at (8.05, 8.05), just under its threshold
+    out[0, 80, 55] = 0.2  # and hardly anything at (5.55, 8.05): a crate the stem path took for a plant
     box = (0.8, 0.8, 1.0)
 
     def at(x: float, y: float, score: float = 1.0) -> Instance:
         return Instance(0, (x + origin[0], y + origin[1], origin[2]), box, 0.0, 1.0, score)
 
     learned = InstanceSet([at(2.0, 2.0, 0.9), at(5.0, 5.0, 0.4), at(7.0, 2.0, 0.8)], "map", detector="learned")
-    classical = InstanceSet([at(2.06, 1.97), at(8.05, 8.05), at(2.0, 8.0)], "map", detector="stems")
+    classical = InstanceSet([at(2.06, 1.97), at(8.05, 8.05), at(2.0, 8.0), at(5.55, 8.05)], "map", detector="stems")
     le = LearnedDetection(learned, origin, grid, out, None, {})
     f = fuse(le, classical, LearnedParams())
     got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
