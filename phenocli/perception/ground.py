@@ -491,10 +491,10 @@ SHELF_TOL = 0.02
 returns lie within range noise (a centimetre) of one level; foliage is never that flat
 over a cell."""
 SHELF_MIN_POINTS = 5
+"""Returns a terrain cell needs in its lowest layer above the ground to count as a surface."""
 SHELF_RIM_CELLS = 1
 """A raised floor reaches this many terrain cells beyond its flat cells: its rim, whose cells
 hold its edge and the wall below it (not flat), is still the floor."""
-"""Returns a terrain cell needs in its lowest layer above the ground to count as a surface."""
 
 
 def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float,
