@@ -75,6 +75,11 @@ class LearnedParams:
     box's smaller side (m per m), at most ``max_fuse_distance``."""
     max_fuse_distance: float = 1.0
     """fused: the farthest a confirming stem may be from the learned centre (m)."""
+    min_agreement: float = 0.5
+    """fused: where the network confirms fewer than this share of the classical plants (a learned
+    centre on them or a heatmap of ``confirm_score`` under them), it does not know this kind of map
+    (tall trees seen from above: it finds none) and the classical plants are kept as they are,
+    with a warning. 0: always fuse."""
 
     def __post_init__(self) -> None:
         if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1 or not 0 < self.alone_score <= 1:
@@ -83,6 +88,8 @@ class LearnedParams:
             raise InputError(f"tile must be at least 16 cells, got {self.tile}")
         if self.suppress_share < 0:
             raise InputError(f"suppress_share must be >= 0, got {self.suppress_share}")
+        if not 0 <= self.min_agreement <= 1:
+            raise InputError(f"min_agreement must be in [0, 1], got {self.min_agreement}")
         if self.threads < 0 or not self.fuse_radius > 0 or not self.max_fuse_distance > 0:
             raise InputError("threads must be >= 0, fuse_radius and max_fuse_distance positive")
 
@@ -253,6 +260,10 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
     return LearnedDetection(InstanceSet(inst, "map", meta, detector="learned"), origin, grid, out, g.terrain, stats)
 
 
+FUSE_MIN_PLANTS = 5
+"""The agreement test of ``fuse`` needs this many classical plants to say anything."""
+
+
 def _same_as_kept(c: Instance, kept: list[Instance], share: float) -> bool:
     """A left-over classical plant nearer a kept plant than ``share`` of the larger of their
     smaller box sides is a piece of that plant (a bush split into several 'stems'), not another."""
@@ -304,6 +315,14 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
         from scipy import ndimage as ndi
 
         local = ndi.maximum_filter(learned.output[0], size=3)[iy, ix]
+        seen_rest = int(np.sum(inside & (local >= p.confirm_score)))
+        if len(ci) >= FUSE_MIN_PLANTS and (len(used_c) + seen_rest) / len(ci) < p.min_agreement:
+            share = (len(used_c) + seen_rest) / len(ci)
+            log.warning(f"fused: the network confirms {100 * share:.0f} % of the {len(ci)} classical plants "
+                        f"(under min_agreement {p.min_agreement:g}): it does not know this kind of map, so the "
+                        "classical plants are kept as they are")
+            return InstanceSet(list(ci), "map", {**classical.meta, "fused": "classical kept",
+                                                 "network_agreement": round(share, 3)}, detector="fused")
         for j, sc, ok in zip(rest, local, inside, strict=True):
             if ok and sc >= p.confirm_score and not _same_as_kept(ci[j], out, p.suppress_share):
                 c = ci[j]

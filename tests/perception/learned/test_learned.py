@@ -307,6 +307,24 @@ def test_fused_each_confirms_the_other() -> None:
     assert f.detector == "fused"
 
 
+def test_fused_keeps_classical_where_the_network_does_not_know_the_map() -> None:
+    """Tall trees seen from above: the network finds none and its heatmap is flat, so fusing would
+    drop every classical tree; under min_agreement the classical plants are kept as they are."""
+    from phenocli.perception.learned.infer import LearnedDetection, fuse
+
+    origin = np.array([500000.0, 4000000.0, 10.0])
+    grid = Grid(0.0, 0.0, 0.1, 100, 100)
+    out = np.zeros((10, 100, 100), np.float32)
+    out[0, 20, 20] = 0.9  # one of the eight it does see
+    trees = [Instance(k, (2.0 + k + origin[0], 2.0 + origin[1], origin[2]), (0.8, 0.8, 9.0), 0.0, 9.0, 1.0)
+             for k in range(8)]
+    classical = InstanceSet(trees, "map", detector="canopy")
+    le = LearnedDetection(InstanceSet([], "map", detector="learned"), origin, grid, out, None, {})
+    f = fuse(le, classical, LearnedParams())
+    assert len(f.instances) == 8 and f.meta["fused"] == "classical kept" and f.meta["network_agreement"] == 0.125
+    assert len(fuse(le, classical, LearnedParams(min_agreement=0.0)).instances) == 1  # always fuse: only the one
+
+
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
 def test_fine_tune_command_records_its_labels(tmp_path: Path) -> None:
     m = tmp_path / "map.ply"
