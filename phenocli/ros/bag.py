@@ -82,10 +82,11 @@ def mcap_whole_records_end(path: Path) -> int | None:
     return pos
 
 
-def recover_mcap(path: Path, folder: Path) -> Path:
+def recover_mcap(path: Path, folder: Path, end: int | None = None) -> Path:
     """A copy of a cut-short mcap file, its whole records then a data end and a footer without
-    summary, which rosbags reads by scanning. Returns the copy's path."""
-    end = mcap_whole_records_end(path)
+    summary, which rosbags reads by scanning. Returns the copy's path. ``end``: where its whole
+    records end, when already scanned (``mcap_whole_records_end``)."""
+    end = mcap_whole_records_end(path) if end is None else end
     if end is None or end <= 8:
         raise InputError("the mcap file holds no whole record to recover", path)
     out = folder / path.name
@@ -111,29 +112,26 @@ def _cut_short_paths(p: Path, stack: contextlib.ExitStack) -> tuple[list[Path], 
     """Paths to read a cut-short recording from, and what was wrong, or None when ``p`` is not one.
 
     A ROS2 folder without ``metadata.yaml`` is read from its storage files, an mcap file (alone or
-    in a folder) without its footer from a recovered copy."""
-    files = [p] if p.is_file() and p.suffix == ".mcap" else (
-        _recording_files(p) if p.is_dir() and not (p / "metadata.yaml").exists() else [])
-    if p.is_dir() and (p / "metadata.yaml").exists():
-        cut = [f for f in _recording_files(p) if f.suffix == ".mcap" and mcap_whole_records_end(f)]
-        if not cut:
-            return None
-        files, why = _recording_files(p), "its mcap file has no footer"
-    elif p.is_dir():
-        if not files:
-            return None
-        why = "it has no metadata.yaml"
+    in a folder) without its footer from a recovered copy. Each mcap file is scanned once."""
+    if p.is_dir():
+        files, closed = _recording_files(p), (p / "metadata.yaml").exists()
+    elif p.is_file() and p.suffix == ".mcap":
+        files, closed = [p], True  # a bare storage file: only a missing footer makes it cut short
     else:
-        if not files or mcap_whole_records_end(p) is None:
-            return None
-        why = "the mcap file has no footer"
+        return None
+    ends = {f: mcap_whole_records_end(f) for f in files if f.suffix == ".mcap"}
+    if not files or (closed and all(e is None for e in ends.values())):
+        return None
+    why = ("it has no metadata.yaml" if not closed
+           else "its mcap file has no footer" if p.is_dir() else "the mcap file has no footer")
     tmp: Path | None = None
     out: list[Path] = []
     for f in files:
-        if f.suffix == ".mcap" and mcap_whole_records_end(f) is not None:
+        end = ends.get(f)
+        if end is not None:
             if tmp is None:
                 tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="phenocli-recover-")))
-            out.append(recover_mcap(f, tmp))
+            out.append(recover_mcap(f, tmp, end))
         else:
             out.append(f)
     return out, why
