@@ -192,6 +192,10 @@ class Visibility(NamedTuple):
     with_stem: int
     share: float
     stats: dict[str, Any]
+    top_xy: F64 = np.zeros((0, 2))
+    """(k, 2) the tested tops (local frame), for ``tops_with_stems``."""
+    reach: F64 = np.zeros(0)
+    """(k,) how near a trunk or stem must stand to each top (m)."""
 
 
 def point_density(xy: F64) -> float:
@@ -500,10 +504,10 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     if k == 0:
         return Visibility(0, 0, 0.0, stats)
     top_xy = chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1])
+    reach = np.maximum(TRUNK_REACH, 0.25 * tops.window)
     hi = np.maximum(TRUNK_SHARE * tops.height, TRUNK_LOW + 2 * TRUNK_SLICE_MIN)
     step = np.maximum((hi - TRUNK_LOW) / TRUNK_SLICES, TRUNK_SLICE_MIN)
     n_sl = np.ceil((hi - TRUNK_LOW) / step - 1e-9).astype(np.int64)
-    reach = np.maximum(TRUNK_REACH, 0.25 * tops.window)
     band = np.flatnonzero((h >= TRUNK_LOW) & (h < hi.max()))
     d, j = cKDTree(top_xy).query(xy[band], distance_upper_bound=float(reach.max()))
     ok = np.isfinite(d)
@@ -522,17 +526,16 @@ def stem_visibility(scene: Scene, p: DetectParams) -> Visibility:
     share = float(seen.mean())
     stats["trunk_columns"] = int(trunk.sum())
     stats["stem_share"] = round(share, 3)
-    return Visibility(k, int(seen.sum()), share, stats)
+    return Visibility(k, int(seen.sum()), share, stats, top_xy, reach)
 
 
-def tops_with_stems(scene: Scene, p: DetectParams, stems: F64 | None) -> float:
-    """Share of the canopy's tree tops with one of (k, 2) stems (local frame) within reach."""
+def tops_with_stems(vis: Visibility, stems: F64 | None) -> float:
+    """Share of ``stem_visibility``'s tree tops with one of (k, 2) stems (local frame) within reach."""
     from scipy.spatial import cKDTree
 
-    chm, tops, _ = test_tops(scene, p)
-    if len(tops.height) == 0:
+    if len(vis.top_xy) == 0:
         return 1.0
     if stems is None or len(stems) == 0:
         return 0.0
-    d, _ = cKDTree(stems).query(chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1]))
-    return float(np.mean(d <= np.maximum(TRUNK_REACH, 0.25 * tops.window)))
+    d, _ = cKDTree(stems).query(vis.top_xy)
+    return float(np.mean(d <= vis.reach))

@@ -273,7 +273,7 @@ def choose_mode(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> tuple[L
         log.info(f"mode auto: {why}")
         return "canopy", None
     res = detect_stems(scene, p, stats)
-    placed = tops_with_stems(scene, p, res.stems)
+    placed = tops_with_stems(vis, res.stems)
     stats["auto"]["stem_path_share"] = round(placed, 3)
     mode: Literal["stems", "canopy"] = "stems" if placed >= p.stem_visibility else "canopy"
     why = (f"{seen}, and the stem path placed a stem under {100 * placed:.0f} % of them: {mode}")
