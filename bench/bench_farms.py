@@ -20,8 +20,10 @@ stages that need its output are skipped. Pass marks:
   median slope error <= 2°;
 - plan: every target that the planner did not skip as unreachable is covered, no turn-round in
   an aisle, clearance kept (the share of all targets covered is reported beside it); scored
-  only on farms whose aisles leave room for the robot (row spacing less the crowns' width
-  across, 90th percentile, at least the robot's width plus its margins), the rest are "n/a".
+  only on farms whose every aisle leaves room for the robot by the truth (``_aisle_room``: the
+  narrowest gap between two facing crowns of neighbouring rows at least the robot's width plus
+  its margins plus a traverse cell on each side, since a crown's edge marks its whole cell), the
+  rest are "n/a".
   ``plan_pass_all_targets`` is the stricter rate: every detected target covered, none skipped.
 
 With ``--methods`` (default ``classical,learned,fused``) the map is also detected by each other
@@ -40,7 +42,9 @@ aisles) and skip (targets skipped as unreachable) of ``plan --all``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -55,6 +59,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from phenocli.synth.variety import FARM_KINDS, draw_farm, farm_record  # noqa: E402
+from phenocli.traverse.risk import TraverseParams  # noqa: E402
 
 QUICK_SEEDS = (31, 152, 26)
 """An orchard with a platform, terrace and boulders (ground, UTM), a curved vineyard, an airborne orchard."""
@@ -93,12 +98,33 @@ def _pheno(args: list[str], log: Path) -> tuple[int, float, str]:
     return rc, dt, last
 
 
-def _aisle_room(truth_json: Path, robot_width: float, margin: float) -> tuple[float, bool]:
+def _aisle_room(truth_json: Path, robot_width: float, margin: float,
+                cell: float = TraverseParams.resolution) -> tuple[float, bool]:
+    """The narrowest aisle of the farm by its truth (m) and whether the robot fits through every
+    aisle: per pair of neighbouring rows, the least gap across the rows between two crowns that
+    face each other (their boxes overlap along the row), less nothing; roomy when that is at
+    least the robot's width, its margins and one traverse cell on each side (a crown's edge marks
+    its whole cell as collision). The outer sides of the first and last rows are open."""
     d = json.loads(truth_json.read_text())
-    rs = float(d["farm"]["layout"]["row_spacing"])
-    across = [float(p["size"][1]) for p in d["plants"]]
-    free = rs - (float(np.percentile(across, 90)) if across else 0.0)
-    return round(free, 3), free >= robot_width + 2 * margin
+    th = float(d["row_yaw"])
+    along, across = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+    rows: dict[int, list[dict[str, Any]]] = {}
+    for pl in d["plants"]:
+        rows.setdefault(int(pl["row"]), []).append(pl)
+    keys = sorted(rows)
+    gaps = []
+    for a, b in itertools.pairwise(keys):
+        ca = np.array([q["center"][:2] for q in rows[a]])
+        cb = np.array([q["center"][:2] for q in rows[b]])
+        sa = np.array([q["size"][:2] for q in rows[a]])
+        sb = np.array([q["size"][:2] for q in rows[b]])
+        dd = cb[None] - ca[:, None]
+        face = np.abs(dd @ along) < 0.5 * (sa[:, None, 0] + sb[None, :, 0])
+        gap = np.abs(dd @ across) - 0.5 * (sa[:, None, 1] + sb[None, :, 1])
+        if face.any():
+            gaps.append(float(gap[face].min()))
+    free = min(gaps) if gaps else math.inf
+    return round(free, 3), free >= robot_width + 2 * margin + 2 * cell
 
 
 def _training_farms(model: str = "default") -> set[tuple[int, str]]:
