@@ -68,6 +68,13 @@ class LearnedParams:
     network's own peak threshold: it nearly saw a plant there). 0.1 kept crates, boulders and posts
     that the stem path took for plants: farm matrix ground farms passing 6 -> 9 of 20, and 2 -> 3 of
     9 on other unseen farms (bench_learned's seeds 9001-9009), mean precision 0.75 -> 0.79."""
+    confirm_score_crown: float = 0.2
+    """fused: the same for a classical plant found by its crown alone (no stem seen: a bush whose
+    foliage hides its stem, a tree seen from above). What the stem path mistakes for plants (crates,
+    boulders, posts, bench legs, platform edges) are columns, found as stems; a crown-seeded plant
+    is already a blob of foliage, so less of the network's word is needed. On the farm matrix's
+    ground farms, classical plants at a heat of 0.2-0.3 that no learned centre confirms: 18 true
+    and 0 false found by the crown, 26 true and 11 false found by a stem."""
     alone_score: float = 0.6
     """fused: a learned plant no classical stem confirms is kept from this score up."""
     fuse_radius: float = 0.5
@@ -84,6 +91,8 @@ class LearnedParams:
     def __post_init__(self) -> None:
         if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1 or not 0 < self.alone_score <= 1:
             raise InputError("score_threshold must be in (0, 1), confirm_score in [0, 1), alone_score in (0, 1]")
+        if not 0 <= self.confirm_score_crown < 1:
+            raise InputError(f"confirm_score_crown must be in [0, 1), got {self.confirm_score_crown}")
         if self.tile < 16:
             raise InputError(f"tile must be at least 16 cells, got {self.tile}")
         if self.suppress_share < 0:
@@ -282,7 +291,8 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
     ``fuse_radius`` times its box's smaller side (one stem per plant, the pairs of least total
     distance); a learned plant no stem confirms stays when its score reaches ``alone_score``;
     a classical plant left over stays where the heatmap under it reaches ``confirm_score``
-    (the network saw a plant there, under its threshold) unless it lies within a kept plant
+    (``confirm_score_crown`` for one found by its crown alone: the network saw a plant there,
+    under its threshold) unless it lies within a kept plant
     (``suppress_share``, as between two peaks: a piece of that plant).
     """
     from phenocli.evaluation.detect import match
@@ -324,7 +334,8 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
             return InstanceSet(list(ci), "map", {**classical.meta, "fused": "classical kept",
                                                  "network_agreement": round(share, 3)}, detector="fused")
         for j, sc, ok in zip(rest, local, inside, strict=True):
-            if ok and sc >= p.confirm_score and not _same_as_kept(ci[j], out, p.suppress_share):
+            need = p.confirm_score if ci[j].extra.get("stem_visible", True) else p.confirm_score_crown
+            if ok and sc >= need and not _same_as_kept(ci[j], out, p.suppress_share):
                 c = ci[j]
                 out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, round(float(sc), 4),
                                     {"confirmed": True}))

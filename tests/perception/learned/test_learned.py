@@ -307,6 +307,32 @@ def test_fused_each_confirms_the_other() -> None:
     assert f.detector == "fused"
 
 
+def test_fused_needs_less_of_the_network_for_a_plant_found_by_its_crown() -> None:
+    """At the same weak heat (0.25), a classical plant found by a stem (a column: could be a crate's
+    edge or a post) is dropped, one found by its crown alone (a bush hiding its stem) is kept."""
+    from phenocli.perception.learned.infer import LearnedDetection, fuse
+
+    origin = np.array([500000.0, 4000000.0, 10.0])
+    grid = Grid(0.0, 0.0, 0.1, 100, 100)
+    out = np.zeros((10, 100, 100), np.float32)
+    out[0, 80, 20] = out[0, 80, 60] = 0.25
+    out[0, 20, 20] = 0.9
+
+    def at(x: float, y: float, stem: bool) -> Instance:
+        return Instance(0, (x + origin[0], y + origin[1], origin[2]), (0.8, 0.8, 1.0), 0.0, 1.0, 1.0,
+                        {"stem_visible": stem})
+
+    learned = InstanceSet([Instance(0, (2.05 + origin[0], 2.05 + origin[1], origin[2]), (0.8, 0.8, 1.0), 0.0, 1.0,
+                                    0.9)], "map", detector="learned")
+    classical = InstanceSet([at(2.05, 2.05, True), at(2.05, 8.05, True), at(6.05, 8.05, False)], "map",
+                            detector="stems")
+    le = LearnedDetection(learned, origin, grid, out, None, {})
+    f = fuse(le, classical, LearnedParams())
+    got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
+    assert got == [(2.05, 2.05), (6.05, 8.05)]
+    assert len(fuse(le, classical, LearnedParams(confirm_score_crown=0.3)).instances) == 1
+
+
 def test_fused_keeps_classical_where_the_network_does_not_know_the_map() -> None:
     """Tall trees seen from above: the network finds none and its heatmap is flat, so fusing would
     drop every classical tree; under min_agreement the classical plants are kept as they are."""
