@@ -1,0 +1,122 @@
+"""Crown traits of a plant mesh (phenocli.meshing.traits) on synthetic plants whose crown is known:
+an ellipsoid crown on a stem, with what a NeRF's mesh also holds around a plant (a ground slab wider
+than the crown, a neighbour's leaf beside it)."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+import trimesh
+
+from phenocli.meshing.traits import plant_traits, robust_widths
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+CROWN = (0.30, 0.25, 0.20)  # the crown's semi-axes (m): 0.6 x 0.5 m wide
+CROWN_Z = 0.8
+OFFSET = np.array([500000.0, 4000000.0, 120.0])  # UTM-sized map coordinates
+
+
+def _crown() -> trimesh.Trimesh:
+    m = trimesh.creation.icosphere(subdivisions=4)
+    m.apply_scale(CROWN)
+    m.apply_translation([0.0, 0.0, CROWN_Z])
+    return m
+
+
+def _stem() -> trimesh.Trimesh:
+    s = trimesh.creation.cylinder(radius=0.015, height=0.66, sections=12)
+    s.apply_translation([0.0, 0.0, 0.33])
+    return s
+
+
+def _slab() -> trimesh.Trimesh:
+    """The ground and the haze on it that a mesh keeps: 1.4 m wide, 8 cm thick."""
+    b = trimesh.creation.box(extents=[1.4, 1.4, 0.08])
+    b.apply_translation([0.1, -0.05, 0.04])
+    return b
+
+
+def _leaf() -> trimesh.Trimesh:
+    """A neighbour's leaf, 14 x 7 cm, 15 cm out from the crown's edge at the crown's height."""
+    b = trimesh.creation.box(extents=[0.14, 0.07, 0.004])
+    b.apply_translation([CROWN[0] + 0.15 + 0.07, 0.05, CROWN_Z])
+    return b
+
+
+def _mesh(*parts: trimesh.Trimesh, yaw_deg: float = 0.0, offset: F64 | None = None) -> tuple[F64, I64]:
+    m = trimesh.util.concatenate(list(parts))
+    m.apply_transform(trimesh.transformations.rotation_matrix(np.radians(yaw_deg), [0, 0, 1]))
+    v = np.asarray(m.vertices, np.float64) + (np.zeros(3) if offset is None else offset)
+    return v, np.asarray(m.faces, np.int64)
+
+
+def _feret(xy: F64) -> float:
+    """The largest extent of every vertex: what crown_diameter_m measured before."""
+    from scipy.spatial import ConvexHull
+
+    h = xy[ConvexHull(xy).vertices]
+    return float(np.linalg.norm(h[:, None] - h[None], axis=2).max())
+
+
+def test_the_crown_is_measured_not_the_ground_or_a_neighbour() -> None:
+    v, f = _mesh(_crown(), _stem(), _slab(), _leaf())
+    assert _feret(v[:, :2]) > 1.5 * 2 * CROWN[0]  # the whole mesh is far wider than the crown
+    t = plant_traits(v, f, ground_z=0.0)
+    assert t["crown_diameter_m"] == pytest.approx(2 * CROWN[0], rel=0.03)
+    assert t["crown_diameter_perpendicular_m"] == pytest.approx(2 * CROWN[1], rel=0.03)
+    assert t["crown_area_m2"] == pytest.approx(np.pi * CROWN[0] * CROWN[1], rel=0.03)
+    # the crown's base lies between the stem's top half and the crown's lowest point
+    assert 0.4 < t["crown_base_height_m"] < CROWN_Z - CROWN[2] + 0.05
+    assert t["height_m"] == pytest.approx(CROWN_Z + CROWN[2], abs=1e-6)
+    # the crown alone, as a truth mesh would be, gives the same crown
+    alone = plant_traits(*_mesh(_crown(), _stem()), ground_z=0.0)
+    for k in ("crown_diameter_m", "crown_diameter_perpendicular_m", "crown_area_m2"):
+        assert t[k] == pytest.approx(alone[k], rel=0.01), k
+
+
+def test_the_traits_hold_in_map_coordinates() -> None:
+    """Rotated and at UTM-sized coordinates: the same traits."""
+    base = plant_traits(*_mesh(_crown(), _stem(), _slab(), _leaf()), ground_z=0.0)
+    t = plant_traits(*_mesh(_crown(), _stem(), _slab(), _leaf(), yaw_deg=37.0, offset=OFFSET),
+                     ground_z=float(OFFSET[2]))
+    for k in ("crown_diameter_m", "crown_diameter_perpendicular_m", "crown_area_m2", "height_m"):
+        assert t[k] == pytest.approx(base[k], rel=0.01), k
+    assert t["crown_base_height_m"] == pytest.approx(base["crown_base_height_m"], abs=0.03)
+
+
+def test_a_crown_down_to_the_ground_is_kept_whole() -> None:
+    """A bush without a stem: no crown base above the ground; the ground's own surface is left out."""
+    bush = trimesh.creation.icosphere(subdivisions=4)
+    bush.apply_scale([0.4, 0.35, 0.3])
+    bush.apply_translation([0.0, 0.0, 0.28])
+    ground = trimesh.creation.box(extents=[2.0, 2.0, 0.02])
+    ground.apply_translation([0.0, 0.0, -0.01])
+    t = plant_traits(*_mesh(bush, ground), ground_z=0.0)
+    assert t["crown_base_height_m"] < 0.1
+    assert t["crown_diameter_m"] == pytest.approx(0.8, rel=0.03)
+    assert t["crown_diameter_perpendicular_m"] == pytest.approx(0.7, rel=0.03)
+
+
+def test_a_crown_in_two_large_pieces_keeps_both() -> None:
+    """A crown the mesh broke in two (each half a large share): both halves are the crown."""
+    a, b = _crown(), _crown()
+    a.apply_translation([-0.4, 0.0, 0.0])
+    b.apply_translation([0.4, 0.0, 0.0])
+    t = plant_traits(*_mesh(a, b, _stem()), ground_z=0.0)
+    assert t["crown_diameter_m"] == pytest.approx(0.8 + 2 * CROWN[0], rel=0.03)
+
+
+def test_robust_widths_leave_out_the_tails() -> None:
+    """On a disc's points the spread is the diameter less the quantile's share; q = 0 is the
+    extent, whatever the direction of the disc's long axis."""
+    rng = np.random.default_rng(0)
+    r, th = np.sqrt(rng.uniform(size=20000)), rng.uniform(0, 2 * np.pi, 20000)
+    yaw = np.radians(23.0)
+    xy = np.stack([2.0 * r * np.cos(th), r * np.sin(th)], 1) @ np.array([[np.cos(yaw), np.sin(yaw)],
+                                                                        [-np.sin(yaw), np.cos(yaw)]])
+    d0, p0 = robust_widths(xy, 0.0)
+    assert d0 == pytest.approx(4.0, rel=0.005) and p0 == pytest.approx(2.0, rel=0.01)
+    d, p = robust_widths(np.vstack([xy, [[30.0, 0.0]]]))  # one far stray point does not count
+    assert 0.9 * 4.0 < d < 4.0 and 0.9 * 2.0 < p < 2.0
