@@ -31,7 +31,7 @@ from phenocli.errors import InputError
 from phenocli.io.instances import Instance, InstanceSet
 from phenocli.log import get_logger
 from phenocli.perception.bev import Grid, dominant_direction
-from phenocli.perception.ground import CSFParams, Terrain, detection_ground, raised_floors, to_local
+from phenocli.perception.ground import CSFParams, GroundResult, Terrain, detection_ground, raised_floors, to_local
 from phenocli.perception.learned.infer import LearnedParams
 
 __all__ = ["DetectParams", "Detection", "MethodResult", "Scene", "choose_mode", "detect",
@@ -308,11 +308,14 @@ def _warn_empty(scene: Scene, mode: str, stats: dict[str, Any], p: DetectParams)
                 f"above {p.min_height:g} m; {ground}; mode {mode}. Try: " + "; ".join(tries))
 
 
-def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.ArrayLike | None = None) -> Detection:
+def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.ArrayLike | None = None,
+           ground: GroundResult | None = None) -> Detection:
     """Detect plants in a map.
 
     xyz_map : (n, 3) float64, map frame (metres, z up); intensity : (n,) or None (the learned
-    detector's intensity raster)
+    detector's intensity raster); ground: ``detection_ground`` of this map in its local frame
+    (``to_local``) with ``params``' CSF settings and terrain resolution, when the caller has it
+    already (``--method fused``: the learned path needs the same ground)
     """
     from phenocli.perception.canopy import detect_canopy
     from phenocli.perception.stems import detect_stems
@@ -327,7 +330,7 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
     xyz, origin = to_local(xyz_map)
     t = timed(stats, "origin", t)
 
-    g = detection_ground(xyz, float(origin[2]), p.csf, p.terrain_resolution)
+    g = ground if ground is not None else detection_ground(xyz, float(origin[2]), p.csf, p.terrain_resolution)
     stats.update(g.stats)
     if g.kind != "csf":
         log.warning(g.why)

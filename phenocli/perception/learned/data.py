@@ -155,14 +155,16 @@ class LocalHeights(NamedTuple):
     """(3,) the local frame's origin in the map frame."""
 
 
-def heights(xyz_map: F64, p: RasterParams) -> LocalHeights:
+def heights(xyz_map: F64, p: RasterParams, ground: Any = None) -> LocalHeights:
     """Local points, their height above ground and the ``GroundResult`` of the classical path's
-    ground (``detection_ground`` with ``DetectParams``' CSF settings), in detect's local frame."""
+    ground (``detection_ground`` with ``DetectParams``' CSF settings), in detect's local frame;
+    ``ground``: that result when the caller has it already."""
     from phenocli.perception.detect import DetectParams
     from phenocli.perception.ground import detection_ground, to_local
 
     xyz, origin = to_local(xyz_map)
-    g = detection_ground(xyz, float(origin[2]), DetectParams().csf, p.terrain_resolution)
+    g = ground if ground is not None else detection_ground(xyz, float(origin[2]), DetectParams().csf,
+                                                           p.terrain_resolution)
     if g.kind != "csf":
         log.warning(g.why)
     return LocalHeights(xyz, g.terrain.above(xyz), g, origin)

@@ -235,10 +235,12 @@ def decode(out: F32, grid: Grid, terrain: Any, origin: F64, threshold: float,
 
 
 def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity: npt.ArrayLike | None = None,
-                   model: LoadedModel | None = None) -> LearnedDetection:
+                   model: LoadedModel | None = None, ground: Any = None) -> LearnedDetection:
     """Detect plants in a map with the learned network.
 
-    xyz_map : (n, 3) float64, map frame; intensity : (n,) or None.
+    xyz_map : (n, 3) float64, map frame; intensity : (n,) or None; ground: the map's
+    ``detection_ground`` (default CSF settings, the model's terrain resolution) when the caller
+    has it already.
     """
     import torch
 
@@ -249,7 +251,7 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
         torch.set_num_threads(p.threads)
     lm = model or load_model(p.model, p.device)
     rp = lm.raster
-    xyz, h, g, origin = heights(np.asarray(xyz_map, np.float64), rp)
+    xyz, h, g, origin = heights(np.asarray(xyz_map, np.float64), rp, ground)
     t1 = time.perf_counter()
     stats["seconds"]["ground"] = round(t1 - t0, 3)
     grid = Grid.around(xyz[:, :2], rp.res, pad=2)
@@ -356,11 +358,28 @@ def detect_method(xyz_map: F64, method: str, params: Any = None, learned: Learne
     p = params or DetectParams()
     if method == "classical":
         return detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p, intensity=intensity)
-    le = detect_learned(xyz_map, learned, intensity)
-    inst, stats = le.instances, dict(le.stats)
-    if method == "fused":
-        cl = detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p, intensity=intensity)
-        inst = fuse(le, cl.instances, learned)
+    lp = learned or LearnedParams()
+    lm = load_model(lp.model, lp.device)
+    if method == "learned":
+        le = detect_learned(xyz_map, lp, intensity, model=lm)
+        inst, stats = le.instances, dict(le.stats)
+    else:
+        shared = None
+        if p.csf == DetectParams().csf and p.terrain_resolution == lm.raster.terrain_resolution:
+            from phenocli.perception.ground import detection_ground, to_local
+
+            xyz, origin = to_local(np.asarray(xyz_map, np.float64))  # one ground for both paths
+            shared = detection_ground(xyz, float(origin[2]), p.csf, p.terrain_resolution)
+        # the two paths side by side: torch's network runs outside the GIL while the classical
+        # path's numpy/scipy work runs here, so on two cores fused takes about the longer of the two
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            job = pool.submit(detect_learned, xyz_map, lp, intensity, lm, shared)
+            cl = detect(xyz_map, replace(p, method="classical") if hasattr(p, "method") else p, intensity=intensity,
+                        ground=shared)
+            le = job.result()
+        inst, stats = fuse(le, cl.instances, lp), dict(le.stats)
         stats["classical"] = cl.stats
         stats["confirmed"] = sum(bool(i.extra.get("confirmed")) for i in inst.instances)
     stats["mode"] = method
