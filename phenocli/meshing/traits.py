@@ -43,9 +43,9 @@ PIECE_GAP_REL = 0.1
 MIN_PIECE_SHARE = 0.1
 """A separate piece with at least this share of the largest piece's surface is kept as crown (a
 crown the mesh broke in two); smaller ones are a leaf or a floater that is not the plant."""
-CLUSTER_POINTS = 4000
-"""Samples the pieces are found on (the rest take their nearest one's piece): a few tens of
-neighbours each within the gap, so the neighbour search stays linear in practice."""
+CLUSTER_POINTS = 2000
+"""Samples the pieces are found on (the rest take their nearest one's piece): a leaf of 1 % of the
+crown's surface still holds about 20, and the pairs within the gap stay few enough to join quickly."""
 EXTENT_QUANTILE = 0.01
 """The crown's spread along a direction leaves out this share of its surface at each end: a stray leaf
 tip, a floater or a neighbour's leaf (about 1 % of a crown's surface) does not set it, as LiDAR
@@ -94,9 +94,9 @@ def robust_widths(xy: F64, q: float = EXTENT_QUANTILE) -> tuple[float, float]:
     across that direction; a spread is the distance between the ``q`` and ``1 - q`` quantiles of
     the points' projections (``q = 0``: the extent, the largest of which is the Feret diameter)."""
     th = np.linspace(0.0, np.pi, N_DIRECTIONS, endpoint=False)
-    proj = (xy - xy.mean(axis=0)) @ np.stack([np.cos(th), np.sin(th)])
-    lo, hi = np.quantile(proj, [q, 1.0 - q], axis=0)
-    w = hi - lo
+    proj = np.sort(np.stack([np.cos(th), np.sin(th)], axis=1) @ (xy - xy.mean(axis=0)).T, axis=1)
+    k = round(q * (proj.shape[1] - 1))  # the quantiles' ranks (a full sort is faster than two partitions)
+    w = proj[:, -1 - k] - proj[:, k]
     i = int(np.argmax(w))
     return float(w[i]), float(w[(i + N_DIRECTIONS // 2) % N_DIRECTIONS])
 
