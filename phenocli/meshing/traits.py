@@ -31,9 +31,10 @@ CROWN_SLICES = 40
 """Height slices of the surface profile that finds the crown's base: a bare stem or trunk as short as
 a fortieth of the plant's height still shows as a slice of its own."""
 NECK_FRACTION = 0.25
-"""A slice with less surface than this share of the widest slice above it is below the foliage: a
+"""A slice with less surface than this share of the fullest slice above it is below the foliage: a
 stem carries a small fraction of a crown's surface per height (a 2.5 cm stem under a 50 cm crown:
-5 %), while every slice inside a crown, even a sparse one of loose leaves, holds over a third."""
+5 %), while the slices inside a crown, even one of loose leaves, hold over a third of the fullest
+(the issue-14 plant of 700 leaves: 37 %)."""
 MIN_CROWN_SHARE = 0.25
 """The crown holds at least this share of the plant's surface: a gap with less above it lies under a
 stray leaf or floater over the crown, not under the crown itself."""
@@ -103,14 +104,14 @@ def robust_widths(xy: F64, q: float = EXTENT_QUANTILE) -> tuple[float, float]:
 
 def _crown_base(h: F64, top: float, floor: float) -> float:
     """Height of the crown's base from the samples' heights ``h`` above the ground: going down from
-    the top, the highest slice whose surface falls under NECK_FRACTION of the widest slice above it,
+    the top, the highest slice whose surface falls under NECK_FRACTION of the fullest slice above it,
     with at least MIN_CROWN_SHARE of the surface above; ``floor`` where there is none (a crown down to
     the ground: a bush, a crop)."""
     edges = np.linspace(floor, top, CROWN_SLICES + 1)
     a = np.histogram(h, bins=edges)[0].astype(np.float64)
-    widest_above = np.maximum.accumulate(a[::-1])[::-1]
+    fullest_above = np.maximum.accumulate(a[::-1])[::-1]
     share_above = np.r_[np.cumsum(a[::-1])[::-1][1:], 0.0] / max(a.sum(), 1.0)
-    neck = np.nonzero((a < NECK_FRACTION * widest_above) & (share_above >= MIN_CROWN_SHARE))[0]
+    neck = np.nonzero((a < NECK_FRACTION * fullest_above) & (share_above >= MIN_CROWN_SHARE))[0]
     return float(edges[neck.max() + 1]) if len(neck) else floor
 
 
