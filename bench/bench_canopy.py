@@ -14,7 +14,7 @@
 
 Prints one table: dataset, method, n found, F1 or agreement, seconds.
 
-    .venv/bin/python bench/bench_canopy.py [--data ../shared/data] [--png DIR]
+    .venv/bin/python bench/bench_canopy.py [--data ../shared/data] [--png DIR] [--method classical|learned|fused]
 """
 
 from __future__ import annotations
@@ -44,14 +44,14 @@ def _las(path: Path) -> tuple[np.ndarray, Any]:
 
 
 def _ours(xyz: np.ndarray, mode: str = "auto", png: Path | None = None,
-          title: str = "", top: bool = False) -> tuple[np.ndarray, str, float]:
+          title: str = "", top: bool = False, method: str = "classical") -> tuple[np.ndarray, str, float]:
     """(k, 4) x, y, height, at the footprint's edge (0/1) of the trees found, the mode used,
     seconds. The position is the instance's centre (the crown's centre on the canopy path), or
     with ``top`` the tree top (``extra["top"]``: what a treeID segment's highest point is)."""
     from phenocli.perception.detect import DetectParams, detect
 
     t = time.perf_counter()
-    det = detect(xyz, DetectParams(mode=mode))  # type: ignore[arg-type]
+    det = detect(xyz, DetectParams(mode=mode, method=method))  # type: ignore[arg-type]
     sec = time.perf_counter() - t
     inst = det.instances.instances
     out = np.array([[*(i.extra.get("top", i.center[:2]) if top else i.center[:2]), i.height,
@@ -73,6 +73,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     ap.add_argument("--png", type=Path, default=None, help="write crown pictures here")
+    ap.add_argument("--method", default="classical", choices=["classical", "learned", "fused"],
+                    help="pheno detect --method for our rows (default classical)")
     args = ap.parse_args()
     from peers.lmf import lmf_trees
 
@@ -91,7 +93,8 @@ def main() -> None:
     xyz, las = _las(pc / "lidr" / "MixedConifer.laz")
     tops, _ = segment_tops(xyz, np.asarray(las.treeID))
     truth = tops[tops[:, 2] >= MIN_TREE]
-    ours, mode, sec = _ours(xyz, png=png and png / "MixedConifer.png", title="MixedConifer", top=True)
+    ours, mode, sec = _ours(xyz, png=png and png / "MixedConifer.png", title="MixedConifer", top=True,
+                            method=args.method)
     m = tops_f1(ours[ours[:, 2] >= MIN_TREE], truth, RADIUS_TRUTH)
     row(rows, "MixedConifer", f"ours ({mode})", m["detected"], f"F1 {m['f1']:.3f}", f"{sec:.2f}")
     for ws in (3.0, 4.0, 5.0):
@@ -107,7 +110,7 @@ def main() -> None:
         found = {}
         for s in ("ALS", "UAS", "MLS"):
             xyz, _ = _las(pc / "spanner" / f"{s}_Clip.laz")
-            trees, used, sec = _ours(xyz, mode, png=png and png / f"spanner_{s}_{mode}.png",
+            trees, used, sec = _ours(xyz, mode, png=png and png / f"spanner_{s}_{mode}.png", method=args.method,
                                      title=f"spanner {s} ({mode})")
             found[s] = trees[trees[:, 2] >= MIN_TREE]
             row(rows, f"spanner {s}", f"ours ({used})", len(found[s]), "", f"{sec:.2f}")
@@ -119,7 +122,7 @@ def main() -> None:
     for name, path in (("pine_plot", pc / "treels" / "pine_plot.laz"),
                        ("Megaplot", pc / "lidr" / "Megaplot.laz")):
         xyz, _ = _las(path)
-        trees, used, sec = _ours(xyz, png=png and png / f"{name}.png", title=name)
+        trees, used, sec = _ours(xyz, png=png and png / f"{name}.png", title=name, method=args.method)
         row(rows, name, f"ours ({used})", len(trees),
             f"{int((trees[:, 2] >= MIN_TREE).sum())} of {MIN_TREE:g} m+", f"{sec:.2f}")
 
