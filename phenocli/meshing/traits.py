@@ -90,10 +90,12 @@ def _footprint_area(v: F64, f: I64, cell: float) -> float:
     return float(hit.sum()) * cell * cell
 
 
-def robust_widths(xy: F64, q: float = EXTENT_QUANTILE) -> tuple[float, float]:
+def robust_widths(xy: F64, q: float | None = None) -> tuple[float, float]:
     """The largest spread of points ``xy`` (n, 2) over all horizontal directions, and the spread
     across that direction; a spread is the distance between the ``q`` and ``1 - q`` quantiles of
-    the points' projections (``q = 0``: the extent, the largest of which is the Feret diameter)."""
+    the points' projections (``q = 0``: the extent, the largest of which is the Feret diameter;
+    None: EXTENT_QUANTILE)."""
+    q = EXTENT_QUANTILE if q is None else q
     th = np.linspace(0.0, np.pi, N_DIRECTIONS, endpoint=False)
     proj = np.sort(np.stack([np.cos(th), np.sin(th)], axis=1) @ (xy - xy.mean(axis=0)).T, axis=1)
     k = round(q * (proj.shape[1] - 1))  # the quantiles' ranks (a full sort is faster than two partitions)
