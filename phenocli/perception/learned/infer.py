@@ -23,7 +23,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -51,8 +51,12 @@ class LearnedParams:
 
     model: str = "default"
     """Model file (``pheno train-detector``), or ``default``: the shipped model."""
-    score_threshold: float = 0.35
-    """A heatmap peak at least this high is a plant."""
+    DEFAULT_SCORE_THRESHOLD: ClassVar[float] = 0.35
+    """``score_threshold`` for a model whose checkpoint stores none (the shipped model)."""
+    score_threshold: float | None = None
+    """A heatmap peak at least this high is a plant. None (not set): the model's own, the
+    threshold that fine-tuning calibrated on the user's labels and stored in its checkpoint,
+    else ``DEFAULT_SCORE_THRESHOLD`` (0.35); a value set here wins over the model's."""
     suppress_share: float = 0.5
     """A peak nearer a better one than this share of the better one's smaller box side is the
     same plant (0: every 3 x 3 local maximum is a plant)."""
@@ -89,7 +93,9 @@ class LearnedParams:
     with a warning. 0: always fuse."""
 
     def __post_init__(self) -> None:
-        if not 0 < self.score_threshold < 1 or not 0 <= self.confirm_score < 1 or not 0 < self.alone_score <= 1:
+        thr = self.DEFAULT_SCORE_THRESHOLD if self.score_threshold is None else self.score_threshold
+        if (not isinstance(thr, (int, float)) or not 0 < thr < 1 or not 0 <= self.confirm_score < 1
+                or not 0 < self.alone_score <= 1):
             raise InputError("score_threshold must be in (0, 1), confirm_score in [0, 1), alone_score in (0, 1]")
         if not 0 <= self.confirm_score_crown < 1:
             raise InputError(f"confirm_score_crown must be in [0, 1), got {self.confirm_score_crown}")
@@ -101,6 +107,18 @@ class LearnedParams:
             raise InputError(f"min_agreement must be in [0, 1], got {self.min_agreement}")
         if self.threads < 0 or not self.fuse_radius > 0 or not self.max_fuse_distance > 0:
             raise InputError("threads must be >= 0, fuse_radius and max_fuse_distance positive")
+
+    def threshold_for(self, model: LoadedModel) -> float:
+        """The score threshold in force with ``model``: ``score_threshold`` when set, else the
+        model's calibrated one, else ``DEFAULT_SCORE_THRESHOLD``."""
+        if self.score_threshold is not None:
+            return float(self.score_threshold)
+        own = model.meta.get("score_threshold")
+        if own is None:
+            return self.DEFAULT_SCORE_THRESHOLD
+        if not 0 < float(own) < 1:
+            raise InputError(f"the model's score_threshold {own!r} is not in (0, 1)", model.path)
+        return float(own)
 
 
 class LoadedModel(NamedTuple):
@@ -138,7 +156,7 @@ def load_model(name: str | Path, device: str = "auto") -> LoadedModel:
     except (TypeError, RuntimeError, KeyError) as exc:
         raise InputError(f"detector model does not fit this phenocli's network ({str(exc)[:120]})", path) from exc
     net.to(dev).eval()
-    meta = {k: ck.get(k) for k in ("training", "figures")}
+    meta = {k: ck.get(k) for k in ("training", "figures", "score_threshold")}
     return LoadedModel(net, raster, path, checksum(path), dev, meta)
 
 
@@ -259,14 +277,15 @@ def detect_learned(xyz_map: F64, params: LearnedParams | None = None, intensity:
     out = predict_rasters(lm.net, ras, p.tile, lm.device)
     t2 = time.perf_counter()
     stats["seconds"]["network"] = round(t2 - t1, 3)
-    inst = decode(out, grid, g.terrain, origin, p.score_threshold, p.suppress_share)
+    thr = p.threshold_for(lm)
+    inst = decode(out, grid, g.terrain, origin, thr, p.suppress_share)
     stats["instances"] = len(inst)
     stats["grid"] = [grid.ny, grid.nx]
     meta = {"origin": [float(v) for v in origin], "ground": g.kind, "model": lm.path.name,
-            "model_sha256": lm.checksum, "score_threshold": p.score_threshold}
+            "model_sha256": lm.checksum, "score_threshold": thr}
     if not inst:
         log.warning(f"the learned detector found no plant: heatmap peak {float(out[0].max()):.2f} under the "
-                    f"threshold {p.score_threshold:g} (score_threshold in [detect.learned] of --config); the "
+                    f"threshold {thr:g} (score_threshold in [detect.learned] of --config); the "
                     "shipped model knows synthetic farms of small plants only: try --method classical")
     return LearnedDetection(InstanceSet(inst, "map", meta, detector="learned"), origin, grid, out, g.terrain, stats)
 

@@ -9,6 +9,13 @@ or its GeoJSON edited in a GIS: boxes moved, added, deleted) over their map; onl
 part of the map counts: the polygons marked ``"labelled": true`` in the GeoJSON, else the hull
 of the labels grown by ``label_margin``. Elsewhere nothing is taken as background.
 
+Fine-tuning does not forget: each batch mixes tiles of generator farms (replay: the smallest
+farm of each kind the starting model trained on, its checkpoint's ``training.farms``, cached
+like the training farms) with the user's tiles, ``replay_share`` of them. After the run the
+heatmap's ``score_threshold`` is calibrated on the labels (the F1 of the labelled part of the
+map) and stored in the checkpoint; ``pheno detect --model`` uses it unless the user sets
+``score_threshold`` in ``[detect.learned]``.
+
 Runs are resumable: every ``checkpoint_every`` steps the whole state (weights, optimiser, the
 tile sampler's random state, step, log) goes atomically to ``<output>.partial.pt``; ``resume``
 continues from it exactly. The log (one JSON object per line: step, losses, seconds; the
@@ -42,7 +49,8 @@ from phenocli.perception.learned.data import (
     synth_farm,
 )
 
-__all__ = ["StepInfo", "TrainParams", "Trainer", "label_sample", "read_labels"]
+__all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_sample", "read_labels",
+           "replay_farms"]
 
 read_labels = read_instance_labels  # the io module is the one reader of label files
 
@@ -58,6 +66,8 @@ VAL_TILES = 8
 """Validation tiles (no augmentation) cut once from the training data."""
 VAL_RADIUS = 0.3
 """A validation peak within this of a true centre is a hit (m)."""
+THRESHOLD_STEP = 0.01
+"""Spacing of the score thresholds tried by the calibration (the scores are stored to 1e-4)."""
 
 
 @dataclass
@@ -89,6 +99,22 @@ class TrainParams:
     label_margin: float = 1.0
     """The labelled part of a map: the hull of the labels grown by this (m), unless the GeoJSON
     marks polygons ``"labelled": true``."""
+    replay_share: float = 0.5
+    """Fine-tuning: the share of each batch's tiles cut from generator farms the starting model
+    learned (replay), the rest from the labelled map. A few plants of one map alone pull the
+    network away from what it knew: on bench_learned's field farm (seed 9101) 150 steps on its
+    labels alone lowered the heatmap's peaks and recall from 0.88 to 0.77 (0: no replay)."""
+    replay_farms: int = 6
+    """Fine-tuning: how many replay farms, the smallest (fewest points) of each kind in turn among
+    the starting model's training farms (``training.farms`` of its checkpoint; if it has none,
+    generator farms from ``seed``, kinds in turn). One of each kind keeps every kind in the batch
+    and costs seconds to synthesise once into ``cache``."""
+    calibrate: bool = True
+    """Fine-tuning: after the run, calibrate the heatmap's score threshold on the labels (the
+    threshold in ``threshold_range`` of the best F1 on the labelled part of the map, the middle
+    of the best run of thresholds when several tie) and store it in the checkpoint."""
+    threshold_range: tuple[float, float] = (0.1, 0.9)
+    """Fine-tuning: the score thresholds the calibration tries (lowest, highest)."""
     checkpoint_every: int = 100
     eval_every: int = 100
     device: str = "auto"
@@ -107,6 +133,14 @@ class TrainParams:
             raise InputError(f"tile must be >= 32 and a multiple of 2^levels, got {self.tile}")
         if not self.lr > 0 or self.weight_decay < 0 or self.label_margin < 0 or self.threads < 0:
             raise InputError("lr must be positive; weight_decay, label_margin and threads >= 0")
+        if not 0 <= self.replay_share < 1 or self.replay_farms < 0:
+            raise InputError(f"replay_share must be in [0, 1) and replay_farms >= 0, got {self.replay_share}, "
+                             f"{self.replay_farms}")
+        if len(self.threshold_range) != 2:
+            raise InputError(f"threshold_range must be (lowest, highest), got {self.threshold_range!r}")
+        self.threshold_range = (float(self.threshold_range[0]), float(self.threshold_range[1]))
+        if not 0 < self.threshold_range[0] <= self.threshold_range[1] < 1:
+            raise InputError(f"threshold_range must be 0 < lowest <= highest < 1, got {self.threshold_range}")
         if isinstance(self.raster, dict):
             self.raster = RasterParams(**self.raster)
         if isinstance(self.augment, dict):
@@ -157,6 +191,95 @@ def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSampl
     cc = grid.centers(iy.ravel(), ix.ravel())
     mask = np.asarray(contains_xy(area, cc[:, 0], cc[:, 1])).reshape(grid.shape)
     return s._replace(labelled=mask, label_grid=grid)
+
+
+def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tuple[int, str]]:
+    """(seed, kind) of ``n`` replay farms: the smallest (fewest points) of each kind in turn among
+    the generator farms a model trained on (its ``training.farms`` records; label records are
+    left out), else generator farms from ``seed`` with the kinds in turn."""
+    from phenocli.synth.variety import FARM_KINDS
+
+    gen = [f for f in trained_on if "seed" in f and "kind" in f]
+    if not gen:
+        return [(seed + i, FARM_KINDS[i % len(FARM_KINDS)]) for i in range(n)]
+    by_kind: dict[str, list[dict[str, Any]]] = {}
+    for f in sorted(gen, key=lambda f: (int(f.get("points", 0)), int(f["seed"]))):
+        by_kind.setdefault(str(f["kind"]), []).append(f)
+    order = [k for k in FARM_KINDS if k in by_kind] + sorted(set(by_kind) - set(FARM_KINDS))
+    out: list[tuple[int, str]] = []
+    depth = 0
+    while len(out) < min(n, len(gen)):  # the smallest of each kind, then the next smallest, ...
+        out += [(int(by_kind[k][depth]["seed"]), k) for k in order if depth < len(by_kind[k])]
+        depth += 1
+    return out[:n]
+
+
+class _FlatGround:
+    """A terrain at height 0: the calibration compares positions in plan only."""
+
+    def height(self, xy: F64) -> F64:
+        return np.zeros(len(xy))
+
+
+def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p: TrainParams,
+                        device: Any = "cpu") -> dict[str, Any] | None:
+    """The heatmap score threshold of the best F1 on the labelled part of a labelled map.
+
+    ``s``: the map as ``label_sample`` makes it (``labelled`` cells on ``label_grid``);
+    ``truth_xy``: (k, 2) the labelled plants' stems, local frame; a detection is a hit within
+    ``radius`` (one-to-one). Thresholds from ``p.threshold_range`` every ``THRESHOLD_STEP``; of
+    those tying for the best F1 the middle of the longest run. None when the labelled part
+    holds no plant. Returns ``score_threshold``, its ``f1``, ``recall``, ``precision``, the
+    best run (``best_from``, ``best_to``) and the counts.
+    """
+    from phenocli.evaluation.detect import match
+    from phenocli.perception.learned.data import rasterize
+    from phenocli.perception.learned.infer import LearnedParams, decode, predict_rasters
+
+    assert s.labelled is not None and s.label_grid is not None
+    g, lab = s.label_grid, s.labelled
+    lp = LearnedParams()
+    ras = rasterize(s.xy, s.h, s.inten, g, p.raster)
+    was = net.training
+    net.eval()
+    try:
+        out = predict_rasters(net, ras, lp.tile, device)
+    finally:
+        net.train(was)
+    lo, hi = p.threshold_range
+    inst = decode(out, g, _FlatGround(), np.zeros(3), lo, lp.suppress_share)
+    xy = np.array([i.center[:2] for i in inst], np.float64).reshape(-1, 2)
+    score = np.array([i.score for i in inst], np.float64)
+
+    def inside(q: F64) -> npt.NDArray[np.bool_]:
+        iy, ix = g.index(q)
+        on = (q[:, 0] >= g.x0) & (q[:, 0] < g.x0 + g.nx * g.res) & (q[:, 1] >= g.y0) & (q[:, 1] < g.y0 + g.ny * g.res)
+        return on & lab[iy, ix]
+
+    truth = truth_xy[inside(truth_xy)] if len(truth_xy) else truth_xy
+    if len(truth) == 0:
+        return None
+    keep = inside(xy) if len(xy) else np.zeros(0, bool)
+    xy, score = xy[keep], score[keep]
+    ts = np.round(np.arange(lo, hi + THRESHOLD_STEP / 2, THRESHOLD_STEP), 4)
+    rows = []
+    for t in ts:  # a few dozen thresholds, each a matching of a few dozen plants
+        d = xy[score >= t]
+        tp = len(match(d, truth, radius)) if len(d) else 0
+        rec, prec = tp / len(truth), tp / max(len(d), 1)
+        rows.append((2 * tp / (len(d) + len(truth)), rec, prec, len(d), tp))
+    f1 = np.array([r[0] for r in rows])
+    best = np.isclose(f1, f1.max())
+    # the longest run of thresholds at the best F1: its middle is the farthest from a change
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], best.astype(np.int8), [0]])))
+    starts, ends = edges[::2], edges[1::2]
+    k = int(np.argmax(ends - starts))
+    a, b = int(starts[k]), int(ends[k]) - 1
+    mid = (a + b) // 2
+    f, rec, prec, nd, tp = rows[mid]
+    return {"score_threshold": float(ts[mid]), "f1": round(f, 4), "recall": round(rec, 4),
+            "precision": round(prec, 4), "best_from": float(ts[a]), "best_to": float(ts[b]),
+            "labels": len(truth), "detections": int(nd), "radius": round(float(radius), 4)}
 
 
 # -- the run ----------------------------------------------------------------------------------------
@@ -230,7 +353,13 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         self.stop_requested = False
         self.samples: list[tuple[FarmSample, Blocks]] = []
+        """The user's labelled map first (fine-tuning: ``n_user`` of them), then the farms."""
+        self.n_user = 0
         self.farms: list[dict[str, Any]] = []
+        self.calibration: dict[str, Any] | None = None
+        # the farms the model it starts from learned: the replay farms are drawn from them
+        self.trained_on: list[dict[str, Any]] = list(init_ck["training"].get("farms") or []) if init_ck else []
+        self.resumed_replay: list[tuple[int, str]] | None = None
         if ck is not None:
             self.net.load_state_dict(ck["weights"])
             if "optimizer" in ck:
@@ -240,6 +369,8 @@ class Trainer:
             self.step, self.seconds = int(ck["training"]["steps"]), float(ck["training"]["seconds"])
             self.cpu_seconds = float(ck["training"].get("cpu_seconds", 0.0))
             self.history = list(ck.get("history", []))
+            # the replay farms of the run resumed, as it recorded them
+            self.resumed_replay = [(int(f["seed"]), str(f["kind"])) for f in ck["training"]["farms"] if f.get("replay")]
             log.info(f"resumed {self.out} at step {self.step} ({self.seconds:.0f} s trained)")
 
     # -- data --------------------------------------------------------------------------------------
@@ -252,18 +383,24 @@ class Trainer:
             assert self.labels is not None and self.map_path is not None
             s = label_sample(self.map_path, self.labels, p)
             self.samples = [(s, Blocks(s.xy))]
+            self.n_user = 1
             self.farms = [{"labels": str(self.labels), "map": str(self.map_path), "plants": len(s.stem),
                            "labelled_cells": int(s.labelled.sum()) if s.labelled is not None else None}]
-            return
+            farms = (self.resumed_replay if self.resumed_replay is not None
+                     else replay_farms(self.trained_on, p.replay_farms, p.seed) if p.replay_share > 0 else [])
+        else:
+            farms = [(p.seed + i, FARM_KINDS[i % len(FARM_KINDS)]) for i in range(p.farms)]
         cache = Path(p.cache)
-        for i in range(p.farms):
-            seed, kind = p.seed + i, FARM_KINDS[i % len(FARM_KINDS)]
+        for i, (seed, kind) in enumerate(farms):
             s, meta = synth_farm(seed, kind, cache, p.raster)
-            rec = {"seed": seed, "kind": kind, "view": meta["view"], "plants": len(s.stem), "points": len(s.xy)}
+            rec: dict[str, Any] = {"seed": seed, "kind": kind, "view": meta["view"], "plants": len(s.stem),
+                                   "points": len(s.xy)}
+            if self.fine_tune:
+                rec["replay"] = True
             self.farms.append(rec)
             self.samples.append((s, Blocks(s.xy)))
             if callback is not None:
-                callback(i + 1, p.farms, rec)
+                callback(i + 1, len(farms), rec)
         # validation tiles: fixed, unaugmented, from the farms in turn
         self._val = self._val_tiles()
 
@@ -272,18 +409,44 @@ class Trainer:
         off = Augment(enabled=False)
         out = []
         for k in range(VAL_TILES):
-            s, b = self.samples[k % len(self.samples)]
+            s, b = self.samples[self._val_source(k)]
             out.append(cut_tile(s, self.params.tile, self.params.raster, rng, off, blocks=b))
         return out
+
+    def _val_source(self, k: int) -> int:
+        """Validation tile ``k``'s sample: the farms in turn; fine-tuning with replay, the user's
+        map for the first half and the replay farms in turn for the rest."""
+        n_rep = len(self.samples) - self.n_user
+        if self.n_user == 0 or n_rep == 0:
+            return k % len(self.samples)
+        return k % self.n_user if k < VAL_TILES // 2 else self.n_user + k % n_rep
+
+    def sources(self) -> list[int] | None:
+        """Fine-tuning with replay farms: the samples one batch's tiles are cut from (indices
+        into ``samples``): ``replay_share`` of the batch (rounded, at least one tile, at most all
+        but one) from random replay farms, the rest from the user's labelled map(s). None
+        otherwise: each tile's farm is drawn as its turn comes (``batch``)."""
+        p = self.params
+        n_rep = len(self.samples) - self.n_user
+        if self.n_user == 0 or n_rep == 0 or p.batch < 2:
+            return None
+        k = min(p.batch - 1, max(1, round(p.replay_share * p.batch)))
+        user = self.rng.integers(self.n_user, size=p.batch - k)
+        rep = self.n_user + self.rng.integers(n_rep, size=k)
+        return [int(i) for i in np.concatenate([user, rep])]
 
     def batch(self, tiles: list[tuple[Any, Any, Any]] | None = None) -> dict[str, Any]:
         import torch
 
         p = self.params
+        src: list[int] = []
         if tiles is None:
             tiles = []
-            for _ in range(p.batch):
-                s, b = self.samples[int(self.rng.integers(len(self.samples)))]
+            mixed = self.sources()
+            for j in range(p.batch):
+                i = mixed[j] if mixed is not None else int(self.rng.integers(len(self.samples)))
+                src.append(i)
+                s, b = self.samples[i]
                 ras, t, valid = cut_tile(s, p.tile, p.raster, self.rng, p.augment, blocks=b)
                 if p.augment.enabled and self.rng.random() < INTENSITY_OFF:
                     ras[4] = 0.0  # maps without intensity
@@ -295,7 +458,8 @@ class Trainer:
 
         return {"x": st([a for a, _, _ in tiles]), "heat": st([t.heat for _, t, _ in tiles]),
                 "reg": st([t.reg for _, t, _ in tiles]), "reg_mask": st([t.reg_mask for _, t, _ in tiles]),
-                "stem_mask": st([t.stem_mask for _, t, _ in tiles]), "valid": st([v for _, _, v in tiles])}
+                "stem_mask": st([t.stem_mask for _, t, _ in tiles]), "valid": st([v for _, _, v in tiles]),
+                "source": np.asarray(src, np.int64)}
 
     # -- loop ----------------------------------------------------------------------------------------
     def done(self) -> bool:
@@ -382,10 +546,13 @@ class Trainer:
                          "labels": str(self.labels) if self.labels else None,
                          "map": str(self.map_path) if self.map_path else None,
                          "steps": self.step, "seconds": round(self.seconds, 1),
-                         "cpu_seconds": round(self.cpu_seconds, 1), "device": str(self.device)},
+                         "cpu_seconds": round(self.cpu_seconds, 1), "device": str(self.device),
+                         "calibration": self.calibration},
             "figures": self.history[-1] if self.history else {},
             "history": self.history,
         }
+        if self.calibration is not None:  # detect's threshold for this model (LearnedParams.score_threshold)
+            d["score_threshold"] = self.calibration["score_threshold"]
         if with_state:
             d["optimizer"] = self.opt.state_dict()
             d["rng"] = json.dumps(self.rng.bit_generator.state)
@@ -396,13 +563,36 @@ class Trainer:
 
         write_detector(path, self.payload(with_state))
 
+    def calibrate(self) -> dict[str, Any] | None:
+        """Fine-tuning: the score threshold of the best F1 on the labelled part of the user's map
+        (``calibrate_threshold``), kept in ``calibration`` for the checkpoint."""
+        from phenocli.evaluation.detect import default_radius
+
+        if not self.fine_tune or self.n_user == 0:
+            return None
+        assert self.labels is not None
+        s = self.samples[0][0]
+        radius = default_radius(read_labels(self.labels)[0])
+        self.calibration = calibrate_threshold(self.net, s, s.stem, radius, self.params, self.device)
+        if self.calibration is None:
+            log.warning("no labelled plant in the labelled part of the map: score_threshold not calibrated")
+        else:
+            c = self.calibration
+            log.info(f"score_threshold {c['score_threshold']:.2f} calibrated on {c['labels']} labels: F1 {c['f1']:.3f} "
+                     f"(recall {c['recall']:.3f}, precision {c['precision']:.3f}; the same F1 from "
+                     f"{c['best_from']:.2f} to {c['best_to']:.2f})")
+        return self.calibration
+
     def write_outputs(self) -> dict[str, Any]:
-        """The final model (no optimiser state: small enough to ship), the log; the resume file goes."""
+        """The final model (no optimiser state: small enough to ship), the log; the resume file
+        goes. Fine-tuning: the calibrated score threshold goes in too (``calibrate``)."""
         from phenocli.io.atomic import write_text
 
         if not self.history or "val_recall" not in self.history[-1]:
             self.history.append({"step": self.step, **{k: round(v, 4) for k, v in self.validate().items()},
                                  "seconds": round(self.seconds, 1)})
+        if self.fine_tune and self.params.calibrate:
+            self.calibrate()
         self.save(self.out)
         write_text(self.log_path, "".join(json.dumps(r) + "\n" for r in self.history))
         self.partial.unlink(missing_ok=True)

@@ -1,0 +1,231 @@
+"""Fine-tuning that does not forget: replay farms mixed into each batch, the score threshold
+calibrated on the user's labels, stored in the checkpoint and used by ``pheno detect`` unless the
+user sets one."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from phenocli.io.detector import DEFAULT_MODEL, read_detector, write_detector
+from phenocli.io.instances import Instance, InstanceSet, write_instances
+from phenocli.io.pointcloud import Cloud, write_cloud
+from phenocli.perception.learned import train as train_mod
+from phenocli.perception.learned.data import RasterParams, farm_sample
+from phenocli.perception.learned.infer import LearnedParams, load_model
+from phenocli.perception.learned.train import Trainer, TrainParams, calibrate_threshold, label_sample, replay_farms
+from tests.conftest import run_pheno
+
+torch.set_num_threads(1)
+
+UTM = np.array([500000.0, 4000000.0, 0.0])
+CENTRES = np.array([[2.0 + 1.6 * i, 3.0 + 3.0 * j] for j in range(3) for i in range(6)])
+"""18 plants in 3 rows; the labels are the left ones (x < 5 m)."""
+ANGLE = 0.5
+"""The toy farm is turned by this (radians) about its middle: rows along no axis."""
+
+
+def _turn(xy: np.ndarray) -> np.ndarray:
+    c, s = np.cos(ANGLE), np.sin(ANGLE)
+    mid = np.array([6.0, 6.0])
+    return (xy - mid) @ np.array([[c, s], [-s, c]]) + mid
+
+
+def _cloud(centres: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Flat ground with a trunk and a round crown (0.4 m, 1.2 m high) at each centre."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(-2.0, 14.0, 0.1)
+    gx, gy = np.meshgrid(g, g)
+    parts = [np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.01, gx.size)])]
+    for c in centres:
+        z = rng.uniform(0, 0.6, 150)
+        a = rng.uniform(0, 2 * np.pi, 150)
+        parts.append(np.column_stack([c[0] + 0.04 * np.cos(a), c[1] + 0.04 * np.sin(a), z]))
+        v = rng.normal(size=(800, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        parts.append(np.column_stack([c[0] + 0.4 * v[:, 0], c[1] + 0.4 * v[:, 1], 0.8 + 0.4 * v[:, 2]]))
+    return np.vstack(parts)
+
+
+def _truth(centres: np.ndarray) -> InstanceSet:
+    return InstanceSet([Instance(k, (float(c[0]), float(c[1]), 0.0), (0.8, 0.8, 1.2), 0.0, 1.2)
+                        for k, c in enumerate(centres)])
+
+
+@pytest.fixture()
+def toy(tmp_path: Path) -> SimpleNamespace:
+    """A turned, UTM-offset map of 18 plants with labels of the left six."""
+    centres = _turn(CENTRES)
+    m = tmp_path / "map.ply"
+    write_cloud(m, Cloud(_cloud(centres) + UTM))
+    left = centres[CENTRES[:, 0] < 5.0] + UTM[:2]
+    lab = tmp_path / "labels.json"
+    write_instances(lab, _truth(left))
+    return SimpleNamespace(map=m, labels=lab, centres=centres + UTM[:2], left=left)
+
+
+def _toy_farm(seed: int = 3) -> Any:
+    """A generator-farm stand-in: another small farm of the same plants (no synthesis)."""
+    c = np.array([[1.5 + 2.0 * i, 2.0 + 2.5 * j] for j in range(2) for i in range(4)])
+    return farm_sample(_cloud(c, seed), None, _truth(c), RasterParams())
+
+
+TRAINED_ON = [{"seed": 1, "kind": "orchard", "points": 900}, {"seed": 2, "kind": "orchard", "points": 100},
+              {"seed": 3, "kind": "field", "points": 500}, {"seed": 4, "kind": "field", "points": 50},
+              {"seed": 5, "kind": "forest", "points": 10},
+              {"labels": "old.json", "map": "old.ply", "plants": 9}]
+"""A model's ``training.farms``: generator farms of three kinds (and the label record of an
+earlier fine-tuning)."""
+
+
+def test_replay_farms_are_the_smallest_of_each_kind() -> None:
+    assert replay_farms(TRAINED_ON, 3, 1) == [(2, "orchard"), (5, "forest"), (4, "field")]
+    assert replay_farms(TRAINED_ON, 5, 1) == [(2, "orchard"), (5, "forest"), (4, "field"), (1, "orchard"),
+                                              (3, "field")]
+    assert replay_farms(TRAINED_ON, 9, 1) == replay_farms(TRAINED_ON, 5, 1)  # no more than it learned
+    kinds = [k for _, k in replay_farms([], 6, 7)]  # a model that records no farms: generator seeds
+    assert len(set(kinds)) == 6 and [s for s, _ in replay_farms([], 3, 7)] == [7, 8, 9]
+
+
+def _fine_tuner(toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch, **kw: Any) -> Trainer:
+    """A fine-tuning run of a small new network on the toy labels, replay farms stood in for by
+    ``_toy_farm`` (``synth_farm`` patched: no synthesis in a unit test)."""
+    made: list[tuple[int, str]] = []
+
+    def fake_synth(seed: int, kind: str, cache: Path, p: RasterParams) -> tuple[Any, dict[str, str]]:
+        made.append((seed, kind))
+        return _toy_farm(seed), {"kind": kind, "view": "ground"}
+
+    monkeypatch.setattr(train_mod, "synth_farm", fake_synth)
+    p = TrainParams(**{"batch": 8, "tile": 64, "width": 8, "steps": 2, "eval_every": 2, **kw})
+    t = Trainer(toy.map.with_name("ft.pt"), p, labels=toy.labels, map_path=toy.map, rng_seed=3)
+    t.trained_on = TRAINED_ON
+    t.load_data()
+    assert made == replay_farms(TRAINED_ON, p.replay_farms, p.seed)[:len(made)]
+    return t
+
+
+def test_replay_mixes_farms_into_every_batch(toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch) -> None:
+    t = _fine_tuner(toy, monkeypatch, replay_farms=3, replay_share=0.5)
+    assert t.n_user == 1 and len(t.samples) == 4
+    assert [f.get("replay", False) for f in t.farms] == [False, True, True, True]
+    seen: set[int] = set()
+    for _ in range(6):
+        b = t.batch()
+        src = b["source"]
+        assert len(src) == 8 and int(np.sum(src == 0)) == 4  # half the user's tiles, half replay
+        seen |= set(src.tolist())
+        valid = b["valid"].numpy()
+        # the user's tiles count only on the labelled part; a replay farm's every cell counts
+        assert all(valid[k].min() == 1.0 for k in np.flatnonzero(src > 0))
+        assert any(valid[k].min() == 0.0 for k in np.flatnonzero(src == 0))
+    assert seen == {0, 1, 2, 3}  # every replay farm is drawn
+    t.params.replay_share = 0.25
+    assert int(np.sum(t.batch()["source"] > 0)) == 2
+    # the checkpoint lists the labels and the replay farms it trained on
+    t.run()
+    t.write_outputs()
+    ck = read_detector(t.out)
+    farms = ck["training"]["farms"]
+    assert farms[0]["labels"] == str(toy.labels) and [(f["seed"], f["kind"]) for f in farms[1:]] == \
+        replay_farms(TRAINED_ON, 3, 1)
+    # resumed, the run replays the same farms (from its own record)
+    t.save(t.partial, with_state=True)
+    u = Trainer(t.out, TrainParams(steps=3), resume=True)
+    assert u.resumed_replay == replay_farms(TRAINED_ON, 3, 1)
+
+
+def test_no_replay_is_the_labels_alone(toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch) -> None:
+    t = _fine_tuner(toy, monkeypatch, replay_share=0.0)
+    assert len(t.samples) == 1 and (t.batch()["source"] == 0).all()
+
+
+class _HeatNet(torch.nn.Module):
+    """A stand-in network whose heatmap is given (probabilities on the label grid)."""
+
+    def __init__(self, heat: np.ndarray) -> None:
+        super().__init__()
+        self.cfg = SimpleNamespace(stride=8, margin=0)
+        self.out_channels = 10
+        logit = np.log(np.clip(heat, 1e-6, 1 - 1e-6) / (1 - np.clip(heat, 1e-6, 1 - 1e-6)))
+        self.out = np.zeros((10, 1024, 1024), np.float32)
+        self.out[0] = -20.0
+        self.out[0, :heat.shape[0], :heat.shape[1]] = logit
+        self.out[3:5] = np.log(0.8)  # box sizes: 0.8 m
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        return torch.from_numpy(self.out[None, :, :h, :w].copy())
+
+
+def _heat_at(s: Any, xy_map: np.ndarray, scores: list[float]) -> np.ndarray:
+    g = s.label_grid
+    heat = np.zeros(g.shape, np.float32)
+    iy, ix = g.index(xy_map - s.origin[:2])
+    heat[iy, ix] = scores
+    return heat
+
+
+def test_calibration_takes_the_best_f1_of_the_labelled_part(toy: SimpleNamespace) -> None:
+    """The labelled plants peak at 0.3 (under the default 0.35), a false peak of 0.15 lies in the
+    labelled part, a strong one (0.9) outside it: the best F1 (1.0) runs from 0.16 to 0.30, so
+    the threshold is its middle, and what lies outside the labelled part does not count."""
+    p = TrainParams(tile=64)
+    s = label_sample(toy.map, toy.labels, p)
+    false_in = toy.left[0] + np.array([0.0, 1.2])
+    far = toy.centres[-1]
+    heat = _heat_at(s, np.vstack([toy.left, false_in, far]), [0.3] * len(toy.left) + [0.15, 0.9])
+    cal = calibrate_threshold(_HeatNet(heat), s, s.stem, 0.5, p)
+    assert cal is not None
+    assert cal["f1"] == 1.0 and cal["labels"] == len(toy.left)
+    assert cal["best_from"] == pytest.approx(0.16) and cal["best_to"] == pytest.approx(0.30)
+    assert cal["score_threshold"] == pytest.approx(0.23)
+    # the labelled plants weaker than the false peak: the best F1 keeps them all (recall 1, one false)
+    heat = _heat_at(s, np.vstack([toy.left, false_in]), [0.12] * len(toy.left) + [0.5])
+    cal = calibrate_threshold(_HeatNet(heat), s, s.stem, 0.5, p)
+    assert cal is not None and cal["recall"] == 1.0 and cal["score_threshold"] <= 0.12
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
+def test_calibrated_threshold_is_stored_and_used_unless_the_user_sets_one(
+        toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    # a real fine-tuning of the shipped model stores its calibrated threshold
+    monkeypatch.setattr(train_mod, "synth_farm",
+                        lambda seed, kind, cache, p: (_toy_farm(seed), {"kind": kind, "view": "ground"}))
+    t = Trainer(tmp_path / "mine.pt", TrainParams(batch=4, tile=64, steps=1, eval_every=1, replay_farms=1),
+                init="default", labels=toy.labels, map_path=toy.map)
+    t.load_data()
+    t.run()
+    t.write_outputs()
+    ck = read_detector(t.out)
+    cal = ck["training"]["calibration"]
+    assert ck["score_threshold"] == cal["score_threshold"] and 0.1 <= cal["score_threshold"] <= 0.9
+    assert cal["labels"] == len(toy.left) and ck["training"]["farms"][1]["replay"]
+    assert load_model(t.out, "cpu").meta["score_threshold"] == cal["score_threshold"]
+    # detect uses the model's threshold (here one set apart from both defaults) ...
+    ck["score_threshold"] = 0.27
+    model = tmp_path / "cal.pt"
+    write_detector(model, {k: v for k, v in ck.items() if k != "schema"})
+    lm = load_model(model, "cpu")
+    assert LearnedParams().threshold_for(lm) == 0.27
+    assert LearnedParams(score_threshold=0.5).threshold_for(lm) == 0.5
+    assert LearnedParams().threshold_for(load_model("default", "cpu")) == LearnedParams.DEFAULT_SCORE_THRESHOLD
+    out = tmp_path / "inst.json"
+    r = run_pheno("detect", toy.map, "-o", out, "--method", "learned", "--model", model, "-q")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["score_threshold"] == 0.27
+    # ... unless the user sets one in [detect.learned] of --config: theirs wins
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[detect.learned]\nscore_threshold = 0.6\n")
+    r = run_pheno("detect", toy.map, "-o", out, "--method", "learned", "--model", model, "--config", cfg, "-q")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["score_threshold"] == 0.6
+    cfg.write_text("[detect.learned]\nscore_threshold = 1.5\n")
+    r = run_pheno("detect", toy.map, "-o", out, "--method", "learned", "--model", model, "--config", cfg)
+    assert r.returncode == 2 and "score_threshold must be in (0, 1)" in r.stderr
