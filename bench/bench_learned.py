@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -129,6 +130,14 @@ def main() -> None:
     ap.add_argument("--fine-tune-steps", type=int, default=150)
     ap.add_argument("--fine-tune-view", choices=["ground", "airborne"], default=None,
                     help="the fine-tuning farm's view (default: drawn from its seed)")
+    ap.add_argument("--fine-tune-replay", type=float, default=None, metavar="SHARE",
+                    help="TrainParams.replay_share (0: the labels alone; default: the dataclass's)")
+    ap.add_argument("--fine-tune-no-calibrate", action="store_true",
+                    help="keep the default score threshold (TrainParams.calibrate off)")
+    ap.add_argument("--fine-tune-patch", choices=["region", "hull"], default="region",
+                    help="region: the labels as a GeoJSON of boxes with the patch marked labelled, every plant "
+                         "in it labelled; hull: the labels as instances.json, the labelled part their hull grown "
+                         "by the margin (which holds plants of the patch's edge left unlabelled)")
     ap.add_argument("--big", type=int, default=0, metavar="N",
                     help="only the timing: learned and fused on the sample orchard tiled to N points "
                          "(bench_detect's tiling)")
@@ -235,14 +244,17 @@ def _big(args: argparse.Namespace) -> None:
 
 def _fine_tune(args: argparse.Namespace) -> None:
     """Labels of the patch round the 10 plants nearest one corner of a farm (every plant in it, as a
-    user labels a patch), the
-    shipped model fine-tuned on them, both scored on the farm's other plants (out of the
-    labelled hull grown by the margin)."""
+    user labels a patch), the shipped model fine-tuned on them (replay farms mixed in, the score
+    threshold calibrated on the labels: ``TrainParams``), both scored on the farm's other plants
+    (out of the labelled hull grown by the margin): before, after at the calibrated threshold,
+    and after at the default one (what the replay alone does)."""
+    from dataclasses import replace
+
     import torch
     from shapely import contains_xy
-    from shapely.geometry import MultiPoint
+    from shapely.geometry import MultiPoint, mapping
 
-    from phenocli.io.instances import InstanceSet, write_instances
+    from phenocli.io.instances import Instance, InstanceSet, write_geojson, write_instances
     from phenocli.io.pointcloud import read_cloud
     from phenocli.io.truth import read_truth
     from phenocli.perception.learned.infer import LearnedParams, detect_learned, load_model
@@ -256,36 +268,65 @@ def _fine_tune(args: argparse.Namespace) -> None:
     c = truth.centers()[:, :2]
     corner = c.min(axis=0)
     near = np.argsort(np.linalg.norm(c - corner, axis=1))[:10]
-    p = TrainParams(steps=args.fine_tune_steps)
+    p = TrainParams(steps=args.fine_tune_steps, cache=str(ROOT / "work" / "detector-farms"))
+    if args.fine_tune_replay is not None:
+        p = replace(p, replay_share=args.fine_tune_replay)
+    if args.fine_tune_no_calibrate:
+        p = replace(p, calibrate=False)
     ten = [truth.instances[k] for k in near]
     hull = MultiPoint([tuple(q) for i in ten for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
     # a user labels every plant of the patch: the labelled part counts as "no other plant here"
     labels = InstanceSet([i for i in truth.instances if contains_xy(hull, i.center[0], i.center[1])], "map")
-    lab = args.work / f"labels_{kind}.json"
-    write_instances(lab, labels)
-    hull = MultiPoint([tuple(q) for i in labels.instances for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
+    if args.fine_tune_patch == "region":
+        # boxes drawn round the crowns (on the box centres) and the patch marked labelled, as in a GIS
+        lab = args.work / f"labels_{kind}.geojson"
+        bc = [np.asarray(i.extra.get("box_center", i.center[:2]), float) for i in labels.instances]
+        drawn = [Instance(i.id, (float(c[0]), float(c[1]), i.center[2]), i.size, i.yaw, i.height)
+                 for i, c in zip(labels.instances, bc, strict=True)]
+        write_geojson(lab, InstanceSet(drawn, "map"))
+        gj = json.loads(lab.read_text())
+        gj["features"].append({"type": "Feature", "geometry": mapping(hull), "properties": {"labelled": True}})
+        lab.write_text(json.dumps(gj))
+    else:
+        lab = args.work / f"labels_{kind}.json"
+        write_instances(lab, labels)
+        hull = MultiPoint([tuple(q) for i in labels.instances
+                           for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
     rest = InstanceSet([i for i in truth.instances if not contains_xy(hull, i.center[0], i.center[1])], "map")
 
-    def score(model: Any) -> dict[str, Any]:
-        det = detect_learned(cloud.xyz, LearnedParams(), cloud.intensity, model)
+    def score(model: Any, lp: LearnedParams) -> dict[str, Any]:
+        det = detect_learned(cloud.xyz, lp, cloud.intensity, model)
         keep = InstanceSet([i for i in det.instances.instances if not contains_xy(hull, i.center[0], i.center[1])])
-        return _score(keep, rest)
+        return {**_score(keep, rest), "threshold": lp.threshold_for(model)}
 
-    before = score(load_model(args.model, "cpu"))
+    default = LearnedParams(score_threshold=LearnedParams.DEFAULT_SCORE_THRESHOLD)
+    before = score(load_model(args.model, "cpu"), LearnedParams())
     out = args.work / f"fine_{kind}.pt"
+    t0 = time.perf_counter()
     t = Trainer(out, p, init=args.model, labels=lab, map_path=m)
     t.load_data()
-    t0 = time.perf_counter()
+    t1 = time.perf_counter()
     t.run()
+    t2 = time.perf_counter()
     t.write_outputs()
-    after = score(load_model(out, "cpu"))
+    t3 = time.perf_counter()
+    tuned = load_model(out, "cpu")
+    after = score(tuned, LearnedParams())
+    after_default = score(tuned, default)
+    replay = [f"{f['kind']} {f['seed']}" for f in t.farms if f.get("replay")]
     print(f"fine-tuning on {kind} farm seed {args.first_seed + 100} ({args.fine_tune_view or 'drawn'} view): "
           f"{len(labels.instances)} labelled plants (the "
-          f"patch round the 10 nearest a corner), {len(rest.instances)} "
-          f"others scored; {t.step} steps in {time.perf_counter() - t0:.0f} s")
-    for name, s in (("before", before), ("after", after)):
-        print(f"  {name:<7} recall {s['recall']:.3f} precision {s['precision']:.3f} position {_fmt(s['pos'])} m "
-              f"size {_fmt(s['size'])} m")
+          f"patch round the 10 nearest a corner, {args.fine_tune_patch}), {len(rest.instances)} "
+          f"others scored; replay share {p.replay_share:g} of {len(replay)} farms ({', '.join(replay) or '-'}); "
+          f"{t.step} steps; seconds: data {t1 - t0:.0f}, training {t2 - t1:.0f}, calibration and writing "
+          f"{t3 - t2:.0f} (total {t3 - t0:.0f})")
+    if t.calibration is not None:
+        cal = t.calibration
+        print(f"  calibrated score_threshold {cal['score_threshold']:.2f} on the labelled part: F1 {cal['f1']:.3f} "
+              f"(the same from {cal['best_from']:.2f} to {cal['best_to']:.2f})")
+    for name, s in (("before", before), ("after", after), ("after at the default threshold", after_default)):
+        print(f"  {name:<30} threshold {s['threshold']:.2f} recall {s['recall']:.3f} precision "
+              f"{s['precision']:.3f} position {_fmt(s['pos'])} m size {_fmt(s['size'])} m")
 
 
 def _real(args: argparse.Namespace, model: Any) -> None:

@@ -214,27 +214,21 @@ def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tu
     return out[:n]
 
 
-class _FlatGround:
-    """A terrain at height 0: the calibration compares positions in plan only."""
-
-    def height(self, xy: F64) -> F64:
-        return np.zeros(len(xy))
-
-
 def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p: TrainParams,
                         device: Any = "cpu") -> dict[str, Any] | None:
     """The heatmap score threshold of the best F1 on the labelled part of a labelled map.
 
     ``s``: the map as ``label_sample`` makes it (``labelled`` cells on ``label_grid``);
-    ``truth_xy``: (k, 2) the labelled plants' stems, local frame; a detection is a hit within
-    ``radius`` (one-to-one). Thresholds from ``p.threshold_range`` every ``THRESHOLD_STEP``; of
-    those tying for the best F1 the middle of the longest run. None when the labelled part
-    holds no plant. Returns ``score_threshold``, its ``f1``, ``recall``, ``precision``, the
-    best run (``best_from``, ``best_to``) and the counts.
+    ``truth_xy``: (k, 2) the labelled plants' box centres, local frame (``s.box``: where the
+    heatmap peaks); a peak (one per plant, as ``infer.decode`` suppresses them) is a hit within
+    ``radius`` of one (one-to-one). Thresholds from ``p.threshold_range`` every
+    ``THRESHOLD_STEP``; of those tying for the best F1 the middle of the longest run. None when
+    the labelled part holds no plant. Returns ``score_threshold``, its ``f1``, ``recall``,
+    ``precision``, the best run (``best_from``, ``best_to``) and the counts.
     """
     from phenocli.evaluation.detect import match
     from phenocli.perception.learned.data import rasterize
-    from phenocli.perception.learned.infer import LearnedParams, decode, predict_rasters
+    from phenocli.perception.learned.infer import LearnedParams, _suppress, peaks, predict_rasters
 
     assert s.labelled is not None and s.label_grid is not None
     g, lab = s.label_grid, s.labelled
@@ -247,9 +241,12 @@ def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p
     finally:
         net.train(was)
     lo, hi = p.threshold_range
-    inst = decode(out, g, _FlatGround(), np.zeros(3), lo, lp.suppress_share)
-    xy = np.array([i.center[:2] for i in inst], np.float64).reshape(-1, 2)
-    score = np.array([i.score for i in inst], np.float64)
+    iy, ix = peaks(out[0], lo)  # the peaks and box centres as decode reads them
+    r = out[1:, iy, ix]
+    box = g.centers(iy, ix) + r[0:2].T * g.res
+    score = out[0, iy, ix].astype(np.float64)
+    keep = _suppress(box, np.minimum(np.exp(r[2]), np.exp(r[3])), score, lp.suppress_share)
+    xy, score = box[keep], np.round(score[keep], 4)  # rounded as the instances' scores
 
     def inside(q: F64) -> npt.NDArray[np.bool_]:
         iy, ix = g.index(q)
@@ -259,8 +256,8 @@ def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p
     truth = truth_xy[inside(truth_xy)] if len(truth_xy) else truth_xy
     if len(truth) == 0:
         return None
-    keep = inside(xy) if len(xy) else np.zeros(0, bool)
-    xy, score = xy[keep], score[keep]
+    on = inside(xy) if len(xy) else np.zeros(0, bool)
+    xy, score = xy[on], score[on]
     ts = np.round(np.arange(lo, hi + THRESHOLD_STEP / 2, THRESHOLD_STEP), 4)
     rows = []
     for t in ts:  # a few dozen thresholds, each a matching of a few dozen plants
@@ -573,7 +570,7 @@ class Trainer:
         assert self.labels is not None
         s = self.samples[0][0]
         radius = default_radius(read_labels(self.labels)[0])
-        self.calibration = calibrate_threshold(self.net, s, s.stem, radius, self.params, self.device)
+        self.calibration = calibrate_threshold(self.net, s, s.box, radius, self.params, self.device)
         if self.calibration is None:
             log.warning("no labelled plant in the labelled part of the map: score_threshold not calibrated")
         else:

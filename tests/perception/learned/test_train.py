@@ -181,14 +181,14 @@ def test_calibration_takes_the_best_f1_of_the_labelled_part(toy: SimpleNamespace
     false_in = toy.left[0] + np.array([0.0, 1.2])
     far = toy.centres[-1]
     heat = _heat_at(s, np.vstack([toy.left, false_in, far]), [0.3] * len(toy.left) + [0.15, 0.9])
-    cal = calibrate_threshold(_HeatNet(heat), s, s.stem, 0.5, p)
+    cal = calibrate_threshold(_HeatNet(heat), s, s.box, 0.5, p)
     assert cal is not None
     assert cal["f1"] == 1.0 and cal["labels"] == len(toy.left)
     assert cal["best_from"] == pytest.approx(0.16) and cal["best_to"] == pytest.approx(0.30)
     assert cal["score_threshold"] == pytest.approx(0.23)
     # the labelled plants weaker than the false peak: the best F1 keeps them all (recall 1, one false)
     heat = _heat_at(s, np.vstack([toy.left, false_in]), [0.12] * len(toy.left) + [0.5])
-    cal = calibrate_threshold(_HeatNet(heat), s, s.stem, 0.5, p)
+    cal = calibrate_threshold(_HeatNet(heat), s, s.box, 0.5, p)
     assert cal is not None and cal["recall"] == 1.0 and cal["score_threshold"] <= 0.12
 
 
