@@ -3,9 +3,11 @@
 A ``torch.save`` dictionary: ``schema``, ``model`` (``ModelConfig`` fields), ``raster``
 (``RasterParams`` fields: a model is used with the rasters it was trained on), ``weights``
 (the state dict), ``training`` (the generator farms by seed and kind, or the label files and
-map, the model it started from, the settings, steps and seconds), ``figures`` (its measured
-figures) and, in a run's resume file, ``optimizer`` and ``rng``. Written atomically; read with
-``weights_only=True`` (plain tensors and containers, no pickled code runs on load).
+map with the replay farms mixed in, ``"replay": true``; the model it started from, the
+settings, steps and seconds), ``figures`` (its measured figures), in a fine-tuned model
+``score_threshold`` (the heatmap threshold calibrated on the labels, ``pheno detect``'s unless
+the user sets one) and, in a run's resume file, ``optimizer`` and ``rng``. Written atomically;
+read with ``weights_only=True`` (plain tensors and containers, no pickled code runs on load).
 """
 
 from __future__ import annotations
