@@ -322,8 +322,9 @@ def _fine_tune(args: argparse.Namespace) -> None:
           f"{t3 - t2:.0f} (total {t3 - t0:.0f})")
     if t.calibration is not None:
         cal = t.calibration
-        print(f"  calibrated score_threshold {cal['score_threshold']:.2f} on the labelled part: F1 {cal['f1']:.3f} "
-              f"(the same from {cal['best_from']:.2f} to {cal['best_to']:.2f})")
+        how = "kept" if cal["kept"] else f"moved from {cal['prior']:g}, F1 there {cal['prior_f1']:.3f}"
+        print(f"  calibrated score_threshold {cal['score_threshold']:.2f} ({how}) on the labelled part: F1 "
+              f"{cal['f1']:.3f}; best F1 {cal['best_f1']:.3f} from {cal['best_from']:.2f} to {cal['best_to']:.2f}")
     for name, s in (("before", before), ("after", after), ("after at the default threshold", after_default)):
         print(f"  {name:<30} threshold {s['threshold']:.2f} recall {s['recall']:.3f} precision "
               f"{s['precision']:.3f} position {_fmt(s['pos'])} m size {_fmt(s['size'])} m")

@@ -110,11 +110,16 @@ class TrainParams:
     generator farms from ``seed``, kinds in turn). One of each kind keeps every kind in the batch
     and costs seconds to synthesise once into ``cache``."""
     calibrate: bool = True
-    """Fine-tuning: after the run, calibrate the heatmap's score threshold on the labels (the
-    threshold in ``threshold_range`` of the best F1 on the labelled part of the map, the middle
-    of the best run of thresholds when several tie) and store it in the checkpoint."""
+    """Fine-tuning: after the run, calibrate the heatmap's score threshold on the labels and
+    store it in the checkpoint: the starting model's threshold while its F1 on the labelled
+    part of the map is within ``calibration_tie`` of the best, else the threshold in
+    ``threshold_range`` of the best F1 (the middle of the longest run of thresholds reaching it)."""
     threshold_range: tuple[float, float] = (0.1, 0.9)
     """Fine-tuning: the score thresholds the calibration tries (lowest, highest)."""
+    calibration_tie: float = 1.0
+    """Fine-tuning: F1s within this many labelled plants' worth of the best (this / the number of
+    labels) tie with it. A patch of a few dozen labels measures F1 to about one plant, so the
+    starting threshold moves only where the labels say clearly that another one is better."""
     checkpoint_every: int = 100
     eval_every: int = 100
     device: str = "auto"
@@ -141,6 +146,8 @@ class TrainParams:
         self.threshold_range = (float(self.threshold_range[0]), float(self.threshold_range[1]))
         if not 0 < self.threshold_range[0] <= self.threshold_range[1] < 1:
             raise InputError(f"threshold_range must be 0 < lowest <= highest < 1, got {self.threshold_range}")
+        if self.calibration_tie < 0:
+            raise InputError(f"calibration_tie must be >= 0, got {self.calibration_tie}")
         if isinstance(self.raster, dict):
             self.raster = RasterParams(**self.raster)
         if isinstance(self.augment, dict):
@@ -215,16 +222,20 @@ def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tu
 
 
 def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p: TrainParams,
-                        device: Any = "cpu") -> dict[str, Any] | None:
-    """The heatmap score threshold of the best F1 on the labelled part of a labelled map.
+                        device: Any = "cpu", prior: float | None = None) -> dict[str, Any] | None:
+    """The heatmap score threshold for a model, from its F1 on the labelled part of a labelled map.
 
     ``s``: the map as ``label_sample`` makes it (``labelled`` cells on ``label_grid``);
     ``truth_xy``: (k, 2) the labelled plants' box centres, local frame (``s.box``: where the
     heatmap peaks); a peak (one per plant, as ``infer.decode`` suppresses them) is a hit within
     ``radius`` of one (one-to-one). Thresholds from ``p.threshold_range`` every
-    ``THRESHOLD_STEP``; of those tying for the best F1 the middle of the longest run. None when
-    the labelled part holds no plant. Returns ``score_threshold``, its ``f1``, ``recall``,
-    ``precision``, the best run (``best_from``, ``best_to``) and the counts.
+    ``THRESHOLD_STEP``; the best F1's run is the longest run of thresholds within a hair of it.
+    ``prior`` (the starting model's threshold; None: ``LearnedParams.DEFAULT_SCORE_THRESHOLD``)
+    is kept when its F1 is within ``p.calibration_tie`` labels' worth of the best, else the
+    middle of the best run is taken. None when the labelled part holds no plant. Returns
+    ``score_threshold``, its ``f1``, ``recall``, ``precision``, ``kept`` (the prior kept), the
+    best F1 and its run (``best_f1``, ``best_from``, ``best_to``), the prior and its F1, and the
+    counts.
     """
     from phenocli.evaluation.detect import match
     from phenocli.perception.learned.data import rasterize
@@ -259,12 +270,13 @@ def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p
     on = inside(xy) if len(xy) else np.zeros(0, bool)
     xy, score = xy[on], score[on]
     ts = np.round(np.arange(lo, hi + THRESHOLD_STEP / 2, THRESHOLD_STEP), 4)
-    rows = []
-    for t in ts:  # a few dozen thresholds, each a matching of a few dozen plants
+
+    def figures(t: float) -> tuple[float, float, float, int]:
         d = xy[score >= t]
         tp = len(match(d, truth, radius)) if len(d) else 0
-        rec, prec = tp / len(truth), tp / max(len(d), 1)
-        rows.append((2 * tp / (len(d) + len(truth)), rec, prec, len(d), tp))
+        return 2 * tp / (len(d) + len(truth)), tp / len(truth), tp / max(len(d), 1), len(d)
+
+    rows = [figures(float(t)) for t in ts]  # a few dozen thresholds, each a matching of a few dozen plants
     f1 = np.array([r[0] for r in rows])
     best = np.isclose(f1, f1.max())
     # the longest run of thresholds at the best F1: its middle is the farthest from a change
@@ -273,10 +285,15 @@ def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p
     k = int(np.argmax(ends - starts))
     a, b = int(starts[k]), int(ends[k]) - 1
     mid = (a + b) // 2
-    f, rec, prec, nd, tp = rows[mid]
-    return {"score_threshold": float(ts[mid]), "f1": round(f, 4), "recall": round(rec, 4),
-            "precision": round(prec, 4), "best_from": float(ts[a]), "best_to": float(ts[b]),
-            "labels": len(truth), "detections": int(nd), "radius": round(float(radius), 4)}
+    t0 = LearnedParams.DEFAULT_SCORE_THRESHOLD if prior is None else float(prior)
+    at_prior = figures(t0)
+    kept = at_prior[0] >= f1.max() - p.calibration_tie / len(truth) - 1e-9
+    thr, (f, rec, prec, nd) = (t0, at_prior) if kept else (float(ts[mid]), rows[mid])
+    return {"score_threshold": round(thr, 4), "f1": round(f, 4), "recall": round(rec, 4),
+            "precision": round(prec, 4), "kept": bool(kept), "prior": round(t0, 4),
+            "prior_f1": round(at_prior[0], 4), "best_f1": round(float(f1.max()), 4),
+            "best_from": float(ts[a]), "best_to": float(ts[b]), "labels": len(truth), "detections": int(nd),
+            "radius": round(float(radius), 4)}
 
 
 # -- the run ----------------------------------------------------------------------------------------
@@ -357,6 +374,8 @@ class Trainer:
         # the farms the model it starts from learned: the replay farms are drawn from them
         self.trained_on: list[dict[str, Any]] = list(init_ck["training"].get("farms") or []) if init_ck else []
         self.resumed_replay: list[tuple[int, str]] | None = None
+        # the threshold of the model it starts from: the calibration keeps it unless the labels disagree
+        self.init_threshold: float | None = init_ck.get("score_threshold") if init_ck else None
         if ck is not None:
             self.net.load_state_dict(ck["weights"])
             if "optimizer" in ck:
@@ -368,6 +387,7 @@ class Trainer:
             self.history = list(ck.get("history", []))
             # the replay farms of the run resumed, as it recorded them
             self.resumed_replay = [(int(f["seed"]), str(f["kind"])) for f in ck["training"]["farms"] if f.get("replay")]
+            self.init_threshold = ck["training"].get("init_threshold")
             log.info(f"resumed {self.out} at step {self.step} ({self.seconds:.0f} s trained)")
 
     # -- data --------------------------------------------------------------------------------------
@@ -544,7 +564,7 @@ class Trainer:
                          "map": str(self.map_path) if self.map_path else None,
                          "steps": self.step, "seconds": round(self.seconds, 1),
                          "cpu_seconds": round(self.cpu_seconds, 1), "device": str(self.device),
-                         "calibration": self.calibration},
+                         "init_threshold": self.init_threshold, "calibration": self.calibration},
             "figures": self.history[-1] if self.history else {},
             "history": self.history,
         }
@@ -570,14 +590,16 @@ class Trainer:
         assert self.labels is not None
         s = self.samples[0][0]
         radius = default_radius(read_labels(self.labels)[0])
-        self.calibration = calibrate_threshold(self.net, s, s.box, radius, self.params, self.device)
+        self.calibration = calibrate_threshold(self.net, s, s.box, radius, self.params, self.device,
+                                               self.init_threshold)
         if self.calibration is None:
             log.warning("no labelled plant in the labelled part of the map: score_threshold not calibrated")
         else:
             c = self.calibration
-            log.info(f"score_threshold {c['score_threshold']:.2f} calibrated on {c['labels']} labels: F1 {c['f1']:.3f} "
-                     f"(recall {c['recall']:.3f}, precision {c['precision']:.3f}; the same F1 from "
-                     f"{c['best_from']:.2f} to {c['best_to']:.2f})")
+            how = "the starting model's kept" if c["kept"] else f"moved from {c['prior']:g}"
+            log.info(f"score_threshold {c['score_threshold']:.2f} calibrated on {c['labels']} labels ({how}): "
+                     f"F1 {c['f1']:.3f} (recall {c['recall']:.3f}, precision {c['precision']:.3f}; best F1 "
+                     f"{c['best_f1']:.3f} from {c['best_from']:.2f} to {c['best_to']:.2f})")
         return self.calibration
 
     def write_outputs(self) -> dict[str, Any]:

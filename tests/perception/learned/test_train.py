@@ -173,9 +173,10 @@ def _heat_at(s: Any, xy_map: np.ndarray, scores: list[float]) -> np.ndarray:
 
 
 def test_calibration_takes_the_best_f1_of_the_labelled_part(toy: SimpleNamespace) -> None:
-    """The labelled plants peak at 0.3 (under the default 0.35), a false peak of 0.15 lies in the
-    labelled part, a strong one (0.9) outside it: the best F1 (1.0) runs from 0.16 to 0.30, so
-    the threshold is its middle, and what lies outside the labelled part does not count."""
+    """The labelled plants peak at 0.3 (under the default 0.35, where F1 is 0), a false peak of
+    0.15 lies in the labelled part, a strong one (0.9) outside it: the best F1 (1.0) runs from
+    0.16 to 0.30, so the threshold is its middle, and what lies outside the labelled part does
+    not count."""
     p = TrainParams(tile=64)
     s = label_sample(toy.map, toy.labels, p)
     false_in = toy.left[0] + np.array([0.0, 1.2])
@@ -186,10 +187,20 @@ def test_calibration_takes_the_best_f1_of_the_labelled_part(toy: SimpleNamespace
     assert cal["f1"] == 1.0 and cal["labels"] == len(toy.left)
     assert cal["best_from"] == pytest.approx(0.16) and cal["best_to"] == pytest.approx(0.30)
     assert cal["score_threshold"] == pytest.approx(0.23)
+    assert not cal["kept"] and cal["prior"] == LearnedParams.DEFAULT_SCORE_THRESHOLD and cal["prior_f1"] == 0.0
     # the labelled plants weaker than the false peak: the best F1 keeps them all (recall 1, one false)
     heat = _heat_at(s, np.vstack([toy.left, false_in]), [0.12] * len(toy.left) + [0.5])
     cal = calibrate_threshold(_HeatNet(heat), s, s.box, 0.5, p)
     assert cal is not None and cal["recall"] == 1.0 and cal["score_threshold"] <= 0.12
+    # plants at 0.5, a false peak at 0.4: the best F1 (1.0) runs from 0.41 to 0.5, but at the starting
+    # threshold it is 12/13, within one plant's worth of the best on 6 labels: the start is kept ...
+    heat = _heat_at(s, np.vstack([toy.left, false_in]), [0.5] * len(toy.left) + [0.4])
+    cal = calibrate_threshold(_HeatNet(heat), s, s.box, 0.5, p, prior=0.3)
+    assert cal is not None and cal["kept"] and cal["score_threshold"] == 0.3 and cal["best_f1"] == 1.0
+    assert cal["f1"] == pytest.approx(12 / 13, abs=1e-4) and cal["best_from"] == pytest.approx(0.41)
+    # ... unless ties are to be exact: then the middle of the best run
+    cal = calibrate_threshold(_HeatNet(heat), s, s.box, 0.5, TrainParams(tile=64, calibration_tie=0.0), prior=0.3)
+    assert cal is not None and not cal["kept"] and cal["score_threshold"] == pytest.approx(0.45)
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
