@@ -69,6 +69,10 @@ over a quarter of free stems, nurseries under a tenth."""
 FOOTPRINT_SADDLE = 0.6
 """Where stems are seen, a crown with no stem is another plant only past a neck narrower than
 this share of the smaller crown's half-width (``bev.footprint_markers``)."""
+THIN_STEM_SPACING = 0.12
+"""Two stems too thin for a trunk's ring (``_stems``) are two plants from this far apart (m):
+row crops (maize, 0.15-0.25 m in the row) stand closer than ``min_spacing``, which is kept for
+seeds on one trunk or pot (those have a ring, and meet at its centre)."""
 HIDDEN_STEM_SCORE = 0.85
 """Score factor of a plant found by its crown alone (no stem seen): less certain."""
 
@@ -398,18 +402,24 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
         if len(pc) < 3:
             return none
     tree = cKDTree(pc)
-    out: list[F64] = []
-    for q0 in c:
-        q = q0
+
+    def centre_of(q: F64, reach: float) -> F64 | None:
+        near = np.zeros((0, 2))
         for _ in range(3):  # re-centre the window on the column it finds
-            near = pc[tree.query_ball_point(q, 0.5 * min_spacing)]
+            near = pc[tree.query_ball_point(q, reach)]
             if len(near) < 3:
-                break
+                return None
             lo, hi = np.percentile(near, [trim, 100 - trim], axis=0)
             q = 0.5 * (lo + hi)
-        if len(near) < 3:
-            continue
-        if not out or np.min(np.hypot(*(np.asarray(out) - q).T)) >= min_spacing:
+        return q
+
+    # with rings to tell trunks and pots by, seeds stand as close as thin stems do; without,
+    # as close as min_spacing
+    first = min(THIN_STEM_SPACING, min_spacing) if ring is not None else min_spacing
+    out: list[F64] = []
+    for q0 in c:
+        q = centre_of(q0, 0.5 * min_spacing)
+        if q is not None and (not out or np.min(np.hypot(*(np.asarray(out) - q).T)) >= first):
             out.append(q)
     stems = np.asarray(out, dtype=np.float64).reshape(-1, 2)
     radius = np.full(len(stems), np.nan)
@@ -419,10 +429,12 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
     stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
                                      noise=0.05 * res)
-    # two seeds on one thick trunk meet at its centre: keep the first (higher score)
+    # seeds on one trunk or pot meet at its ring's centre: keep the first (higher score); two
+    # stems too thin for a ring are two plants from THIN_STEM_SPACING apart
     keep: list[int] = []
     for i in range(len(stems)):  # loop over stems
-        if not keep or np.min(np.hypot(*(stems[keep] - stems[i]).T)) >= min_spacing:
+        ringed = np.isfinite(radius[keep]) | np.isfinite(radius[i])
+        if not keep or np.all(np.hypot(*(stems[keep] - stems[i]).T) >= np.where(ringed, min_spacing, first)):
             keep.append(i)
     return Stems(stems[keep], seeds[keep], radius[keep])
 
@@ -596,7 +608,7 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
     """Which stems stand free: (k,) True where, in the height ``band`` (the stem core), the
     returns per m² within ``core`` of the stem's axis (or its fitted radius ``radii`` plus
     ``FREE_STEM_MARGIN``, where wider) are at least ``isolation`` times those of the ring out
-    to ``reach``. A trunk, a stalk or a pot stands in free space under its crown; a column
+    to ``reach`` (or to ``FREE_STEM_MARGIN`` short of the nearest other stem, where nearer). A trunk, a stalk or a pot stands in free space under its crown; a column
     of a bush's foliage, found where the foliage reaches down to the ground, has more foliage
     beside it."""
     from scipy.spatial import cKDTree
@@ -605,10 +617,16 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
     sel = (h >= band[0]) & (h < band[1])
     if k == 0 or sel.sum() == 0:
         return np.zeros(k, dtype=bool)
+    # the ring stops short of the nearest other stem (row crops a hand apart): its column is
+    # that plant's, not foliage beside this one
+    out_to = np.full(k, reach)
+    if k > 1:
+        d, _ = cKDTree(stems).query(stems, k=2)
+        out_to = np.clip(d[:, 1] - FREE_STEM_MARGIN, 2 * FREE_STEM_MARGIN, reach)
     rc = np.where(np.isfinite(radii), np.maximum(core, radii + FREE_STEM_MARGIN), core)
-    rc = np.minimum(rc, FREE_STEM_MAX_CORE * reach)
+    rc = np.minimum(rc, FREE_STEM_MAX_CORE * out_to)
     pxy = xy[sel]
-    lists = cKDTree(pxy).query_ball_point(stems, reach)
+    lists = cKDTree(pxy).query_ball_point(stems, out_to)
     cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=k)
     if cnt.sum() == 0:
         return np.zeros(k, dtype=bool)
@@ -618,7 +636,7 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
     n_in = np.bincount(owner[r < rc[owner]], minlength=k).astype(np.float64)
     n_ring = cnt - n_in
     dens_in = n_in / (np.pi * rc ** 2)
-    dens_ring = (n_ring + 1.0) / (np.pi * (reach ** 2 - rc ** 2))
+    dens_ring = (n_ring + 1.0) / (np.pi * (out_to ** 2 - rc ** 2))
     return np.asarray(dens_in >= isolation * dens_ring)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from phenocli.perception.detect import DetectParams, detect
 from phenocli.perception.stems import free_stems
@@ -83,18 +84,20 @@ def test_bushes_with_hidden_stems_are_one_plant_each() -> None:
     assert len(detect(pts, DetectParams(bush_neck=0.6)).instances.instances) < len(cen)
 
 
-def _crops_fence_post(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _crops_fence_post(rng: np.random.Generator, spacing: float = 0.5,
+                      leaves_across: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """A row of crop plants (a stalk with two leaves in one vertical plane: thinner than
-    min_crown across), a fence beside them and a bare post, on flat ground; map points and
-    the plants' stalks."""
+    min_crown across) ``spacing`` apart (their leaves across the row, within 25 degrees, with
+    ``leaves_across``: maize in a dense row), a fence beside them and a bare post, on flat
+    ground; map points and the plants' stalks."""
     parts, stalks = [], []
     for k in range(8):
-        c = np.array([0.5 * k, 0.0])
+        c = np.array([spacing * k, 0.0])
         height = rng.uniform(0.8, 1.4)
         z = rng.uniform(0.0, height, 600)
         a = rng.uniform(0, 2 * math.pi, 600)
         parts.append(np.column_stack([c + 0.012 * np.column_stack([np.cos(a), np.sin(a)]), z]))
-        leaf_dir = rng.uniform(0, math.pi)
+        leaf_dir = math.pi / 2 + rng.uniform(-0.45, 0.45) if leaves_across else rng.uniform(0, math.pi)
         for lz in (0.5 * height, 0.8 * height):  # two leaves, out to 0.2 m either side
             t = rng.uniform(-0.2, 0.2, 400)
             xy = c + np.outer(t, [math.cos(leaf_dir), math.sin(leaf_dir)])
@@ -128,3 +131,24 @@ def test_leafy_crops_found_fence_and_post_not() -> None:
     assert np.all(d.min(axis=1) < 0.05)  # every crop, at its stalk
     assert len(c) == len(stalks)  # nothing on the fence or the post
     assert len(found(DetectParams(mode="stems", leaf_span=0.0))) < len(stalks) // 2
+
+
+def test_row_crops_a_hand_apart_are_each_a_plant(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Maize stands 0.15-0.25 m apart in the row, closer than min_spacing (0.3 m): stalks too thin
+    for a trunk's ring are plants from THIN_STEM_SPACING apart; held to min_spacing, every other
+    one is lost, so the test can fail. (Of the 8 here, 2 are still dropped as too thin: the
+    watershed gives each a region at most the spacing wide along the row.)"""
+    import phenocli.perception.stems as stems
+
+    rng = np.random.default_rng(7)
+    pts, stalks = _crops_fence_post(rng, spacing=0.2, leaves_across=True)
+    pts = pts + OFFSET
+
+    def recall() -> float:
+        c = detect(pts, DetectParams(mode="stems")).instances.centers()[:, :2] - OFFSET[:2]
+        d = np.hypot(*(stalks[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+        return float(np.mean(d.min(axis=1) < 0.05))
+
+    assert recall() >= 0.75
+    monkeypatch.setattr(stems, "THIN_STEM_SPACING", 0.3)
+    assert recall() <= 0.5
