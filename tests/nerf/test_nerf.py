@@ -478,7 +478,8 @@ def test_minutes_leave_time_for_the_evaluation(sphere: Path, tmp_path: Path, mon
 
     # plenty of allowance: the whole budget is trained, and metrics.json says what took how long
     fast = {"steps": None, "grid_warmup": 2, "grid_every": 2, "batch_rays": 256}  # the grid culls at once
-    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.08, **fast))
+    # (the grid every step here, so the first timing comes after 3 steps even on a loaded machine)
+    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.08, **{**fast, "grid_warmup": 1, "grid_every": 1}))
     tr.run()
     m = tr.write_outputs()
     assert not m["stopped_for_eval"] and m["train_seconds"] >= 4.8
