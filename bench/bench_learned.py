@@ -32,6 +32,8 @@ PASS = 0.97
 MIN_TREE = 10.0
 RADIUS_TRUTH = 2.0
 RADIUS_SENSORS = 1.5
+PATCH_MARGIN = 1.0
+"""--fine-tune: the labelled patch is the hull of the 10 plants' boxes grown by this (m)."""
 
 
 def _farm(seed: int, kind: str, work: Path, view: str | None = None) -> tuple[Path, Path]:
@@ -136,8 +138,10 @@ def main() -> None:
                     help="keep the default score threshold (TrainParams.calibrate off)")
     ap.add_argument("--fine-tune-patch", choices=["region", "hull"], default="region",
                     help="region: the labels as a GeoJSON of boxes with the patch marked labelled, every plant "
-                         "in it labelled; hull: the labels as instances.json, the labelled part their hull grown "
-                         "by the margin (which holds plants of the patch's edge left unlabelled)")
+                         "in it labelled; hull: the labels as instances.json, the labelled part as train-detector "
+                         "takes it (TrainParams.label_margin)")
+    ap.add_argument("--fine-tune-margin", type=float, default=None, metavar="M",
+                    help="TrainParams.label_margin (default: the dataclass's)")
     ap.add_argument("--big", type=int, default=0, metavar="N",
                     help="only the timing: learned and fused on the sample orchard tiled to N points "
                          "(bench_detect's tiling)")
@@ -258,7 +262,7 @@ def _fine_tune(args: argparse.Namespace) -> None:
     from phenocli.io.pointcloud import read_cloud
     from phenocli.io.truth import read_truth
     from phenocli.perception.learned.infer import LearnedParams, detect_learned, load_model
-    from phenocli.perception.learned.train import Trainer, TrainParams
+    from phenocli.perception.learned.train import Trainer, TrainParams, label_area
 
     torch.set_num_threads(1)
     kind = args.fine_tune
@@ -273,8 +277,10 @@ def _fine_tune(args: argparse.Namespace) -> None:
         p = replace(p, replay_share=args.fine_tune_replay)
     if args.fine_tune_no_calibrate:
         p = replace(p, calibrate=False)
+    if args.fine_tune_margin is not None:
+        p = replace(p, label_margin=args.fine_tune_margin)
     ten = [truth.instances[k] for k in near]
-    hull = MultiPoint([tuple(q) for i in ten for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
+    hull = MultiPoint([tuple(q) for i in ten for q in i.corners_xy()]).convex_hull.buffer(PATCH_MARGIN)
     # a user labels every plant of the patch: the labelled part counts as "no other plant here"
     labels = InstanceSet([i for i in truth.instances if contains_xy(hull, i.center[0], i.center[1])], "map")
     if args.fine_tune_patch == "region":
@@ -290,8 +296,9 @@ def _fine_tune(args: argparse.Namespace) -> None:
     else:
         lab = args.work / f"labels_{kind}.json"
         write_instances(lab, labels)
-        hull = MultiPoint([tuple(q) for i in labels.instances
-                           for q in i.corners_xy()]).convex_hull.buffer(p.label_margin)
+        # the labelled part as train-detector takes it (label_area): what lies in it is not scored
+        bc = [np.asarray(i.extra.get("box_center", i.center[:2]), float) for i in labels.instances]
+        hull, _ = label_area(np.array(bc), np.vstack([i.corners_xy() for i in labels.instances]), p.label_margin)
     rest = InstanceSet([i for i in truth.instances if not contains_xy(hull, i.center[0], i.center[1])], "map")
 
     def score(model: Any, lp: LearnedParams) -> dict[str, Any]:
@@ -316,7 +323,8 @@ def _fine_tune(args: argparse.Namespace) -> None:
     replay = [f"{f['kind']} {f['seed']}" for f in t.farms if f.get("replay")]
     print(f"fine-tuning on {kind} farm seed {args.first_seed + 100} ({args.fine_tune_view or 'drawn'} view): "
           f"{len(labels.instances)} labelled plants (the "
-          f"patch round the 10 nearest a corner, {args.fine_tune_patch}), {len(rest.instances)} "
+          f"patch round the 10 nearest a corner, {args.fine_tune_patch}, label_margin {p.label_margin}), "
+          f"{len(rest.instances)} "
           f"others scored; replay share {p.replay_share:g} of {len(replay)} farms ({', '.join(replay) or '-'}); "
           f"{t.step} steps; seconds: data {t1 - t0:.0f}, training {t2 - t1:.0f}, calibration and writing "
           f"{t3 - t2:.0f} (total {t3 - t0:.0f})")

@@ -7,7 +7,8 @@ with the kinds taken in turn (``FARM_KINDS``), mapped, reduced to rasters' input
 augmentations (``data.Augment``). Labels: the user's corrected instances (``instances.json``
 or its GeoJSON edited in a GIS: boxes moved, added, deleted) over their map; only the labelled
 part of the map counts: the polygons marked ``"labelled": true`` in the GeoJSON, else the hull
-of the labels grown by ``label_margin``. Elsewhere nothing is taken as background.
+of the labels grown halfway to the next plant (``label_area``). Elsewhere nothing is taken as
+background.
 
 Fine-tuning does not forget: each batch mixes tiles of generator farms (replay: the smallest
 farm of each kind the starting model trained on, its checkpoint's ``training.farms``, cached
@@ -49,8 +50,8 @@ from phenocli.perception.learned.data import (
     synth_farm,
 )
 
-__all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_sample", "read_labels",
-           "replay_farms"]
+__all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_area", "label_sample",
+           "read_labels", "replay_farms"]
 
 read_labels = read_instance_labels  # the io module is the one reader of label files
 
@@ -96,9 +97,13 @@ class TrainParams:
     augment: Augment = field(default_factory=Augment)
     cache: str = "work/detector-farms"
     """Folder of the cached farms (npz)."""
-    label_margin: float = 1.0
-    """The labelled part of a map: the hull of the labels grown by this (m), unless the GeoJSON
-    marks polygons ``"labelled": true``."""
+    label_margin: float | None = None
+    """The labelled part of a map, unless the GeoJSON marks polygons ``"labelled": true``: the
+    hull of the labels' boxes grown by this (m). None: the hull of the labels' box centres grown
+    by half their median spacing (nearest neighbour), so it ends halfway to the next plant and
+    an unlabelled plant beyond the patch stays out of it (with one label: its box). A fixed 1 m
+    round the boxes of a field's patch (plants 0.32 m apart) held 23 unlabelled plants beside
+    33 labelled ones, all taught as background: the fine-tuned model lost recall 0.88 -> 0.77."""
     replay_share: float = 0.5
     """Fine-tuning: the share of each batch's tiles cut from generator farms the starting model
     learned (replay), the rest from the labelled map. A few plants of one map alone pull the
@@ -136,7 +141,8 @@ class TrainParams:
             raise InputError(f"minutes must be positive, got {self.minutes}")
         if self.tile < 32 or self.tile % 2 ** self.levels:
             raise InputError(f"tile must be >= 32 and a multiple of 2^levels, got {self.tile}")
-        if not self.lr > 0 or self.weight_decay < 0 or self.label_margin < 0 or self.threads < 0:
+        if (not self.lr > 0 or self.weight_decay < 0 or (self.label_margin is not None and self.label_margin < 0)
+                or self.threads < 0):
             raise InputError("lr must be positive; weight_decay, label_margin and threads >= 0")
         if not 0 <= self.replay_share < 1 or self.replay_farms < 0:
             raise InputError(f"replay_share must be in [0, 1) and replay_farms >= 0, got {self.replay_share}, "
@@ -155,10 +161,27 @@ class TrainParams:
 
 
 # -- labels ---------------------------------------------------------------------------------------
+def label_area(box_xy: F64, corners: F64, margin: float | None) -> tuple[Any, float]:
+    """The labelled part round labels without marked polygons (shapely, in the frame of the
+    inputs) and the margin it was grown by: the hull of the boxes' ``corners`` ((4k, 2)) grown
+    by ``margin``, or with ``margin`` None the hull of the box centres ``box_xy`` ((k, 2))
+    grown by half their median nearest-neighbour spacing (``TrainParams.label_margin``)."""
+    from scipy.spatial import cKDTree
+    from shapely.geometry import MultiPoint
+
+    if margin is not None:
+        return MultiPoint([tuple(q) for q in corners]).convex_hull.buffer(margin), float(margin)
+    if len(box_xy) < 2:
+        return MultiPoint([tuple(q) for q in corners]).convex_hull, 0.0
+    d, _ = cKDTree(box_xy).query(box_xy, k=2)
+    half = 0.5 * float(np.median(d[:, 1]))
+    return MultiPoint([tuple(q) for q in box_xy]).convex_hull.buffer(half), half
+
+
 def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSample:
     """The user's map with their labels as a ``FarmSample`` whose ``labelled`` cells are the
     labelled part of the map."""
-    from shapely.geometry import MultiPoint, Polygon
+    from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
     from phenocli.io.pointcloud import read_cloud
@@ -190,7 +213,7 @@ def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSampl
                             for g in regions])
     else:
         corners = np.vstack([i.corners_xy() for i in inst.instances]) - s.origin[:2]
-        area = MultiPoint([tuple(q) for q in corners]).convex_hull.buffer(p.label_margin)
+        area, _ = label_area(s.box, corners, p.label_margin)
     grid = Grid.around(s.xy, p.raster.res, pad=2)
     from shapely import contains_xy
 

@@ -19,7 +19,14 @@ from phenocli.io.pointcloud import Cloud, write_cloud
 from phenocli.perception.learned import train as train_mod
 from phenocli.perception.learned.data import RasterParams, farm_sample
 from phenocli.perception.learned.infer import LearnedParams, load_model
-from phenocli.perception.learned.train import Trainer, TrainParams, calibrate_threshold, label_sample, replay_farms
+from phenocli.perception.learned.train import (
+    Trainer,
+    TrainParams,
+    calibrate_threshold,
+    label_area,
+    label_sample,
+    replay_farms,
+)
 from tests.conftest import run_pheno
 
 torch.set_num_threads(1)
@@ -240,3 +247,23 @@ def test_calibrated_threshold_is_stored_and_used_unless_the_user_sets_one(
     cfg.write_text("[detect.learned]\nscore_threshold = 1.5\n")
     r = run_pheno("detect", toy.map, "-o", out, "--method", "learned", "--model", model, "--config", cfg)
     assert r.returncode == 2 and "score_threshold must be in (0, 1)" in r.stderr
+
+
+def test_label_area_ends_halfway_to_the_next_plant() -> None:
+    """A patch of a dense row crop (plants 0.5 m apart, 0.4 m boxes) labelled 3 x 3, turned and
+    UTM-offset: the default labelled part stops halfway to the unlabelled neighbours; 1 m round
+    the boxes (a fixed margin) would take two rings of them for background."""
+    grid = np.array([[0.5 * i, 0.5 * j] for j in range(7) for i in range(7)])
+    xy = _turn(grid) + UTM[:2]
+    lab = (grid[:, 0] <= 1.0) & (grid[:, 1] <= 1.0)
+    boxes = _truth(xy[lab])
+    corners = np.vstack([i.corners_xy() for i in boxes.instances])
+    from shapely import contains_xy
+
+    area, margin = label_area(xy[lab], corners, None)
+    assert margin == pytest.approx(0.25)
+    assert contains_xy(area, xy[lab, 0], xy[lab, 1]).all() and not contains_xy(area, xy[~lab, 0], xy[~lab, 1]).any()
+    fixed, _ = label_area(xy[lab], corners, 1.0)
+    assert int(contains_xy(fixed, xy[~lab, 0], xy[~lab, 1]).sum()) >= 16
+    one, m1 = label_area(xy[lab][:1], corners[:4], None)  # one label: its box
+    assert m1 == 0.0 and one.area == pytest.approx(0.8 * 0.8)
