@@ -50,8 +50,8 @@ from phenocli.perception.learned.data import (
     synth_farm,
 )
 
-__all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_area", "label_sample",
-           "read_labels", "replay_farms"]
+__all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_area", "label_peaks",
+           "label_sample", "leave_out", "read_labels", "replay_farms", "spare_unlabelled"]
 
 read_labels = read_instance_labels  # the io module is the one reader of label files
 
@@ -97,13 +97,20 @@ class TrainParams:
     augment: Augment = field(default_factory=Augment)
     cache: str = "work/detector-farms"
     """Folder of the cached farms (npz)."""
-    label_margin: float | None = None
+    label_margin: float | None = 1.0
     """The labelled part of a map, unless the GeoJSON marks polygons ``"labelled": true``: the
-    hull of the labels' boxes grown by this (m). None: the hull of the labels' box centres grown
-    by half their median spacing (nearest neighbour), so it ends halfway to the next plant and
-    an unlabelled plant beyond the patch stays out of it (with one label: its box). A fixed 1 m
-    round the boxes of a field's patch (plants 0.32 m apart) held 23 unlabelled plants beside
-    33 labelled ones, all taught as background: the fine-tuned model lost recall 0.88 -> 0.77."""
+    hull of the labels' boxes grown by this (m), the margin holding background next to the
+    labels (see ``spare_unlabelled``). None: the hull of the labels' box centres grown by half
+    their median spacing, ending halfway to the next plant (with one label: its box); on
+    bench_learned's field patch that left no background past the rows' ends, and the fine-tuned
+    model put plants there (precision 0.99 -> 0.91)."""
+    spare_unlabelled: bool = True
+    """Labels without marked polygons: where the starting model sees a plant (a peak at its
+    threshold) in the margin outside the labels' boxes' hull and no label lies within the
+    matching radius (``evaluation.detect.default_radius``), the cells round it are left out of
+    the labelled part: most likely a plant the user did not label, not background. A field
+    patch's 1 m margin (plants 0.32 m apart) held 23 unlabelled plants beside 33 labelled, all
+    taught as background: the fine-tuned model lost recall 0.88 -> 0.77."""
     replay_share: float = 0.5
     """Fine-tuning: the share of each batch's tiles cut from generator farms the starting model
     learned (replay), the rest from the labelled map. A few plants of one map alone pull the
@@ -244,6 +251,79 @@ def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tu
     return out[:n]
 
 
+def label_peaks(net: Any, s: FarmSample, p: TrainParams, threshold: float,
+                device: Any = "cpu") -> tuple[F64, F64, F64]:
+    """The network's plants on a labelled map's ``label_grid``, one per plant as
+    ``infer.decode`` reads them: (k, 2) box centres (local frame), (k,) smaller box sides and
+    (k,) scores (rounded as the instances' scores), best first."""
+    from phenocli.perception.learned.data import rasterize
+    from phenocli.perception.learned.infer import LearnedParams, _suppress, peaks, predict_rasters
+
+    assert s.label_grid is not None
+    g = s.label_grid
+    lp = LearnedParams()
+    ras = rasterize(s.xy, s.h, s.inten, g, p.raster)
+    was = net.training
+    net.eval()
+    try:
+        out = predict_rasters(net, ras, lp.tile, device)
+    finally:
+        net.train(was)
+    iy, ix = peaks(out[0], threshold)
+    r = out[1:, iy, ix]
+    box = g.centers(iy, ix) + r[0:2].T * g.res
+    side = np.minimum(np.exp(r[2]), np.exp(r[3])).astype(np.float64)
+    score = out[0, iy, ix].astype(np.float64)
+    keep = _suppress(box, side, score, lp.suppress_share)
+    return box[keep], side[keep], np.round(score[keep], 4)
+
+
+def _inside(s: FarmSample, q: F64) -> npt.NDArray[np.bool_]:
+    """Which of (n, 2) local points lie in a labelled map's labelled cells."""
+    assert s.label_grid is not None and s.labelled is not None
+    g = s.label_grid
+    if len(q) == 0:
+        return np.zeros(0, bool)
+    iy, ix = g.index(q)
+    on = (q[:, 0] >= g.x0) & (q[:, 0] < g.x0 + g.nx * g.res) & (q[:, 1] >= g.y0) & (q[:, 1] < g.y0 + g.ny * g.res)
+    return on & s.labelled[iy, ix]
+
+
+def spare_unlabelled(net: Any, s: FarmSample, core: Any, radius: float, threshold: float, p: TrainParams,
+                     device: Any = "cpu") -> F64:
+    """(k, 3) discs (x, y local, radius) round the plants the network sees in the margin of the
+    labelled part (outside ``core``, the hull of the labels' boxes, shapely, local frame) with
+    no label within ``radius``: to leave out of the labelled part (``leave_out``,
+    ``TrainParams.spare_unlabelled``). Each disc is half the plant's smaller box side, at most
+    halfway to the nearest label, at least a cell."""
+    from scipy.spatial import cKDTree
+    from shapely import contains_xy
+
+    assert s.label_grid is not None and s.labelled is not None
+    box, side, _ = label_peaks(net, s, p, threshold, device)
+    if len(box) == 0 or len(s.box) == 0:
+        return np.zeros((0, 3))
+    d, _ = cKDTree(s.box).query(box)
+    cand = (d > radius) & ~np.asarray(contains_xy(core, box[:, 0], box[:, 1]), bool) & _inside(s, box)
+    rad = np.maximum(np.minimum(0.5 * side[cand], 0.5 * d[cand]), s.label_grid.res)
+    return np.column_stack([box[cand], rad])
+
+
+def leave_out(s: FarmSample, discs: F64) -> FarmSample:
+    """``s`` with the labelled cells within (k, 3) ``discs`` (x, y local, radius) unlabelled."""
+    from scipy.spatial import cKDTree
+
+    assert s.label_grid is not None and s.labelled is not None
+    if len(discs) == 0:
+        return s
+    ly, lx = np.nonzero(s.labelled)
+    dist, k = cKDTree(discs[:, :2]).query(s.label_grid.centers(ly, lx))
+    off = dist <= discs[k, 2]
+    mask = s.labelled.copy()
+    mask[ly[off], lx[off]] = False
+    return s._replace(labelled=mask)
+
+
 def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p: TrainParams,
                         device: Any = "cpu", prior: float | None = None) -> dict[str, Any] | None:
     """The heatmap score threshold for a model, from its F1 on the labelled part of a labelled map.
@@ -261,36 +341,15 @@ def calibrate_threshold(net: Any, s: FarmSample, truth_xy: F64, radius: float, p
     counts.
     """
     from phenocli.evaluation.detect import match
-    from phenocli.perception.learned.data import rasterize
-    from phenocli.perception.learned.infer import LearnedParams, _suppress, peaks, predict_rasters
+    from phenocli.perception.learned.infer import LearnedParams
 
     assert s.labelled is not None and s.label_grid is not None
-    g, lab = s.label_grid, s.labelled
-    lp = LearnedParams()
-    ras = rasterize(s.xy, s.h, s.inten, g, p.raster)
-    was = net.training
-    net.eval()
-    try:
-        out = predict_rasters(net, ras, lp.tile, device)
-    finally:
-        net.train(was)
     lo, hi = p.threshold_range
-    iy, ix = peaks(out[0], lo)  # the peaks and box centres as decode reads them
-    r = out[1:, iy, ix]
-    box = g.centers(iy, ix) + r[0:2].T * g.res
-    score = out[0, iy, ix].astype(np.float64)
-    keep = _suppress(box, np.minimum(np.exp(r[2]), np.exp(r[3])), score, lp.suppress_share)
-    xy, score = box[keep], np.round(score[keep], 4)  # rounded as the instances' scores
-
-    def inside(q: F64) -> npt.NDArray[np.bool_]:
-        iy, ix = g.index(q)
-        on = (q[:, 0] >= g.x0) & (q[:, 0] < g.x0 + g.nx * g.res) & (q[:, 1] >= g.y0) & (q[:, 1] < g.y0 + g.ny * g.res)
-        return on & lab[iy, ix]
-
-    truth = truth_xy[inside(truth_xy)] if len(truth_xy) else truth_xy
+    xy, _, score = label_peaks(net, s, p, lo, device)
+    truth = truth_xy[_inside(s, truth_xy)]
     if len(truth) == 0:
         return None
-    on = inside(xy) if len(xy) else np.zeros(0, bool)
+    on = _inside(s, xy)
     xy, score = xy[on], score[on]
     ts = np.round(np.arange(lo, hi + THRESHOLD_STEP / 2, THRESHOLD_STEP), 4)
 
@@ -397,6 +456,7 @@ class Trainer:
         # the farms the model it starts from learned: the replay farms are drawn from them
         self.trained_on: list[dict[str, Any]] = list(init_ck["training"].get("farms") or []) if init_ck else []
         self.resumed_replay: list[tuple[int, str]] | None = None
+        self.resumed_spared: list[list[float]] | None = None
         # the threshold of the model it starts from: the calibration keeps it unless the labels disagree
         self.init_threshold: float | None = init_ck.get("score_threshold") if init_ck else None
         if ck is not None:
@@ -411,6 +471,7 @@ class Trainer:
             # the replay farms of the run resumed, as it recorded them
             self.resumed_replay = [(int(f["seed"]), str(f["kind"])) for f in ck["training"]["farms"] if f.get("replay")]
             self.init_threshold = ck["training"].get("init_threshold")
+            self.resumed_spared = next((f.get("spared") for f in ck["training"]["farms"] if "labels" in f), None)
             log.info(f"resumed {self.out} at step {self.step} ({self.seconds:.0f} s trained)")
 
     # -- data --------------------------------------------------------------------------------------
@@ -422,10 +483,27 @@ class Trainer:
         if self.fine_tune:
             assert self.labels is not None and self.map_path is not None
             s = label_sample(self.map_path, self.labels, p)
+            inst, regions = read_labels(self.labels)
+            discs = np.zeros((0, 3))
+            if self.resumed_spared is not None:  # as the run resumed found them (map frame)
+                discs = np.asarray(self.resumed_spared, np.float64).reshape(-1, 3) - np.r_[s.origin[:2], 0.0]
+            elif p.spare_unlabelled and not regions:  # with the starting model's eyes
+                from phenocli.evaluation.detect import default_radius
+                from phenocli.perception.learned.infer import LearnedParams
+
+                corners = np.vstack([i.corners_xy() for i in inst.instances]) - s.origin[:2]
+                core, _ = label_area(s.box, corners, 0.0)
+                thr = LearnedParams.DEFAULT_SCORE_THRESHOLD if self.init_threshold is None else self.init_threshold
+                discs = spare_unlabelled(self.net, s, core, default_radius(inst), thr, p, self.device)
+                if len(discs):
+                    log.info(f"{len(discs)} plants the starting model sees in the labels' margin, unlabelled, are "
+                             "left out of the labelled part (spare_unlabelled)")
+            s = leave_out(s, discs)
             self.samples = [(s, Blocks(s.xy))]
             self.n_user = 1
             self.farms = [{"labels": str(self.labels), "map": str(self.map_path), "plants": len(s.stem),
-                           "labelled_cells": int(s.labelled.sum()) if s.labelled is not None else None}]
+                           "labelled_cells": int(s.labelled.sum()) if s.labelled is not None else None,
+                           "spared": np.round(discs + np.r_[s.origin[:2], 0.0], 4).tolist()}]
             farms = (self.resumed_replay if self.resumed_replay is not None
                      else replay_farms(self.trained_on, p.replay_farms, p.seed) if p.replay_share > 0 else [])
         else:
