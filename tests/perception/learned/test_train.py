@@ -25,7 +25,9 @@ from phenocli.perception.learned.train import (
     calibrate_threshold,
     label_area,
     label_sample,
+    leave_out,
     replay_farms,
+    spare_unlabelled,
 )
 from tests.conftest import run_pheno
 
@@ -267,3 +269,30 @@ def test_label_area_ends_halfway_to_the_next_plant() -> None:
     assert int(contains_xy(fixed, xy[~lab, 0], xy[~lab, 1]).sum()) >= 16
     one, m1 = label_area(xy[lab][:1], corners[:4], None)  # one label: its box
     assert m1 == 0.0 and one.area == pytest.approx(0.8 * 0.8)
+
+
+def test_plants_the_model_sees_in_the_margin_are_spared(toy: SimpleNamespace) -> None:
+    """Labels of the left plants with a 2.5 m margin: the margin takes in the next column of
+    plants (unlabelled); where the network sees a plant there and no label is near, its cells
+    leave the labelled part, the labels' own cells stay."""
+    p = TrainParams(tile=64, label_margin=2.5)
+    s = label_sample(toy.map, toy.labels, p)
+    assert s.label_grid is not None and s.labelled is not None
+    heat = _heat_at(s, toy.centres, [0.6] * len(toy.centres))
+    inst = _truth(toy.left)
+    corners = np.vstack([i.corners_xy() for i in inst.instances]) - s.origin[:2]
+    core, _ = label_area(s.box, corners, 0.0)
+    discs = spare_unlabelled(_HeatNet(heat), s, core, 0.5, 0.35, p)
+    nxt = toy.centres[(CENTRES[:, 0] > 5.0) & (CENTRES[:, 0] < 6.0)] - s.origin[:2]  # the column next to the labels
+    assert len(nxt) == 3 and len(discs) == 3
+    assert np.allclose(np.sort(discs[:, 0]), np.sort(nxt[:, 0]), atol=0.1)
+    assert np.all((discs[:, 2] >= s.label_grid.res) & (discs[:, 2] <= 0.4 + 1e-6))
+    t = leave_out(s, discs)
+    g = s.label_grid
+    assert t.labelled is not None
+    iy, ix = g.index(nxt)
+    assert s.labelled[iy, ix].all() and not t.labelled[iy, ix].any()
+    ly, lx = g.index(s.box)
+    assert t.labelled[ly, lx].all() and t.labelled.sum() < s.labelled.sum()
+    # not seen by the network: nothing spared
+    assert len(spare_unlabelled(_HeatNet(heat * 0.5), s, core, 0.5, 0.35, p)) == 0
