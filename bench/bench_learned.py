@@ -136,10 +136,10 @@ def main() -> None:
                     help="TrainParams.replay_share (0: the labels alone; default: the dataclass's)")
     ap.add_argument("--fine-tune-no-calibrate", action="store_true",
                     help="keep the default score threshold (TrainParams.calibrate off)")
-    ap.add_argument("--fine-tune-patch", choices=["region", "hull"], default="region",
-                    help="region: the labels as a GeoJSON of boxes with the patch marked labelled, every plant "
-                         "in it labelled; hull: the labels as instances.json, the labelled part as train-detector "
-                         "takes it (TrainParams.label_margin)")
+    ap.add_argument("--fine-tune-patch", choices=["hull", "region"], default="hull",
+                    help="hull (as the earlier figures): the labels as instances.json, the labelled part as "
+                         "train-detector takes it (TrainParams.label_margin, spare_unlabelled); region: the labels "
+                         "as a GeoJSON of boxes with the patch marked labelled, every plant in it labelled")
     ap.add_argument("--fine-tune-margin", type=float, default=None, metavar="M",
                     help="TrainParams.label_margin (default: the dataclass's)")
     ap.add_argument("--big", type=int, default=0, metavar="N",

@@ -110,12 +110,15 @@ class TrainParams:
     matching radius (``evaluation.detect.default_radius``), the cells round it are left out of
     the labelled part: most likely a plant the user did not label, not background. A field
     patch's 1 m margin (plants 0.32 m apart) held 23 unlabelled plants beside 33 labelled, all
-    taught as background: the fine-tuned model lost recall 0.88 -> 0.77."""
+    taught as background: recall 0.88 -> 0.79 after fine-tuning with replay, 0.88 with 19 of them
+    spared."""
     replay_share: float = 0.5
     """Fine-tuning: the share of each batch's tiles cut from generator farms the starting model
-    learned (replay), the rest from the labelled map. A few plants of one map alone pull the
-    network away from what it knew: on bench_learned's field farm (seed 9101) 150 steps on its
-    labels alone lowered the heatmap's peaks and recall from 0.88 to 0.77 (0: no replay)."""
+    learned (replay), the rest from the labelled map (0: no replay). A few plants of one map
+    alone pull the network away from what it knew: bench_learned's field farm (seed 9101, 150
+    steps), recall 0.88 -> 0.80 on its labels alone with the unlabelled plants spared, 0.88 ->
+    0.88 with half of each batch replayed (precision 1.00); with the patch marked in a GeoJSON,
+    precision 1.00 -> 0.91 alone, 0.99 replayed."""
     replay_farms: int = 6
     """Fine-tuning: how many replay farms, the smallest (fewest points) of each kind in turn among
     the starting model's training farms (``training.farms`` of its checkpoint; if it has none,
