@@ -477,9 +477,10 @@ def test_minutes_leave_time_for_the_evaluation(sphere: Path, tmp_path: Path, mon
     from phenocli.nerf import train
 
     # plenty of allowance: the whole budget is trained, and metrics.json says what took how long
-    fast = {"steps": None, "grid_warmup": 2, "grid_every": 2, "batch_rays": 256}  # the grid culls at once
-    # (the grid every step here, so the first timing comes after 3 steps even on a loaded machine)
-    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.08, **{**fast, "grid_warmup": 1, "grid_every": 1}))
+    # the grid culls at once (every step from the first), so the first timing comes after 3 steps
+    # even on a loaded machine
+    fast = {"steps": None, "grid_warmup": 1, "grid_every": 1, "batch_rays": 256}
+    tr = train.Trainer(sphere, tmp_path / "a", _settings(minutes=0.08, **fast))
     tr.run()
     m = tr.write_outputs()
     assert not m["stopped_for_eval"] and m["train_seconds"] >= 4.8
@@ -492,7 +493,7 @@ def test_minutes_leave_time_for_the_evaluation(sphere: Path, tmp_path: Path, mon
     monkeypatch.setattr(train, "EVAL_FIXED_S", 1000.0)
     tr = train.Trainer(sphere, tmp_path / "b", _settings(minutes=0.1, **fast))
     tr.run()
-    assert tr.stopped_for_eval and tr.step >= 2 + 2 * 2 and tr.train_seconds < 0.5 * 6.0
+    assert tr.stopped_for_eval and tr.step >= 1 + 2 * 1 and tr.train_seconds < 0.5 * 6.0
     # without held-out views there is nothing to wait for
     tr = train.Trainer(sphere, tmp_path / "c", _settings(minutes=0.05, holdout=0, **fast))
     assert tr.estimate_eval_seconds() is None and not tr._out_of_time_for_eval()
