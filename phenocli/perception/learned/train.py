@@ -60,6 +60,9 @@ F64 = npt.NDArray[np.float64]
 
 MIN_LABEL_POINTS = 5
 """A label box with fewer map points than this above the ground has nothing of the map under it."""
+LABEL_REACH_SPACINGS = 2.0
+"""A label's points are counted out to at least this many point spacings of the map from its
+centre: a disc that holds about a dozen returns wherever the map has any."""
 MIN_LABELS_ON_MAP = 0.5
 """At least this share of the labels must have map points under them, else the labels are
 taken to be in another frame than the map."""
@@ -209,12 +212,24 @@ def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSampl
     s = farm_sample(cloud.xyz, cloud.intensity, inst, p.raster)
     from scipy.spatial import cKDTree
 
+    from phenocli.perception.canopy import point_density
+
     veg = s.h > p.raster.ground_band
     tree = cKDTree(s.xy[veg])
-    r = np.array([max(0.1, 0.5 * min(i.size[0], i.size[1])) for i in inst.instances])
+    # a label's disc: its box, and at least LABEL_REACH_SPACINGS of the map's point spacing, so a
+    # sparse map (an airborne scan of a field: a return or two per thin plant) is not refused
+    spacing = 1.0 / math.sqrt(max(point_density(s.xy), 1e-9))
+    r = np.array([max(0.1, 0.5 * min(i.size[0], i.size[1]), LABEL_REACH_SPACINGS * spacing) for i in inst.instances])
     counts = np.array([len(x) for x in tree.query_ball_point(s.stem, r)])
     on = counts >= MIN_LABEL_POINTS
     if on.mean() < MIN_LABELS_ON_MAP:
+        seen = np.array([len(x) for x in cKDTree(s.xy).query_ball_point(s.stem, r)]) >= MIN_LABEL_POINTS
+        if seen.mean() >= MIN_LABELS_ON_MAP:  # the map's ground is there, the plants are not
+            raise InputError(f"{int((~on).sum())} of {len(on)} labels have under {MIN_LABEL_POINTS} map returns above "
+                             f"the ground within {float(np.median(r)):.2f} m (median {float(np.median(counts)):.0f}), "
+                             f"though the ground round them is mapped ({point_density(s.xy):.1f} returns per m²): the "
+                             "map does not see these plants (too sparse, or from above), so there is nothing to learn "
+                             "them from", labels_path)
         raise InputError(f"{int((~on).sum())} of {len(on)} labels have no map points above the ground under them: "
                          "labels in another frame than the map, or of another map?", labels_path)
     if regions:

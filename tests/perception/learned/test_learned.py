@@ -241,6 +241,18 @@ def test_labels_in_another_frame_are_refused(tmp_path: Path) -> None:
         label_sample(m, lab, TrainParams())
 
 
+def test_labels_on_plants_the_map_does_not_see_are_refused_as_such(tmp_path: Path) -> None:
+    """Labels in the map's frame over mapped ground with nothing standing there (a sparse airborne
+    scan of thin crops): the error says the map does not see the plants, not another frame."""
+    m = tmp_path / "map.ply"
+    cloud = _plants_cloud(CENTRES[:2], extent=12.0)
+    write_cloud(m, Cloud(cloud))
+    lab = tmp_path / "labels.json"
+    write_instances(lab, _truth(CENTRES[6:]))  # where the map has ground only
+    with pytest.raises(InputError, match="does not see these plants"):
+        label_sample(m, lab, TrainParams())
+
+
 SHIPPED = {"greenhouse": (0.95, 0.95), "orchard": (0.95, 0.9)}
 """(recall, precision) the shipped model reaches at least on the sample scenes (old generator; training
 drew --vary farms); bench/bench_learned.py measures them."""
