@@ -424,6 +424,9 @@ class _Pieces:
         after a turn that could not be planned), an A* connection first."""
         if self.items and float(np.linalg.norm(poly[0] - self.items[-1].poly[-1])) > JOIN_TOL:
             a = self.items[-1].poly[-1]
+            free = self.pg.is_free(poly)
+            if not free[0] and free.any():  # a run-in that starts in an obstacle's margin: join where it is free
+                poly = poly[int(np.argmax(free)):]
             gap = self.pg.astar(a, poly[0])
             if gap is None:
                 raise RunError(f"A* found no path from ({a[0]:.2f}, {a[1]:.2f}) to "

@@ -439,3 +439,26 @@ def test_blockers_name_the_rule_that_made_an_obstacle(tmp_path: Path) -> None:
                   [500_000.0 + 0.25, 4_000_000.0 + 0.25]])
     _, why = pg.blockers(c)
     assert why == [RULES[1], RULES[3], "a cell of slope 35° and step 0.00 m"]
+
+
+def test_a_piece_that_starts_in_an_obstacles_margin_is_joined_where_it_is_free() -> None:
+    """The initial path joins a piece (a pass's run-in) whose first points lie in an obstacle's
+    margin at its first free point, not with an A* search into the margin (which fails: the
+    matrix's greenhouse 25 ended with 'A* found no path')."""
+    from phenocli.planning.planner import _Pieces
+
+    x0, y0, res = 512_000.0, 4_100_000.0, 0.1
+    theta = np.zeros((40, 60), np.float32)
+    theta[18:22, 28:32] = 1.0  # a post round (515003.0, 4100002.0)
+    z = np.zeros_like(theta)
+    grid = TraverseGrid(theta.copy(), theta, z, z.copy(), np.ones_like(theta, bool), (x0, y0), res,
+                        params={"obstacle": 1.0})
+    pg = PlanningGrid(grid, RobotParams())
+    pieces = _Pieces(pg)
+    pieces.add(np.array([[x0 + 0.8, y0 + 2.0], [x0 + 1.5, y0 + 2.0]]), "transit", -1, False)
+    run_in = np.array([[x0 + 3.0, y0 + 2.5], [x0 + 3.0, y0 + 3.2], [x0 + 3.0, y0 + 3.6]])  # starts at the post
+    assert not pg.is_free(run_in[:1])[0] and pg.is_free(run_in[1:]).all()
+    pieces.add(run_in, "transit", -1, True)
+    joined = np.vstack([p.poly for p in pieces.items])
+    assert pg.is_free(joined).all()
+    assert np.allclose(pieces.items[-1].poly[0], run_in[1])
