@@ -8,6 +8,9 @@ number of plant pairs and the median absolute error in % of the true change.
     .venv/bin/python workflow/tools/growth_figures.py WORK/season/season.csv VISIT_DIR=TRUTH_DIR ...
 
 VISIT_DIR is the workflow's visit folder (matched.json), TRUTH_DIR the synthetic visit (truth/).
+The truth's traits are measured again on each truth plant's mesh with the current
+``meshing.traits.plant_traits`` (the one definition the meshes are measured with), so visits
+synthesised before a change of that definition are still compared like with like.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import itertools
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -25,6 +29,21 @@ from phenocli.io.registry import read_matched
 from phenocli.io.truth import read_truth
 
 TRAITS = ("height_m", "crown_diameter_m", "crown_area_m2", "volume_m3")
+
+
+def _truth_traits(tr: Any, k: int) -> dict:
+    """The truth plant's traits, measured on its mesh now (the stored ones where it has none)."""
+    import trimesh
+
+    from phenocli.meshing.traits import plant_traits
+
+    inst = tr.plants.instances[k]
+    path = tr.root / str(inst.extra.get("mesh", ""))
+    if not inst.extra.get("mesh") or not path.is_file():
+        return dict(inst.extra["traits"])
+    m = trimesh.load(path, process=False, force="mesh")
+    v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    return plant_traits(v, f, ground_z=float(inst.center[2]))
 
 
 def main() -> None:
@@ -39,7 +58,7 @@ def main() -> None:
         d, j = cKDTree(tp[:, :2]).query(np.array([mi.instance.center for mi in m.instances])[:, :2])
         for mi, dd, jj in zip(m.instances, d, j, strict=True):
             if dd < 0.25:
-                truth_of[(m.visit, mi.farm_id)] = tr.plants.instances[jj].extra["traits"]
+                truth_of[(m.visit, mi.farm_id)] = _truth_traits(tr, int(jj))
     by_plant: dict[int, list[dict]] = {}
     for r in rows:
         if r["height_m"] or r.get("height_detect_m"):
