@@ -608,9 +608,9 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
     """Which stems stand free: (k,) True where, in the height ``band`` (the stem core), the
     returns per m² within ``core`` of the stem's axis (or its fitted radius ``radii`` plus
     ``FREE_STEM_MARGIN``, where wider) are at least ``isolation`` times those of the ring out
-    to ``reach`` (or to ``FREE_STEM_MARGIN`` short of the nearest other stem, where nearer). A trunk, a stalk or a pot stands in free space under its crown; a column
-    of a bush's foliage, found where the foliage reaches down to the ground, has more foliage
-    beside it."""
+    to ``reach`` (or to ``FREE_STEM_MARGIN`` short of the nearest other stem, where nearer). A
+    trunk, a stalk or a pot stands in free space under its crown; a column of a bush's foliage,
+    found where the foliage reaches down to the ground, has more foliage beside it."""
     from scipy.spatial import cKDTree
 
     k = len(stems)
