@@ -469,6 +469,8 @@ class Trainer:
         self.samples: list[tuple[FarmSample, Blocks]] = []
         """The user's labelled map first (fine-tuning: ``n_user`` of them), then the farms."""
         self.n_user = 0
+        self.label_radius: float | None = None
+        """Fine-tuning: the matching radius of the user's labels (``evaluation.detect.default_radius``)."""
         self.farms: list[dict[str, Any]] = []
         self.calibration: dict[str, Any] | None = None
         # the farms the model it starts from learned: the replay farms are drawn from them
@@ -502,17 +504,19 @@ class Trainer:
             assert self.labels is not None and self.map_path is not None
             s = label_sample(self.map_path, self.labels, p)
             inst, regions = read_labels(self.labels)
+            from phenocli.evaluation.detect import default_radius
+
+            self.label_radius = default_radius(inst)
             discs = np.zeros((0, 3))
             if self.resumed_spared is not None:  # as the run resumed found them (map frame)
                 discs = np.asarray(self.resumed_spared, np.float64).reshape(-1, 3) - np.r_[s.origin[:2], 0.0]
             elif p.spare_unlabelled and not regions:  # with the starting model's eyes
-                from phenocli.evaluation.detect import default_radius
                 from phenocli.perception.learned.infer import LearnedParams
 
                 corners = np.vstack([i.corners_xy() for i in inst.instances]) - s.origin[:2]
                 core, _ = label_area(s.box, corners, 0.0)
                 thr = LearnedParams.DEFAULT_SCORE_THRESHOLD if self.init_threshold is None else self.init_threshold
-                discs = spare_unlabelled(self.net, s, core, default_radius(inst), thr, p, self.device)
+                discs = spare_unlabelled(self.net, s, core, self.label_radius, thr, p, self.device)
                 if len(discs):
                     log.info(f"{len(discs)} plants the starting model sees in the labels' margin, unlabelled, are "
                              "left out of the labelled part (spare_unlabelled)")
@@ -702,14 +706,11 @@ class Trainer:
     def calibrate(self) -> dict[str, Any] | None:
         """Fine-tuning: the score threshold of the best F1 on the labelled part of the user's map
         (``calibrate_threshold``), kept in ``calibration`` for the checkpoint."""
-        from phenocli.evaluation.detect import default_radius
-
         if not self.fine_tune or self.n_user == 0:
             return None
-        assert self.labels is not None
+        assert self.label_radius is not None
         s = self.samples[0][0]
-        radius = default_radius(read_labels(self.labels)[0])
-        self.calibration = calibrate_threshold(self.net, s, s.box, radius, self.params, self.device,
+        self.calibration = calibrate_threshold(self.net, s, s.box, self.label_radius, self.params, self.device,
                                                self.init_threshold)
         if self.calibration is None:
             log.warning("no labelled plant in the labelled part of the map: score_threshold not calibrated")
