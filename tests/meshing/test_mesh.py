@@ -186,8 +186,12 @@ def test_pheno_mesh_on_a_trained_nerf(tmp_path: Path) -> None:
     data = sphere_dataset(tmp_path / "sphere", n_views=16, size=32)
     nerf = tmp_path / "nerf"
     # --space box: 16 views of 32 px are too few for a contracted field to place the sphere in the
-    # box within 150 steps (it paints the views onto the far shell); photos of plants train well
-    proc = run_pheno("train-nerf", data, "-o", nerf, "--preset", "quick", "--steps", "150", "--space", "box", "-q")
+    # box within 150 steps (it paints the views onto the far shell); photos of plants train well.
+    # One thread: the hash grid's scatter-adds on two threads sum in any order, and this crude NeRF's
+    # cap of a mesh then covers 18-42 pixels a view, so the views the texture is measured on (>= 20
+    # pixels) came out 8 to 11 from run to run; on one thread the run is the same every time
+    proc = run_pheno("train-nerf", data, "-o", nerf, "--preset", "quick", "--steps", "150", "--space", "box",
+                     "--threads", "1", "-q")
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "mesh"
     # the sphere (radius 0.45 at z 0.25) stands on a block whose top is at z -0.2
