@@ -6,16 +6,27 @@ pairs farther apart than the gate left unassigned. A visit plant left over is ne
 ``farm_id``), a registry plant left over is missing this visit. The registry is extended: each
 matched plant's position becomes the mean over the visits that saw it, new plants are added, and
 the visit's transform is recorded. Without a registry the visit starts one, in its own frame.
+
+Whether a visit plant is the registry plant in its slot, or a new plant put where a removed one
+stood, is told by its traits: plants only grow, by a share the season has in common, so a plant
+whose height or crown is far from the registry plant's after that growth is another plant. The
+assignment cost holds the distance and this trait residual together, so where two registry plants
+share a slot (one removed, one planted there later) the visit plant takes the one it resembles.
+A young plant between grown neighbours is measured by its box as tall as the neighbours' crowns
+that overhang it; with the map (``--map``) a plant's height is the top of its points that lie
+less than ``own_reach`` of the way toward every neighbouring plant, where the neighbours' crowns
+do not reach, and the registry keeps that height.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from phenocli.errors import InputError
@@ -30,6 +41,13 @@ F64 = npt.NDArray[np.float64]
 log = get_logger(__name__)
 UNASSIGNABLE = 1e9
 """Cost of a pair beyond the gate in the assignment (never chosen over a pair within it)."""
+NEIGHBOURS = 8
+"""Nearest plants that can overhang a plant: in a planting grid the two along its row, the three
+across each neighbouring row and spares for gaps and staggered rows."""
+GROUND_CLEARANCE = 0.02
+"""Map points this close above a plant's ground (m) are the ground itself, not the plant."""
+OWN_HEIGHT_KEY = "height_own"
+"""The instance field (matched.json) with the height measured where neighbours do not reach."""
 
 
 @dataclass
@@ -44,12 +62,24 @@ class MatchParams:
     """A visit plant whose height or crown differs from the registry plant's by more than this (log
     units, after the season's common growth; 0.6 is a factor 1.8) is not that plant: a plant removed
     and another planted in its slot."""
+    max_height_rise: float = 1.2
+    """A visit plant measured taller than the registry plant after the season's growth by more than
+    this (log units, a factor 3.3) is not that plant. Looser than ``max_trait_change`` on purpose:
+    a measured height rises beyond growth when a young plant's grown neighbours close their crowns
+    over it (young plants start a third to a half as tall), but it never falls below the plant."""
+    own_reach: float = 0.25
+    """With the map, a plant's height is the top of its points less than this share of the way
+    toward every neighbouring plant: a neighbour's crown must reach past the rest (three quarters)
+    of the spacing to set it, while a plant's own top stands over its stem (0: use the box height)."""
 
     def __post_init__(self) -> None:
         if self.assign_gate is not None and self.assign_gate <= 0:
             raise InputError(f"assign_gate must be > 0, got {self.assign_gate}")
-        if self.max_trait_change <= 0:
-            raise InputError(f"max_trait_change must be > 0, got {self.max_trait_change}")
+        if self.max_trait_change <= 0 or self.max_height_rise <= 0:
+            raise InputError(f"max_trait_change and max_height_rise must be > 0, got {self.max_trait_change} and "
+                             f"{self.max_height_rise}")
+        if not 0 <= self.own_reach < 0.5:
+            raise InputError(f"own_reach must be in [0, 0.5), got {self.own_reach}")
 
 
 def _apply(T: F64, xyz: F64) -> F64:
@@ -61,12 +91,61 @@ def _crowns(inst: InstanceSet) -> F64:
 
 
 def _heights(inst: InstanceSet) -> F64:
-    return np.array([i.height for i in inst.instances], dtype=np.float64)
+    """(n,) the plants' heights: measured where neighbours do not reach when ``own_heights`` put it
+    on the instances, else their box heights (NaN where the map had no points for it)."""
+    h = [i.extra.get(OWN_HEIGHT_KEY, i.height) for i in inst.instances]
+    return np.array([np.nan if v is None else v for v in h], dtype=np.float64)
+
+
+def own_heights(inst: InstanceSet, xyz: F64, reach: float) -> F64:
+    """(n,) each plant's height from the map ``xyz`` (k, 3), in the instances' frame: the top above
+    its ground of the map points in its box that lie less than ``reach`` of the way toward every one
+    of its NEIGHBOURS nearest plants (NaN where none). A neighbour's crown that overhangs the plant
+    does not reach there; the plant's own crown, standing over its stem, does."""
+    C = inst.centers()
+    n = len(C)
+    out = np.full(n, np.nan)
+    if n < 2 or not len(xyz):
+        return np.array([i.height for i in inst.instances], dtype=np.float64)
+    k = min(NEIGHBOURS, n - 1)
+    _, nb = cKDTree(C[:, :2]).query(C[:, :2], k=k + 1)
+    tree = cKDTree(xyz[:, :2])
+    for a, i in enumerate(inst.instances):  # one query per plant; the points are handled as arrays
+        corners = i.corners_xy()
+        idx = np.asarray(tree.query_ball_point(C[a, :2], float(np.linalg.norm(corners - C[a, :2], axis=1).max())),
+                         dtype=np.intp)
+        p = xyz[idx]
+        d = p[:, :2] - C[a, :2]
+        c, s = np.cos(i.yaw), np.sin(i.yaw)
+        in_box = ((np.abs(d[:, 0] * c + d[:, 1] * s) <= i.size[0] / 2)
+                  & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= i.size[1] / 2)
+                  & (p[:, 2] > C[a, 2] + GROUND_CLEARANCE))
+        V = C[nb[a, 1:], :2] - C[a, :2]
+        L = np.linalg.norm(V, axis=1)
+        V, L = V[L > 0], L[L > 0]
+        toward = (d @ V.T) / (L**2)[None, :]  # share of the way toward each neighbour
+        z = p[in_box & (toward < reach).all(axis=1), 2] - C[a, 2]
+        if len(z):
+            out[a] = min(float(z.max()), i.height)
+    return out
+
+
+def _with_own_heights(visit: InstanceSet, xyz: F64 | None, reach: float) -> InstanceSet:
+    if xyz is None or reach <= 0:
+        return visit
+    h = own_heights(visit, xyz, reach)
+    return replace(visit, instances=[replace(i, extra={**i.extra, OWN_HEIGHT_KEY: _opt(v)})
+                                     for i, v in zip(visit.instances, h, strict=True)])
+
+
+def _opt(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
 
 
 def _start(visit: InstanceSet, name: str, date: str | None, map_path: str | None) -> tuple[Matched, Registry]:
+    hs = dict(zip([i.id for i in visit.instances], _heights(visit).tolist(), strict=True))
     inst = sorted(visit.instances, key=lambda i: i.id)
-    plants = [RegisteredPlant(k, i.center, name, name, 1, i.height, (i.size[0] + i.size[1]) / 2)
+    plants = [RegisteredPlant(k, i.center, name, name, 1, _opt(hs[i.id]), (i.size[0] + i.size[1]) / 2)
               for k, i in enumerate(inst)]
     T = np.eye(4)
     reg = Registry(plants, [VisitRecord(name, date, T, None, map_path)], visit.frame, map_path)
@@ -82,10 +161,13 @@ def match_visit(visit: InstanceSet, registry: Registry | None, name: str, params
 
     ``visit_map`` / ``ref_map``: (k, 3) map points of the visit and of the registry's reference, in
     their own frames, for the fine alignment (ICP); both or neither. Returns the visit's matched
-    instances and the extended registry (a new object; ``registry`` is not changed).
+    instances and the extended registry (a new object; ``registry`` is not changed). With
+    ``visit_map`` the plants' heights are measured where their neighbours do not reach
+    (``own_heights``), also on the visit that starts the registry.
     """
     if not visit.instances:
         raise InputError("the visit has no instances to match")
+    visit = _with_own_heights(visit, visit_map, params.own_reach)
     if registry is None or not registry.plants:
         return _start(visit, name, date, map_path)
     if name in registry.visit_names():
@@ -103,24 +185,56 @@ def match_visit(visit: InstanceSet, registry: Registry | None, name: str, params
     return _assign(visit, registry, name, date, al, params, map_path)
 
 
+def _visit_index(registry: Registry) -> dict[str, int]:
+    return {v: k for k, v in enumerate(registry.visit_names())}
+
+
+def _visits_since_seen(registry: Registry) -> F64:
+    """(m,) how many visits ago each registry plant was last seen (1: the visit before this one)."""
+    idx = _visit_index(registry)
+    n = len(registry.visits)
+    return np.array([n - idx.get(p.last_visit, n - 1) for p in registry.plants], dtype=np.float64)
+
+
+def _superseded(registry: Registry, gate: float) -> npt.NDArray[np.bool_]:
+    """(m,) registry plants whose slot a plant first seen after them has taken (within ``gate``):
+    one slot holds one plant, so the older one was removed and cannot be matched again."""
+    idx = _visit_index(registry)
+    first = np.array([idx.get(p.first_visit, 0) for p in registry.plants])
+    last = np.array([idx.get(p.last_visit, 0) for p in registry.plants])
+    Q = registry.positions()
+    near = cdist(Q[:, :2], Q[:, :2]) < gate
+    return np.asarray((near & (first[None, :] > last[:, None])).any(axis=1))
+
+
 def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None, al: Alignment,
             params: MatchParams, map_path: str | None) -> tuple[Matched, Registry]:
     gate = params.assign_gate or al.gate
     X = _apply(al.T, visit.centers())
     Q = registry.positions()
     D = cdist(X[:, :2], Q[:, :2])
-    cost = np.where(gate >= D, D, UNASSIGNABLE)
+    cost = np.where((gate >= D) & ~_superseded(registry, gate)[None, :], (D / gate) ** 2, UNASSIGNABLE)
     rows, cols = linear_sum_assignment(cost)
     ok = cost[rows, cols] < UNASSIGNABLE
-    # the season's common growth from the first assignment; pairs whose traits differ far more are
-    # a replanted slot, not one plant
-    fv = np.log(np.column_stack([_heights(visit), _crowns(visit)]))
-    fr = np.log(np.column_stack([registry.heights(), registry.crowns()]))
+    # the season's growth per visit from the first assignment (a registry plant last seen n visits
+    # ago has grown n times); a pair whose traits differ far more is a replanted slot, not one plant.
+    # Within the gates the cost weighs the distance and the traits' residual together, each in its
+    # own spread (the gate, the alignment's trait_sigma).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fv = np.log(np.column_stack([_heights(visit), _crowns(visit)]))
+        fr = np.log(np.column_stack([registry.heights(), registry.crowns()]))
+    fv[~np.isfinite(fv)], fr[~np.isfinite(fr)] = np.nan, np.nan
+    since = _visits_since_seen(registry)
     if ok.any():
-        growth = np.nan_to_num(np.nanmedian(fv[rows[ok]] - fr[cols[ok]], axis=0))
-        resid = np.abs(fv[:, None, :] - fr[None, :, :] - growth)
-        differ = np.nan_to_num(resid, nan=0.0).max(axis=2) > params.max_trait_change
-        cost = np.where(differ, UNASSIGNABLE, cost)
+        diff = (fv[rows[ok]] - fr[cols[ok]]) / since[cols[ok], None]
+        growth = (np.nan_to_num(np.nanmedian(diff, axis=0)) if np.isfinite(diff).any(axis=0).all()
+                  else np.zeros(2))
+        expected = fr + since[:, None] * growth
+        resid = np.nan_to_num(fv[:, None, :] - expected[None, :, :], nan=0.0)  # unknown: no evidence
+        differ = ((-resid).max(axis=2) > params.max_trait_change) | (resid[..., 1] > params.max_trait_change) \
+            | (resid[..., 0] > params.max_height_rise)
+        trait_cost = ((resid / params.align.trait_sigma) ** 2).sum(axis=2)
+        cost = np.where(differ | (cost >= UNASSIGNABLE), UNASSIGNABLE, cost + trait_cost)
         rows, cols = linear_sum_assignment(cost)
         ok = cost[rows, cols] < UNASSIGNABLE
     pair = dict(zip(rows[ok].tolist(), cols[ok].tolist(), strict=True))
@@ -129,6 +243,7 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
     plants = {p.farm_id: RegisteredPlant(p.farm_id, p.position, p.first_visit, p.last_visit, p.n_seen, p.height,
                                          p.crown) for p in registry.plants}
     order = np.argsort([i.id for i in visit.instances], kind="stable")
+    heights = _heights(visit)
     for k in order.tolist():
         inst = visit.instances[k]
         crown = (inst.size[0] + inst.size[1]) / 2
@@ -137,11 +252,11 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
             w = 1.0 / (rp.n_seen + 1)
             rp.position = tuple((np.asarray(rp.position) * (1 - w) + X[k] * w).tolist())  # type: ignore[assignment]
             rp.n_seen += 1
-            rp.last_visit, rp.height, rp.crown = name, inst.height, crown
+            rp.last_visit, rp.height, rp.crown = name, _opt(heights[k]), crown
             out.append(MatchedInstance(inst, rp.farm_id, "matched", float(D[k, pair[k]])))
         else:
             plants[next_id] = RegisteredPlant(next_id, tuple(X[k].tolist()), name, name, 1,  # type: ignore[arg-type]
-                                              inst.height, crown)
+                                              _opt(heights[k]), crown)
             out.append(MatchedInstance(inst, next_id, "new"))
             next_id += 1
     seen = set(pair.values())
@@ -177,7 +292,7 @@ def match_files(instances: Path, registry: Path, output: Path, params: MatchPara
                              registry)
     if (visit_map is None) != (registry_map is None) and reg is not None and reg.plants:
         raise InputError("--map and --registry-map go together (the registry records no reference map)")
-    vm = read_cloud(visit_map).xyz if visit_map is not None and reg is not None and reg.plants else None
+    vm = read_cloud(visit_map).xyz if visit_map is not None else None
     rm = read_cloud(registry_map).xyz if registry_map is not None and vm is not None else None
     map_rel = None
     if visit_map is not None:

@@ -66,5 +66,5 @@ def test_the_same_visit_twice_and_an_empty_visit_are_refused() -> None:
         match_visit(instances(xy, h, c), reg, "v1", MatchParams())
     with pytest.raises(InputError, match="no instances"):
         match_visit(instances(xy[:0], h[:0], c[:0]), reg, "v2", MatchParams())
-    with pytest.raises(InputError, match="max_trait_change"):
+    with pytest.raises(InputError, match="max_trait_change and max_height_rise must be > 0"):
         MatchParams(max_trait_change=0)

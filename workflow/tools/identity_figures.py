@@ -1,7 +1,7 @@
 """Identity across synthetic seasons: visits 0..K-1 of each scene made by synth/visits.py, each
 mapped, detected and matched with ``pheno`` (in-process), scored against the visits' truth.
 
-    .venv/bin/python workflow/tools/identity_figures.py WORKDIR [--visits 4] [--seeds 1 2] [--no-maps]
+    .venv/bin/python workflow/tools/identity_figures.py WORKDIR [--visits 4] [--seeds 1 2] [--no-maps] [--config C]
 
 Prints one line per visit and a summary per scene as JSON.
 """
@@ -23,7 +23,8 @@ from phenocli.synth.survey import DriveParams
 from phenocli.synth.visits import VisitParams, synthesize_visit
 
 
-def run(work: Path, kind: str, seed: int, n_visits: int, maps: bool, origin: tuple[float, float, float]) -> dict:
+def run(work: Path, kind: str, seed: int, n_visits: int, maps: bool, origin: tuple[float, float, float],
+        config: Path | None = None) -> dict:
     p = SceneParams.defaults(kind)  # type: ignore[arg-type]
     p.origin = origin
     root = work / f"{kind}-{seed}"
@@ -42,6 +43,8 @@ def run(work: Path, kind: str, seed: int, n_visits: int, maps: bool, origin: tup
              "--date", VisitParams(visit=k).date(k)]
         if maps:
             m += ["--map", f"{v}/map.ply"]
+        if config is not None:
+            m += ["--config", str(config)]
         t0 = time.perf_counter()
         rc = pheno(m)
         assert rc == 0, m
@@ -63,11 +66,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--no-maps", action="store_true")
     ap.add_argument("--utm", action="store_true", help="farm at +500000 m, +4000000 m")
+    ap.add_argument("--config", type=Path, help="a pheno --config for pheno match (e.g. [match] own_reach = 0)")
     a = ap.parse_args()
     origin = (500000.0, 4000000.0, 100.0) if a.utm else (0.0, 0.0, 0.0)
     for kind in ("orchard", "greenhouse"):
         for seed in a.seeds:
-            s = run(a.work, kind, seed, a.visits, not a.no_maps, origin)
+            s = run(a.work, kind, seed, a.visits, not a.no_maps, origin, a.config)
             print(kind, seed, json.dumps(s), flush=True)
 
 
