@@ -3,7 +3,10 @@
 A detection stands for the truth plant nearest it (within ``radius``) in its visit's frame. A
 registry id stands for the truth plant its first detection stood for. A detection is given the
 right id when its truth plant was already in the registry and it got that plant's registry id, or
-when its truth plant is new to the registry and it was called new.
+when its truth plant is new to the registry and it was called new. A truth plant detected more
+than once on a visit (the detector split it) can give only one of its detections its id: those
+are counted apart (``split_detections``), and ``identity_accuracy_single`` is the share right
+among the plants detected once, the matcher's own part of the errors.
 """
 
 from __future__ import annotations
@@ -29,11 +32,15 @@ class SeasonScore:
         later = self.visits[1:]
         n = sum(v["assessed"] for v in later)
         ok = sum(v["correct"] for v in later)
+        n1 = sum(v["assessed_single"] for v in later)
+        ok1 = sum(v["correct_single"] for v in later)
         rm_true = sum(v["removed_true"] for v in later)
         rm_found = sum(v["removed_found"] for v in later)
         new_true = sum(v["new_true"] for v in later)
         new_found = sum(v["new_found"] for v in later)
         return {"visits": len(self.visits), "identity_accuracy": ok / n if n else math.nan, "assessed": n,
+                "identity_accuracy_single": ok1 / n1 if n1 else math.nan,
+                "split_detections": sum(v["split_detections"] for v in later),
                 "removed_true": rm_true, "removed_found": rm_found, "new_true": new_true, "new_found": new_found,
                 "transform_error_max_m": max((v["transform_error_max_m"] for v in later), default=math.nan),
                 "rotation_error_max_deg": max((v["rotation_error_deg"] for v in later), default=math.nan)}
@@ -50,18 +57,24 @@ def score_season(matched: list[Matched], truths: list[Truth], radius: float) -> 
         det = np.array([mi.instance.center for mi in m.instances]).reshape(-1, 3)
         d, j = cKDTree(tp[:, :2]).query(det[:, :2], distance_upper_bound=radius)
         known_before = set(truth_reg)
-        correct = assessed = new_true = new_found = 0
+        correct = assessed = new_true = new_found = correct1 = assessed1 = 0
+        hit = j[np.isfinite(d)]
+        times = dict(zip(*np.unique(hit, return_counts=True), strict=True)) if len(hit) else {}
         for mi, dd, jj in zip(m.instances, d, j, strict=True):
             if not np.isfinite(dd):
                 continue  # a false detection: no truth plant to be right about
             t = int(tid[jj])
             assessed += 1
             if t in known_before:
-                correct += int(mi.status == "matched" and mi.farm_id == truth_reg[t])
+                right = int(mi.status == "matched" and mi.farm_id == truth_reg[t])
             else:
                 new_true += 1
-                correct += int(mi.status == "new")
+                right = int(mi.status == "new")
                 new_found += int(mi.status == "new")
+            correct += right
+            if times[jj] == 1:
+                assessed1 += 1
+                correct1 += right
             if mi.farm_id not in reg_truth:
                 reg_truth[mi.farm_id] = t
                 truth_reg.setdefault(t, mi.farm_id)
@@ -75,6 +88,8 @@ def score_season(matched: list[Matched], truths: list[Truth], radius: float) -> 
         rot = math.degrees(math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
         out.visits.append({
             "visit": m.visit, "detections": len(m.instances), "assessed": assessed, "correct": correct,
+            "assessed_single": assessed1, "correct_single": correct1,
+            "split_detections": int(sum(c - 1 for c in times.values())),
             "accuracy": correct / assessed if assessed else math.nan,
             "new_true": new_true if known_before else 0, "new_found": new_found if known_before else 0,
             "removed_true": len(removed_in_reg), "removed_found": len(removed_in_reg & missing_truth),

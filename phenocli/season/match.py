@@ -59,25 +59,30 @@ class MatchParams:
     """Farthest a visit plant may be from a registry plant, after alignment, to take its id (m);
     default the alignment's gate."""
     max_trait_change: float = 0.6
-    """A visit plant whose height or crown differs from the registry plant's by more than this (log
-    units, after the season's common growth; 0.6 is a factor 1.8) is not that plant: a plant removed
-    and another planted in its slot."""
+    """A visit plant whose crown differs from the registry plant's by more than this (log units,
+    after the season's growth; 0.6 is a factor 1.8) is not that plant: a plant removed and another
+    planted in its slot."""
+    max_height_fall: float = 0.35
+    """A visit plant measured shorter than the registry plant after the season's growth by more
+    than this (log units, a factor 1.4) is not that plant: plants do not shrink, and a young plant
+    put in a removed plant's slot is planted at about half its size (log 0.7); this is halfway."""
     max_height_rise: float = 1.2
     """A visit plant measured taller than the registry plant after the season's growth by more than
-    this (log units, a factor 3.3) is not that plant. Looser than ``max_trait_change`` on purpose:
-    a measured height rises beyond growth when a young plant's grown neighbours close their crowns
-    over it (young plants start a third to a half as tall), but it never falls below the plant."""
-    own_reach: float = 0.25
+    this (log units, a factor 3.3) is not that plant. Looser than the fall on purpose: a measured
+    height rises beyond growth when a young plant's grown neighbours close their crowns over it
+    (young plants start a third to a half as tall), but overhang never makes a plant shorter."""
+    own_reach: float = 0.3
     """With the map, a plant's height is the top of its points less than this share of the way
-    toward every neighbouring plant: a neighbour's crown must reach past the rest (three quarters)
-    of the spacing to set it, while a plant's own top stands over its stem (0: use the box height)."""
+    toward every neighbouring plant: a neighbour's crown must reach past the rest (70 %) of the
+    spacing to set it (crowns planted to touch reach half of it), while a plant's own top stands
+    over its stem (0: use the box height)."""
 
     def __post_init__(self) -> None:
         if self.assign_gate is not None and self.assign_gate <= 0:
             raise InputError(f"assign_gate must be > 0, got {self.assign_gate}")
-        if self.max_trait_change <= 0 or self.max_height_rise <= 0:
-            raise InputError(f"max_trait_change and max_height_rise must be > 0, got {self.max_trait_change} and "
-                             f"{self.max_height_rise}")
+        for name in ("max_trait_change", "max_height_fall", "max_height_rise"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.own_reach < 0.5:
             raise InputError(f"own_reach must be in [0, 0.5), got {self.own_reach}")
 
@@ -231,8 +236,8 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
                   else np.zeros(2))
         expected = fr + since[:, None] * growth
         resid = np.nan_to_num(fv[:, None, :] - expected[None, :, :], nan=0.0)  # unknown: no evidence
-        differ = ((-resid).max(axis=2) > params.max_trait_change) | (resid[..., 1] > params.max_trait_change) \
-            | (resid[..., 0] > params.max_height_rise)
+        differ = ((resid[..., 0] < -params.max_height_fall) | (resid[..., 0] > params.max_height_rise)
+                  | (np.abs(resid[..., 1]) > params.max_trait_change))
         trait_cost = ((resid / params.align.trait_sigma) ** 2).sum(axis=2)
         cost = np.where(differ | (cost >= UNASSIGNABLE), UNASSIGNABLE, cost + trait_cost)
         rows, cols = linear_sum_assignment(cost)

@@ -66,5 +66,72 @@ def test_the_same_visit_twice_and_an_empty_visit_are_refused() -> None:
         match_visit(instances(xy, h, c), reg, "v1", MatchParams())
     with pytest.raises(InputError, match="no instances"):
         match_visit(instances(xy[:0], h[:0], c[:0]), reg, "v2", MatchParams())
-    with pytest.raises(InputError, match="max_trait_change and max_height_rise must be > 0"):
+    with pytest.raises(InputError, match="max_trait_change must be > 0"):
         MatchParams(max_trait_change=0)
+
+
+def _bench(xy: np.ndarray, heights: np.ndarray, reach: np.ndarray, row_dir: float, seed: int,
+           ground: float = 100.0) -> np.ndarray:
+    """(k, 3) map points of potted plants on a bench: each crown an ellipsoid surface over its stem,
+    ``reach`` (m) along the row (crowns that reach past half the spacing overhang the next slot),
+    0.25 m across, from 0.45 of the height to the top; a stem below it."""
+    r = np.random.default_rng(seed)
+    n_pts = 600
+    d = r.normal(size=(len(xy), n_pts, 3))
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    a, c = reach[:, None], (0.55 * heights / 2)[:, None]
+    u, v, w = d[..., 0] * a, d[..., 1] * 0.25, d[..., 2] * c
+    cr, sr = math.cos(row_dir), math.sin(row_dir)
+    x = xy[:, None, 0] + u * cr - v * sr
+    y = xy[:, None, 1] + u * sr + v * cr
+    z = ground + heights[:, None] - c + w
+    t = r.uniform(0.03, 0.45, (len(xy), 40)) * heights[:, None]  # the stem
+    stem = np.stack([np.repeat(xy[:, None, 0], 40, 1), np.repeat(xy[:, None, 1], 40, 1), ground + t], axis=-1)
+    return np.vstack([np.stack([x, y, z], axis=-1).reshape(-1, 3), stem.reshape(-1, 3)])
+
+
+def _detect(xy: np.ndarray, pts: np.ndarray, spacing: float, row_dir: float, ground: float = 100.0) -> list[float]:
+    """What a detector measures: the top of the map points in each plant's box (its slot along the
+    row, 0.5 m across), whoever's crown they belong to."""
+    cr, sr = math.cos(row_dir), math.sin(row_dir)
+    d = pts[None, :, :2] - xy[:, None, :]
+    along, across = d[..., 0] * cr + d[..., 1] * sr, -d[..., 0] * sr + d[..., 1] * cr
+    inside = (np.abs(along) <= 0.45 * spacing) & (np.abs(across) <= 0.25)
+    return [float(pts[inside[k], 2].max() - ground) for k in range(len(xy))]
+
+
+def test_a_young_plant_under_its_neighbours_crowns_is_new_not_the_removed_plant() -> None:
+    """A removed plant's slot taken by a young plant (a third as tall) whose grown neighbours' crowns
+    overhang it: its box is as tall and wide as the plant removed from there grown a week, so box
+    traits alone give it the removed plant's id; with the map its height is measured where the
+    neighbours' crowns do not reach, and it is new. Rotated, and the second visit at UTM."""
+    spacing, row_dir = 0.5, 0.35
+    xy, h, crown = grid(3, 9, spacing, 1.3, seed=7, gaps=1, noise=0.01)
+    crown = crown * 0.4  # the boxes' widths, 0.36 to 0.6 m
+    c, s = math.cos(row_dir), math.sin(row_dir)
+    xy = xy @ np.array([[c, -s], [s, c]]).T
+    h = h * 0.45  # 0.7 to 1.2 m
+    reach = np.full(len(xy), 0.6 * spacing)
+    map1 = _bench(xy, h, reach, row_dir, seed=1)
+    v1 = instances(xy, np.array(_detect(xy, map1, spacing, row_dir)), crown)
+    m1, reg = match_visit(v1, None, "v1", MatchParams(), visit_map=map1)
+    young = int(np.argsort(np.linalg.norm(xy - xy.mean(axis=0), axis=1))[0])  # a slot amid the bench
+    h2, reach2 = h * 1.15, reach * 1.15  # a week's growth: the crowns reach 0.69 of the spacing
+    h2[young], reach2[young] = 0.35 * np.median(h), 0.12  # the plant removed, a young one put there
+    yaw, shift = 0.2, (UTM[0] + 0.4, UTM[1] - 0.3)
+    xy2 = place(xy, yaw, shift)
+    map2 = _bench(xy2, h2, reach2, row_dir + yaw, seed=2)
+    det2 = np.array(_detect(xy2, map2, spacing, row_dir + yaw))
+    assert det2[young] > 0.7 * h[young] * 1.15  # its box stands as tall as the plant that was there
+    v2 = instances(xy2, det2, crown * 1.1)  # the young plant's box as wide: the neighbours' crowns fill it
+    m, reg2 = match_visit(v2, reg, "v2", MatchParams(), visit_map=map2)
+    by_inst = {mi.instance.id: mi for mi in m.instances}
+    assert by_inst[young].status == "new" and by_inst[young].farm_id == len(xy)
+    assert [p.farm_id for p in m.missing] == [m1.instances[young].farm_id]
+    assert all(by_inst[i].status == "matched" and by_inst[i].farm_id == m1.instances[i].farm_id
+               for i in by_inst if i != young)
+    # the registry keeps the young plant's own height, so next week it is matched to itself
+    assert reg2.by_id()[len(xy)].height == pytest.approx(h2[young], rel=0.1)
+    # without the map the box is all there is, and the slot's old id is taken (the old behaviour)
+    m_box, _ = match_visit(v2, reg, "v2", MatchParams(own_reach=0), visit_map=None)
+    assert {mi.instance.id: mi for mi in m_box.instances}[young].status == "matched"

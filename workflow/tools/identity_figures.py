@@ -1,7 +1,8 @@
 """Identity across synthetic seasons: visits 0..K-1 of each scene made by synth/visits.py, each
 mapped, detected and matched with ``pheno`` (in-process), scored against the visits' truth.
 
-    .venv/bin/python workflow/tools/identity_figures.py WORKDIR [--visits 4] [--seeds 1 2] [--no-maps] [--config C]
+    .venv/bin/python workflow/tools/identity_figures.py WORKDIR [--visits 4] [--seeds 1 2] [--no-maps]
+        [--kinds orchard greenhouse] [--config C]
 
 Prints one line per visit and a summary per scene as JSON.
 """
@@ -47,8 +48,10 @@ def run(work: Path, kind: str, seed: int, n_visits: int, maps: bool, origin: tup
             m += ["--config", str(config)]
         t0 = time.perf_counter()
         rc = pheno(m)
-        assert rc == 0, m
         tm = time.perf_counter() - t0
+        if rc != 0:  # a visit refused (no plausible alignment): the season is scored up to it
+            print(f"  {kind} seed {seed} v{k}: pheno match refused the visit (exit {rc})", flush=True)
+            break
         matched.append(read_matched(v / "matched.json"))
         truths.append(read_truth(v))
         print(f"  {kind} seed {seed} v{k}: match {tm:.2f} s", flush=True)
@@ -65,11 +68,12 @@ def main() -> None:
     ap.add_argument("--visits", type=int, default=4)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--no-maps", action="store_true")
+    ap.add_argument("--kinds", nargs="+", default=["orchard", "greenhouse"], choices=["orchard", "greenhouse"])
     ap.add_argument("--utm", action="store_true", help="farm at +500000 m, +4000000 m")
     ap.add_argument("--config", type=Path, help="a pheno --config for pheno match (e.g. [match] own_reach = 0)")
     a = ap.parse_args()
     origin = (500000.0, 4000000.0, 100.0) if a.utm else (0.0, 0.0, 0.0)
-    for kind in ("orchard", "greenhouse"):
+    for kind in a.kinds:
         for seed in a.seeds:
             s = run(a.work, kind, seed, a.visits, not a.no_maps, origin, a.config)
             print(kind, seed, json.dumps(s), flush=True)
