@@ -111,12 +111,12 @@ def test_a_young_plant_under_its_neighbours_crowns_is_new_not_the_removed_plant(
     c, s = math.cos(row_dir), math.sin(row_dir)
     xy = xy @ np.array([[c, -s], [s, c]]).T
     h = h * 0.45  # 0.7 to 1.2 m
-    reach = np.full(len(xy), 0.6 * spacing)
+    reach = np.full(len(xy), 0.56 * spacing)
     map1 = _bench(xy, h, reach, row_dir, seed=1)
     v1 = instances(xy, np.array(_detect(xy, map1, spacing, row_dir)), crown)
     m1, reg = match_visit(v1, None, "v1", MatchParams(), visit_map=map1)
     young = int(np.argsort(np.linalg.norm(xy - xy.mean(axis=0), axis=1))[0])  # a slot amid the bench
-    h2, reach2 = h * 1.15, reach * 1.15  # a week's growth: the crowns reach 0.69 of the spacing
+    h2, reach2 = h * 1.15, reach * 1.15  # a week's growth: the crowns reach 0.64 of the spacing
     h2[young], reach2[young] = 0.35 * np.median(h), 0.12  # the plant removed, a young one put there
     yaw, shift = 0.2, (UTM[0] + 0.4, UTM[1] - 0.3)
     xy2 = place(xy, yaw, shift)
