@@ -135,3 +135,25 @@ def test_a_young_plant_under_its_neighbours_crowns_is_new_not_the_removed_plant(
     # without the map the box is all there is, and the slot's old id is taken (the old behaviour)
     m_box, _ = match_visit(v2, reg, "v2", MatchParams(own_reach=0), visit_map=None)
     assert {mi.instance.id: mi for mi in m_box.instances}[young].status == "matched"
+
+
+def test_a_slot_replanted_stays_the_young_plants_when_its_neighbours_crowns_close_over_it() -> None:
+    """Slot 5's plant removed on v2 and a young plant put there (a new id); on v3 the neighbours'
+    crowns close over the young plant and its measured height jumps to what the removed plant would
+    have grown to. The slot holds the young plant (the removed one cannot come back where a newer
+    plant stands), and the jump is overhang, not another plant: it keeps the young plant's id."""
+    xy, h, c = grid(4, 10, 0.5, 1.3, seed=6)
+    _, reg = match_visit(instances(xy, h, c), None, "v1", MatchParams())
+    g = 1.15
+    h2, c2 = h * g, c * g
+    h2[5], c2[5] = 0.45 * h[5], 0.45 * c[5]  # the plant of slot 5 removed; a young one put there
+    m2, reg = match_visit(instances(place(xy, 0.1, (0.5, 0.3)), h2, c2), reg, "v2", MatchParams())
+    young = {mi.instance.id: mi for mi in m2.instances}[5]
+    assert young.status == "new" and young.farm_id == len(xy)
+    h3, c3 = h2 * g, c2 * g
+    h3[5] = h[5] * g * g  # measured as tall as the removed plant would be now: the crowns over it
+    m3, _ = match_visit(instances(place(xy, -0.2, (UTM[0], UTM[1])), h3, c3), reg, "v3", MatchParams())
+    by_inst = {mi.instance.id: mi for mi in m3.instances}
+    assert by_inst[5].status == "matched" and by_inst[5].farm_id == len(xy)
+    assert all(by_inst[i].farm_id == i for i in by_inst if i != 5)
+    assert [p.farm_id for p in m3.missing] == [5]
