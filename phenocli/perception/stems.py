@@ -75,6 +75,24 @@ row crops (maize, 0.15-0.25 m in the row) stand closer than ``min_spacing``, whi
 seeds on one trunk or pot (those have a ring, and meet at its centre)."""
 HIDDEN_STEM_SCORE = 0.85
 """Score factor of a plant found by its crown alone (no stem seen): less certain."""
+STALK_WINDOW = 0.1
+"""Radius (m) about a thin stem's first placement where ``_on_stalks`` looks for its stalk: the
+placement leans to the leaves by a few centimetres, and the next stalk of a row crop stands
+``THIN_STEM_SPACING`` away."""
+STALK_DISC = 0.03
+"""A stalk's returns lie within this of its densest point (m): a radius of 1-1.5 cm plus range
+noise."""
+STALK_TRIM = 15.0
+"""Percent of the stalk's neighbourhood left out at each end when it is centred: the leaf bases
+within reach (a sixth of its returns on a crop of four leaves) do not pull it."""
+STALK_SHARE = 0.3
+"""A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
+line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
+STALK_CORE = 0.5
+"""A region over a free stem (a stalk standing alone, ``free_stems``) that is thinner than
+``min_crown`` in its 5-95 % core is still a plant when its core is at least this share of
+``min_crown`` and its full extent across reaches ``min_crown``: a crop's stalk holds most of the
+returns and its few leaves spread beyond it; a post's returns all lie within its own width."""
 
 
 class StemBands(NamedTuple):
@@ -424,7 +442,7 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     stems = np.asarray(out, dtype=np.float64).reshape(-1, 2)
     radius = np.full(len(stems), np.nan)
     if ring is None or len(stems) == 0:
-        return Stems(stems, stems.copy(), radius)
+        return Stems(_on_stalks(pc, tree, stems), stems.copy(), radius)
     seeds = stems
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
     stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
@@ -436,7 +454,43 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
         ringed = np.isfinite(radius[keep]) | np.isfinite(radius[i])
         if not keep or np.all(np.hypot(*(stems[keep] - stems[i]).T) >= np.where(ringed, min_spacing, first)):
             keep.append(i)
-    return Stems(stems[keep], seeds[keep], radius[keep])
+    stems, radius = stems[keep], radius[keep]
+    thin = ~np.isfinite(radius)
+    stems[thin] = _on_stalks(pc, tree, stems[thin])
+    return Stems(stems, seeds[keep], radius)
+
+
+def _on_stalks(pc: F64, tree: Any, stems: F64) -> F64:
+    """Stems re-placed on their stalk where they have one. The densest of the column points
+    ``pc`` (KD-tree ``tree``) within ``STALK_WINDOW`` is on a stalk where at least
+    ``STALK_SHARE`` of those points lie within ``STALK_DISC`` of it; the stem goes to the middle
+    of the points within twice that (re-centred three times, so a vine trunk a few centimetres
+    across is centred, not placed on its bark). A crop's stalk, a centimetre or two thick, holds
+    its column's returns in one spot, and the middle of the column's extent leans to its leaves;
+    a trunk or a pot shows an arc of bark around a centre it does not occupy, and stays where
+    the extent put it."""
+    out = stems.copy()
+    if len(stems) == 0 or len(pc) < 3:
+        return out
+    lists = tree.query_ball_point(stems, STALK_WINDOW)
+    cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=len(stems))
+    has = cnt >= 3
+    if not has.any():
+        return out
+    for k in np.flatnonzero(has):  # loop over stems
+        # each window point's neighbours within STALK_DISC, among the window's own points
+        q = pc[np.asarray(lists[k], dtype=np.int64)]
+        near = np.hypot(*(q[:, None, :] - q[None, :, :]).transpose(2, 0, 1)) <= STALK_DISC
+        best = int(np.argmax(near.sum(1)))
+        if near[best].mean() < STALK_SHARE:
+            continue
+        x = q[best]
+        for _ in range(3):  # the middle of what stands about it: a stalk's, or a vine trunk's
+            around = pc[tree.query_ball_point(x, 2 * STALK_DISC)]
+            lo, hi = np.percentile(around, [STALK_TRIM, 100.0 - STALK_TRIM], axis=0)
+            x = 0.5 * (lo + hi)
+        out[k] = x
+    return out
 
 
 POST_SLICE = 0.1
@@ -599,7 +653,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     lab = split_footprint(occ, markers)
     t = timed(stats, "watershed", t)
     out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, poles, terrain, origin, p,
-                             stats, foot=p.min_height + POST_SLICE)
+                             stats, foot=p.min_height + POST_SLICE, free=free)
     return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=found_stems)
 
 
@@ -643,7 +697,8 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
 def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,
                stem_r: F64, poles: Poles, terrain: Any, origin: F64,
                p: DetectParams, stats: dict[str, Any],
-               foot: float = math.inf) -> tuple[list[Instance], npt.NDArray[np.int32]]:
+               foot: float = math.inf,
+               free: npt.NDArray[np.bool_] | None = None) -> tuple[list[Instance], npt.NDArray[np.int32]]:
     """Each watershed region's vegetation points: box, height, score; regions that are stray
     returns, grass or posts (too thin, or a bare pole, ``poles``, with less than
     ``POST_CROWN_SHARE`` of its region's points above its top: no crown on it) dropped. A
@@ -704,6 +759,11 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         above = np.add.reduceat((ph[order] > pole_top + POST_SLICE).astype(np.float64), starts)
         post = has_stem & poles.pole[stem_of] & (above < POST_CROWN_SHARE * counts)
     wide = (core >= p.min_crown) | leafy
+    if free is not None and len(stems) and STALK_CORE < 1:
+        # a crop's stalk standing free with a few leaves about it
+        full = np.minimum(umax - umin, vmax - vmin)
+        stalk = has_stem & free[np.where(has_stem, ids - 1, 0)]
+        wide |= stalk & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
     keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post
     stats["regions"] = len(ids)
     stats["dropped"] = {

@@ -486,3 +486,46 @@ def test_potted_plants_stand_on_their_bench() -> None:
     assert det.stats["raised_floor_m2"] >= 2.5
     flat = detect(xyz + off, DetectParams(raised_floor=0.0)).instances.centers() - off
     assert len(flat) != len(pots) or np.all(np.abs(flat[:, 2] - top) > 0.3)
+
+
+def _crop_rows(rng: np.random.Generator, stalk_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two rows of crops 0.35 m apart in the row (0.75 m between rows, at 35°): stalks of
+    radius ``stalk_r`` up to 1.2 m, each with four leaves spreading 0.2 m in random directions
+    (so the middle of a column's extent leans to its leaves), on a ground of noisy returns."""
+    yaw = np.radians(35.0)
+    along, across = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    stems = np.array([k * 0.35 * along + r * 0.75 * across for r in range(2) for k in range(12)])
+    stems += rng.normal(0, 0.01, stems.shape)
+    parts = [np.column_stack([rng.uniform(-1, 5, 40000), rng.uniform(-1, 3.5, 40000), rng.normal(0, 0.01, 40000)])]
+    for s in stems:
+        z = rng.uniform(0.0, 1.2, 300)
+        a = rng.uniform(0, 2 * np.pi, 300)
+        ring = s + (stalk_r + rng.normal(0, 0.004, 300))[:, None] * np.column_stack([np.cos(a), np.sin(a)])
+        parts.append(np.column_stack([ring, z]))
+        for k in range(4):
+            d = rng.uniform(0, 2 * np.pi)
+            t = rng.uniform(0.02, 0.2, 60)
+            xy = s + t[:, None] * [np.cos(d), np.sin(d)] + rng.normal(0, 0.01, (60, 2))
+            parts.append(np.column_stack([xy, 0.2 + 0.25 * k + 0.3 * t + rng.normal(0, 0.01, 60)]))
+    return np.vstack(parts), stems
+
+
+def test_stalks_placed_on_the_stalk(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Row crops with their leaves about them: each plant on its stalk (the densest spot of
+    its column), not where the column's extent leans to the leaves."""
+    import phenocli.perception.stems as stems_mod
+
+    rng = np.random.default_rng(11)
+    xyz, stems = _crop_rows(rng, 0.012)
+    off = np.array([500_000.0, 4_000_000.0, 120.0])
+
+    def errors() -> np.ndarray:
+        det = detect(xyz + off, DetectParams())
+        c = det.instances.centers()[:, :2] - off[:2]
+        assert len(c) == len(stems), det.stats
+        return np.asarray(np.linalg.norm(c[:, None] - stems[None], axis=2).min(axis=0))
+
+    d = errors()
+    assert d.mean() < 0.02 and np.median(d) < 0.01, d  # 0.08 m without the stalk placement
+    monkeypatch.setattr(stems_mod, "_on_stalks", lambda pc, tree, s: s.copy())
+    assert errors().mean() > 3 * d.mean()
