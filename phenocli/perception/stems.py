@@ -89,10 +89,11 @@ STALK_SHARE = 0.3
 """A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
 line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
 STALK_CORE = 0.5
-"""A region over a free stem (a stalk standing alone, ``free_stems``) that is thinner than
-``min_crown`` in its 5-95 % core is still a plant when its core is at least this share of
-``min_crown`` and its full extent across reaches ``min_crown``: a crop's stalk holds most of the
-returns and its few leaves spread beyond it; a post's returns all lie within its own width."""
+"""A region seeded by a stem (a column from the ground up) that is thinner than ``min_crown`` in
+its 5-95 % core is still a plant when its core is at least this share of ``min_crown`` and its
+full extent across reaches ``min_crown``: a crop's stalk holds most of the returns and its few
+leaves spread beyond it; a post's returns all lie within its own width (0.1 m), and a fence or
+a rail is thinner across than ``min_crown`` end to end."""
 
 
 class StemBands(NamedTuple):
@@ -653,7 +654,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     lab = split_footprint(occ, markers)
     t = timed(stats, "watershed", t)
     out, labels = _instances(vxy, vz, vh, lab, grid, stems, stem_r, poles, terrain, origin, p,
-                             stats, foot=p.min_height + POST_SLICE, free=free)
+                             stats, foot=p.min_height + POST_SLICE)
     return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=found_stems)
 
 
@@ -697,8 +698,7 @@ def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float
 def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Grid, stems: F64,
                stem_r: F64, poles: Poles, terrain: Any, origin: F64,
                p: DetectParams, stats: dict[str, Any],
-               foot: float = math.inf,
-               free: npt.NDArray[np.bool_] | None = None) -> tuple[list[Instance], npt.NDArray[np.int32]]:
+               foot: float = math.inf) -> tuple[list[Instance], npt.NDArray[np.int32]]:
     """Each watershed region's vegetation points: box, height, score; regions that are stray
     returns, grass or posts (too thin, or a bare pole, ``poles``, with less than
     ``POST_CROWN_SHARE`` of its region's points above its top: no crown on it) dropped. A
@@ -759,11 +759,10 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         above = np.add.reduceat((ph[order] > pole_top + POST_SLICE).astype(np.float64), starts)
         post = has_stem & poles.pole[stem_of] & (above < POST_CROWN_SHARE * counts)
     wide = (core >= p.min_crown) | leafy
-    if free is not None and len(stems) and STALK_CORE < 1:
-        # a crop's stalk standing free with a few leaves about it
+    if len(stems) and STALK_CORE < 1:
+        # a crop's stalk with a few leaves about it
         full = np.minimum(umax - umin, vmax - vmin)
-        stalk = has_stem & free[np.where(has_stem, ids - 1, 0)]
-        wide |= stalk & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
+        wide |= has_stem & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
     keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post
     stats["regions"] = len(ids)
     stats["dropped"] = {
