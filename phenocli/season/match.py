@@ -44,6 +44,9 @@ UNASSIGNABLE = 1e9
 NEIGHBOURS = 8
 """Nearest plants that can overhang a plant: in a planting grid the two along its row, the three
 across each neighbouring row and spares for gaps and staggered rows."""
+SPLIT_FRACTION = 0.5
+"""Two instances nearer than this share of the median plant spacing are one plant the detector
+split (plants stand a spacing apart): the other's points are this plant's, not a neighbour's."""
 GROUND_CLEARANCE = 0.02
 """Map points this close above a plant's ground (m) are the ground itself, not the plant."""
 OWN_HEIGHT_KEY = "height_own"
@@ -104,16 +107,19 @@ def _heights(inst: InstanceSet) -> F64:
 
 def own_heights(inst: InstanceSet, xyz: F64, reach: float) -> F64:
     """(n,) each plant's height from the map ``xyz`` (k, 3), in the instances' frame: the top above
-    its ground of the map points in its box that lie less than ``reach`` of the way toward every one
-    of its NEIGHBOURS nearest plants (NaN where none). A neighbour's crown that overhangs the plant
-    does not reach there; the plant's own crown, standing over its stem, does."""
+    its ground of the map points in its box that lie less than ``reach`` of the way toward each of
+    its NEIGHBOURS nearest plants (along the line to it), NaN where none. A neighbour's crown that
+    overhangs the plant does not reach there; the plant's own crown, standing over its stem, does.
+    Instances nearer than SPLIT_FRACTION of the median spacing are one plant detected twice, not
+    neighbours."""
     C = inst.centers()
     n = len(C)
     out = np.full(n, np.nan)
     if n < 2 or not len(xyz):
         return np.array([i.height for i in inst.instances], dtype=np.float64)
     k = min(NEIGHBOURS, n - 1)
-    _, nb = cKDTree(C[:, :2]).query(C[:, :2], k=k + 1)
+    dist, nb = cKDTree(C[:, :2]).query(C[:, :2], k=k + 1)
+    split = SPLIT_FRACTION * float(np.median(dist[:, 1]))
     tree = cKDTree(xyz[:, :2])
     for a, i in enumerate(inst.instances):  # one query per plant; the points are handled as arrays
         corners = i.corners_xy()
@@ -125,10 +131,8 @@ def own_heights(inst: InstanceSet, xyz: F64, reach: float) -> F64:
         in_box = ((np.abs(d[:, 0] * c + d[:, 1] * s) <= i.size[0] / 2)
                   & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= i.size[1] / 2)
                   & (p[:, 2] > C[a, 2] + GROUND_CLEARANCE))
-        V = C[nb[a, 1:], :2] - C[a, :2]
-        L = np.linalg.norm(V, axis=1)
-        V, L = V[L > 0], L[L > 0]
-        toward = (d @ V.T) / (L**2)[None, :]  # share of the way toward each neighbour
+        V = C[nb[a, 1:][dist[a, 1:] >= split], :2] - C[a, :2]
+        toward = (d @ V.T) / (V**2).sum(axis=1)[None, :]  # (m, k) share of the way toward each neighbour
         z = p[in_box & (toward < reach).all(axis=1), 2] - C[a, 2]
         if len(z):
             out[a] = min(float(z.max()), i.height)
