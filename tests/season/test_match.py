@@ -157,3 +157,25 @@ def test_a_slot_replanted_stays_the_young_plants_when_its_neighbours_crowns_clos
     assert by_inst[5].status == "matched" and by_inst[5].farm_id == len(xy)
     assert all(by_inst[i].farm_id == i for i in by_inst if i != 5)
     assert [p.farm_id for p in m3.missing] == [5]
+
+
+def test_own_heights_are_measured_where_the_neighbours_crowns_do_not_reach() -> None:
+    """The young plant's own height is its own, not its neighbours' overhang; a grown plant's is
+    its box top; a plant the detector split in two keeps its height (the piece is not a
+    neighbour). Rotated and at UTM."""
+    from phenocli.season.match import own_heights
+
+    spacing, row_dir = 0.5, 1.1
+    xy = place(np.column_stack([np.arange(7) * spacing, np.zeros(7)]), row_dir, UTM)
+    h = np.array([0.9, 1.0, 0.95, 0.35, 1.05, 0.9, 1.0])
+    reach = np.array([0.32, 0.32, 0.32, 0.1, 0.32, 0.32, 0.32])  # grown crowns reach 0.64 of the spacing
+    pts = _bench(xy, h, reach, row_dir, seed=3)
+    box = np.array(_detect(xy, pts, spacing, row_dir))
+    assert box[3] > 2 * h[3]  # the young plant's box is its neighbours' crowns
+    own = own_heights(instances(xy, box, np.full(7, 0.5)), pts, MatchParams().own_reach)
+    assert own[3] == pytest.approx(h[3], abs=0.03)
+    assert np.allclose(own[[0, 1, 5, 6]], box[[0, 1, 5, 6]])
+    # plant 1 detected twice, 0.1 m apart: its own height stays its top
+    split = np.vstack([xy, xy[1] + 0.1 * np.array([math.cos(row_dir + 1.5), math.sin(row_dir + 1.5)])])
+    own2 = own_heights(instances(split, np.append(box, box[1]), np.full(8, 0.5)), pts, MatchParams().own_reach)
+    assert own2[1] == pytest.approx(box[1], abs=0.03)
