@@ -175,7 +175,14 @@ def test_own_heights_are_measured_where_the_neighbours_crowns_do_not_reach() -> 
     own = own_heights(instances(xy, box, np.full(7, 0.5)), pts, MatchParams().own_reach)
     assert own[3] == pytest.approx(h[3], abs=0.03)
     assert np.allclose(own[[0, 1, 5, 6]], box[[0, 1, 5, 6]])
-    # plant 1 detected twice, 0.1 m apart: its own height stays its top
-    split = np.vstack([xy, xy[1] + 0.1 * np.array([math.cos(row_dir + 1.5), math.sin(row_dir + 1.5)])])
-    own2 = own_heights(instances(split, np.append(box, box[1]), np.full(8, 0.5)), pts, MatchParams().own_reach)
-    assert own2[1] == pytest.approx(box[1], abs=0.03)
+    # plant 1 with a shoot standing 0.15 m over its crown, 0.08 m off its stem, and the detector
+    # splitting it there: 0.13 m apart, the piece is not a neighbour, and the shoot is plant 1's
+    along = np.array([math.cos(row_dir), math.sin(row_dir)])
+    shoot = np.column_stack([np.repeat((xy[1] + 0.08 * along)[None], 20, axis=0),
+                             100.0 + h[1] + np.linspace(0.0, 0.15, 20)])
+    pts2 = np.vstack([pts, shoot])
+    box2 = np.array(_detect(xy, pts2, spacing, row_dir))
+    split = np.vstack([xy, xy[1] + 0.08 * along])
+    split[1] -= 0.05 * along
+    own2 = own_heights(instances(split, np.append(box2, box2[1]), np.full(8, 0.5)), pts2, MatchParams().own_reach)
+    assert own2[[1, 7]] == pytest.approx([h[1] + 0.15, h[1] + 0.15], abs=0.01)
