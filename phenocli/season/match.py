@@ -8,14 +8,19 @@ matched plant's position becomes the mean over the visits that saw it, new plant
 the visit's transform is recorded. Without a registry the visit starts one, in its own frame.
 
 Whether a visit plant is the registry plant in its slot, or a new plant put where a removed one
-stood, is told by its traits: plants only grow, by a share the season has in common, so a plant
-whose height or crown is far from the registry plant's after that growth is another plant. The
-assignment cost holds the distance and this trait residual together, so where two registry plants
-share a slot (one removed, one planted there later) the visit plant takes the one it resembles.
+stood, is told by its traits: plants only grow, each visit by a share the season has in common
+(a registry plant last seen n visits ago has grown n times), so a plant measured far shorter, or
+far taller, or with a crown far from the registry plant's after that growth is another plant. The
+fall is gated tighter than the rise: overhang only adds height. The assignment cost holds the
+distance and the trait residual together, so where two registry plants share a slot the visit
+plant takes the one it resembles; and a registry plant whose slot a plant first seen after it has
+taken (it was removed and the slot replanted) is not matched again.
+
 A young plant between grown neighbours is measured by its box as tall as the neighbours' crowns
 that overhang it; with the map (``--map``) a plant's height is the top of its points that lie
 less than ``own_reach`` of the way toward every neighbouring plant, where the neighbours' crowns
-do not reach, and the registry keeps that height.
+do not reach (``own_heights``). Matched instances carry it as ``height_own``; the registry keeps
+it as the plant's height, and the alignment's trait check uses it.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from phenocli.io.registry import Matched, MatchedInstance, RegisteredPlant, Regi
 from phenocli.log import get_logger
 from phenocli.season.register import Alignment, AlignParams, align_layouts, refine_with_maps
 
-__all__ = ["MatchParams", "match_files", "match_visit"]
+__all__ = ["MatchParams", "match_files", "match_visit", "own_heights"]
 
 F64 = npt.NDArray[np.float64]
 log = get_logger(__name__)
@@ -68,7 +73,8 @@ class MatchParams:
     max_height_fall: float = 0.35
     """A visit plant measured shorter than the registry plant after the season's growth by more
     than this (log units, a factor 1.4) is not that plant: plants do not shrink, and a young plant
-    put in a removed plant's slot is planted at about half its size (log 0.7); this is halfway."""
+    put in a removed plant's slot is planted at about half a grown plant's size (log 0.7, as the
+    synthetic seasons' young_scale); this is halfway."""
     max_height_rise: float = 1.2
     """A visit plant measured taller than the registry plant after the season's growth by more than
     this (log units, a factor 3.3) is not that plant. Looser than the fall on purpose: a measured
