@@ -142,36 +142,39 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     R, dev = o.shape[0], o.device
     if jitter is None:
         jitter = torch.full((R,), 0.5, device=dev)
-    t, delta, valid, s_mid, s_width = _sample_steps(o, d, opts, jitter)
-    S = t.shape[1]
-    n_candidates = int(valid.sum())
-    if grid is not None:
-        valid = _cull(grid, o, d, t, valid, opts)
-    ray, step = valid.nonzero(as_tuple=True)
-    flat = ray * S + step
-    ts, ds = t.view(-1)[flat], delta.reshape(-1)[flat]
-    x = to_field(o[ray] + ts[:, None] * d[ray], opts.space)
-    if opts.shell_density and opts.space == "contract":
-        ds = ds / cell_scale(x, opts.space)  # σ δ / r²: the opacity of a step of contracted length
-    n_after_grid = int(ray.numel())
     # Early termination needs the densities first. When rendering, rays are marched a few samples
     # at a time (_march): each round evaluates the density of the next samples of the rays still
     # seen, so nothing behind where a ray ends is evaluated, and colour only where it still sees.
     # When training (gradients wanted) every sample the grid keeps is marched: behind the grid's
     # culling early termination drops only about a tenth of them.
     inference = not torch.is_grad_enabled()
-    sigma = rgb = None
-    if opts.early_stop > 0 and ray.numel() and inference:
-        sel, sigma, geo = _march(field, R, ray, ds, x, opts)
+    marched = opts.early_stop > 0 and inference
+    want_dist = opts.distortion and not inference
+    t, delta, valid, s_mid, s_width = _sample_steps(o, d, opts, jitter, coords=want_dist)
+    S = t.shape[1]
+    n_candidates = int(valid.sum())
+    if grid is not None:
+        ray, step, x = _cull_samples(grid, o, d, t, valid, opts)
+    else:
+        ray, step = valid.nonzero(as_tuple=True)
+        x = to_field(o[ray] + t[ray, step][:, None] * d[ray], opts.space)
+    ts, ds = t[ray, step], delta[ray, step]
+    if opts.shell_density and opts.space == "contract":
+        ds = ds / cell_scale(x, opts.space)  # σ δ / r²: the opacity of a step of contracted length
+    n_after_grid = int(ray.numel())
+    if marched and ray.numel():
+        sel, sigma, geo, before = _march(field, R, ray, ds, x, opts)
         ray, step, ts, ds = ray[sel], step[sel], ts[sel], ds[sel]
         c = opts.sample_chunk
         rgb = torch.cat([field.color(geo[i:i + c], d[ray[i:i + c]]) for i in range(0, len(ray), c)] or
                         [x.new_zeros(0, 3)])
-    if sigma is None or rgb is None:
+        # the marching's optical depth before each sample is the transmittance's: no (R, S) pass
+        w = torch.exp(-before) * (1.0 - torch.exp(-sigma * ds))  # equation (10)
+    else:
         sigma, rgb = field(x, d[ray]) if ray.numel() else (x.new_zeros(0), x.new_zeros(0, 3))
-    sd = torch.zeros(R, S, device=dev, dtype=sigma.dtype).index_put((ray, step), sigma * ds)
-    trans = torch.exp(-(torch.cumsum(sd, 1) - sd))
-    w = (trans * (1.0 - torch.exp(-sd)))[ray, step]  # equation (10): T_i (1 - exp(-σ_i δ_i))
+        sd = torch.zeros(R, S, device=dev, dtype=sigma.dtype).index_put((ray, step), sigma * ds)
+        trans = torch.exp(-(torch.cumsum(sd, 1) - sd))
+        w = (trans * (1.0 - torch.exp(-sd)))[ray, step]  # equation (10): T_i (1 - exp(-σ_i δ_i))
     color = torch.zeros(R, 3, device=dev, dtype=rgb.dtype).index_add(0, ray, w[:, None] * rgb)
     acc = torch.zeros(R, device=dev, dtype=w.dtype).index_add(0, ray, w)
     depth = torch.zeros(R, device=dev, dtype=w.dtype).index_add(0, ray, w * ts)
@@ -182,13 +185,23 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     else:
         occ = sigma.new_zeros(())
     dist = None
-    if opts.distortion and R and torch.is_grad_enabled():
+    if want_dist and R:
         dist = distortion_loss(R, S, ray, step, w, s_mid[ray, step], s_width[ray, step])
     return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid, dist)
 
 
 def _cull(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor, opts: RenderOptions) -> Tensor:
-    """``valid`` ``(R, S)`` and in an occupied cell of ``grid``.
+    """``valid`` ``(R, S)`` and in an occupied cell of ``grid`` (as a mask; see ``_cull_samples``)."""
+    ray, step, _ = _cull_samples(grid, o, d, t, valid, opts)
+    out = torch.zeros_like(valid)
+    out[ray, step] = True
+    return out
+
+
+def _cull_samples(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor,
+                  opts: RenderOptions) -> tuple[Tensor, Tensor, Tensor]:
+    """The steps ``(ray, step)`` that are ``valid`` and in an occupied cell of ``grid``, sorted by
+    ray then step, with their points in the field's domain ``(n, 3)``.
 
     The steps inside the cube are first looked at every ``stride``-th step in the grid dilated
     by one cell: the steps up to the next one lie within one cell of it, so a run of steps whose
@@ -202,8 +215,9 @@ def _cull(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor, o
     # contraction never stretches), a whole one otherwise
     field_step = opts.dt * (0.5 if opts.space == "contract" else 1.0)
     stride = 1 + math.floor((1.0 / grid.res) / field_step * (1.0 - 1e-6))
-    need = valid.clone()
+    need = valid
     if stride >= 2 and n_near > stride:
+        need = valid.clone()
         tc = t[:, :n_near:stride]
         xc = to_field((o[:, None, :] + tc[..., None] * d[:, None, :]).reshape(-1, 3), opts.space)
         near = grid.query_dilated(xc).view(R, -1).repeat_interleave(stride, 1)[:, :n_near]
@@ -211,45 +225,48 @@ def _cull(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor, o
     ray, step = need.nonzero(as_tuple=True)
     x = to_field(o[ray] + t[ray, step][:, None] * d[ray], opts.space)
     keep = grid.query(x)
-    out = torch.zeros_like(valid)
-    out[ray[keep], step[keep]] = True
-    return out
+    return ray[keep], step[keep], x[keep]
 
 
 def _march(field: NerfField, R: int, ray: Tensor, ds: Tensor, x: Tensor,
-           opts: RenderOptions) -> tuple[Tensor, Tensor, Tensor]:
+           opts: RenderOptions) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Early-terminated marching without gradients: the samples ``(ray, ds, x)`` (sorted by ray,
     then along it) are evaluated ``march_round`` per ray at a time, each round only on the rays
     whose transmittance is still above ``early_stop``. Returns the indices of the samples seen
-    (transmittance before them above ``early_stop``), their σ and geometry features: exactly the
-    samples, and values, that evaluating every sample and dropping the rest would keep, since the
-    transmittance only falls along a ray."""
+    (transmittance before them above ``early_stop``), their σ, geometry features and the optical
+    depth before each (Σ σδ of the samples before it on its ray): exactly the samples, and
+    values, that evaluating every sample and dropping the rest would keep, since the
+    transmittance only falls along a ray. The samples are put in round order once (a stable
+    sort by rank // march_round), so each round is a slice: no pass over the pending ones."""
     n, dev = ray.numel(), ray.device
     counts = torch.bincount(ray, minlength=R)
     k = max(1, min(opts.march_round, int(counts.max()) if n else 1))
     rank = torch.arange(n, device=dev) - (torch.cumsum(counts, 0) - counts)[ray]  # index along its ray
+    rnd = torch.div(rank, k, rounding_mode="floor")
+    order = torch.argsort(rnd, stable=True)  # round by round, by ray within a round
+    ends = torch.cumsum(torch.bincount(rnd), 0).tolist()
     depth = torch.zeros(R, device=dev, dtype=x.dtype)  # optical depth so far
     log_stop = -math.log(opts.early_stop)
-    pending = torch.arange(n, device=dev)
-    sel, sig_out, geo_out = [], [], []
-    r0 = 0
-    while pending.numel():
-        now = pending[rank[pending] < r0 + k]
-        pending = pending[rank[pending] >= r0 + k]
-        if now.numel():
-            sig, geo = _density(field, x[now], opts.sample_chunk)
-            sd = sig * ds[now]
-            m = torch.zeros(R, k, device=dev, dtype=sd.dtype).index_put((ray[now], rank[now] - r0), sd)
-            before = (depth[ray[now]] + (torch.cumsum(m, 1) - m)[ray[now], rank[now] - r0])
-            keep = before < log_stop  # transmittance exp(-before) above early_stop
-            sel.append(now[keep])
-            sig_out.append(sig[keep])
-            geo_out.append(geo[keep])
-            depth += m.sum(1)
-        if pending.numel():
-            pending = pending[depth[ray[pending]] < log_stop]
-        r0 += k
-    return torch.cat(sel), torch.cat(sig_out), torch.cat(geo_out)
+    sel, sig_out, geo_out, before_out = [], [], [], []
+    start = 0
+    for j, end in enumerate(ends):
+        now = order[start:end]
+        start = end
+        now = now[depth[ray[now]] < log_stop]
+        if not now.numel():
+            break  # a ray with samples in a later round has some in this one: all have ended
+        sig, geo = _density(field, x[now], opts.sample_chunk)
+        sd = sig * ds[now]
+        r_now, c_now = ray[now], rank[now] - j * k
+        m = torch.zeros(R, k, device=dev, dtype=sd.dtype).index_put((r_now, c_now), sd)
+        before = depth[r_now] + (torch.cumsum(m, 1) - m)[r_now, c_now]
+        keep = before < log_stop  # transmittance exp(-before) above early_stop
+        sel.append(now[keep])
+        sig_out.append(sig[keep])
+        geo_out.append(geo[keep])
+        before_out.append(before[keep])
+        depth += m.sum(1)
+    return torch.cat(sel), torch.cat(sig_out), torch.cat(geo_out), torch.cat(before_out)
 
 
 def _density(field: NerfField, x: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
@@ -274,10 +291,11 @@ def distortion_loss(R: int, S: int, ray: Tensor, step: Tensor, w: Tensor, m: Ten
     return (inter + intra) / R
 
 
-def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions,
-                  jitter: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions, jitter: Tensor,
+                  coords: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Sample distances ``t``, their step lengths, which are used, and a normalised coordinate
-    ``s`` in [0, 1] with its step widths (for the distortion loss), each ``(R, S)``.
+    ``s`` in [0, 1] with its step widths (for the distortion loss), each ``(R, S)``; without
+    ``coords`` the last two are ``t`` itself (not computed: rendering does not need them).
 
     ``s`` runs linearly from where marching starts to ``t1`` (to 0.5 when space is contracted),
     then evenly in disparity to 1 (the far samples are evenly spaced in ``s``)."""
@@ -298,21 +316,38 @@ def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions,
     t = t0[:, None] + (steps[None, :] + jitter[:, None]) * dt  # (R, S)
     valid = t < t1[:, None]
     delta = torch.full_like(t, dt)
+    if not coords:
+        if opts.space != "contract" or opts.far_steps < 1:
+            return t, delta, valid, t, t
+        tf, dtf = _far_steps(t1, opts, jitter)
+        t = torch.cat([t, tf], 1)
+        return t, torch.cat([delta, dtf], 1), torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1), t, t
     near_end = 0.5 if opts.space == "contract" and opts.far_steps >= 1 else 1.0
     span1 = span.clamp_min(1e-9)[:, None]
     s_near = ((t - t0[:, None]) / span1).clamp(0.0, 1.0) * near_end
     w_near = (dt / span1).clamp(max=1.0).expand_as(t) * near_end
     if opts.space != "contract" or opts.far_steps < 1:
         return t, delta, valid, s_near, w_near
-    # beyond: s in [0, s_max) even, t = t1 / (1 - s); the last edge at far * t1
-    n = opts.far_steps
-    s_max = 1.0 - 1.0 / max(opts.far, 1.0 + 1e-6)
-    edges = torch.arange(n + 1, device=o.device, dtype=o.dtype) * (s_max / n)
-    mid = (torch.arange(n, device=o.device, dtype=o.dtype)[None, :] + jitter[:, None]) * (s_max / n)
-    tf = t1[:, None] / (1.0 - mid)
-    te = t1[:, None] / (1.0 - edges[None, :])
-    s_far = 0.5 + 0.5 * mid / s_max
-    w_far = torch.full_like(s_far, 0.5 / n)
-    return (torch.cat([t, tf], 1), torch.cat([delta, te[:, 1:] - te[:, :-1]], 1),
+    tf, dtf = _far_steps(t1, opts, jitter)
+    s_far = 0.5 + 0.5 * _far_mid(opts, jitter)
+    w_far = torch.full_like(s_far, 0.5 / opts.far_steps)
+    return (torch.cat([t, tf], 1), torch.cat([delta, dtf], 1),
             torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1), torch.cat([s_near, s_far], 1),
             torch.cat([w_near, w_far], 1))
+
+
+def _far_mid(opts: RenderOptions, jitter: Tensor) -> Tensor:
+    """``(R, far_steps)``: the far samples' ``s`` beyond the cube, even in [0, s_max), over s_max."""
+    n = opts.far_steps
+    return (torch.arange(n, device=jitter.device, dtype=jitter.dtype)[None, :] + jitter[:, None]) / n
+
+
+def _far_steps(t1: Tensor, opts: RenderOptions, jitter: Tensor) -> tuple[Tensor, Tensor]:
+    """Contracted space beyond ``t1``: the far samples' distances and step lengths ``(R, far_steps)``,
+    evenly spaced in ``s`` in [0, s_max) with ``t = t1 / (1 - s)``; the last edge at ``far * t1``."""
+    n = opts.far_steps
+    s_max = 1.0 - 1.0 / max(opts.far, 1.0 + 1e-6)
+    edges = torch.arange(n + 1, device=t1.device, dtype=t1.dtype) * (s_max / n)
+    mid = (torch.arange(n, device=t1.device, dtype=t1.dtype)[None, :] + jitter[:, None]) * (s_max / n)
+    te = t1[:, None] / (1.0 - edges[None, :])
+    return t1[:, None] / (1.0 - mid), te[:, 1:] - te[:, :-1]

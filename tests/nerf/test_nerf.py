@@ -237,6 +237,60 @@ def test_coarse_then_fine_culling_keeps_every_occupied_step(space: str) -> None:
     assert torch.equal(_cull(grid, o, d, t, valid, opts), every)
 
 
+@pytest.mark.parametrize("space", ["box", "contract"])
+def test_rendering_path_equals_the_training_path(space: str) -> None:
+    """Rendering (no gradients, early termination) composites from the marching's own optical
+    depths and skips the distortion coordinates; with a stop too small to drop any sample that
+    counts it gives the image of the path training takes (every sample the grid keeps,
+    transmittance from the dense (R, S) cumulative sum), and the same steps."""
+    from phenocli.nerf.field import Background
+    from phenocli.nerf.occupancy import OccupancyGrid
+    from phenocli.nerf.render import RenderOptions, _sample_steps, render_rays
+
+    field, bg = _Ball(), Background("black")
+    grid = OccupancyGrid(32, threshold=0.5)
+    grid.decay = 1.0
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(16):
+        grid.update(lambda x: field.density(x)[0], gen)
+    g = torch.Generator().manual_seed(5)
+    o = torch.rand(600, 3, generator=g) * 3 - 1
+    d = torch.nn.functional.normalize(torch.tensor([0.5, 0.45, 0.55]) - o + 0.2 * torch.randn(600, 3, generator=g),
+                                      dim=1)
+    opts = RenderOptions(n_steps=256, space=space, far_steps=16)
+    jitter = torch.rand(600, generator=g)
+    with torch.no_grad():
+        slow = render_rays(field, bg, grid, o, d, replace(opts, early_stop=0.0), jitter=jitter)
+        fast = render_rays(field, bg, grid, o, d, replace(opts, early_stop=1e-30), jitter=jitter)
+        usual = render_rays(field, bg, grid, o, d, opts, jitter=jitter)
+    assert float(slow.acc.max()) > 0.99 and float(slow.acc.min()) < 0.01  # rays that end, rays that miss
+    assert fast.n_after_grid == slow.n_after_grid and fast.n_candidates == slow.n_candidates
+    assert float((fast.rgb - slow.rgb).abs().max()) < 1e-6
+    assert float((fast.acc - slow.acc).abs().max()) < 1e-6
+    assert float((fast.depth - slow.depth).abs().max()) < 1e-5
+    assert usual.n_samples < 0.8 * slow.n_samples  # the usual stop does drop samples, within its bound
+    assert float((usual.rgb - slow.rgb).abs().max()) < 2e-4
+    a, b = _sample_steps(o, d, opts, jitter), _sample_steps(o, d, opts, jitter, coords=False)
+    for x, y in zip(a[:3], b[:3], strict=True):
+        assert torch.equal(x, y)
+
+
+def test_evaluation_psnr_equals_the_reference(trained) -> None:  # type: ignore[no-untyped-def]
+    """Trainer.evaluate (early-terminated marching) gives the PSNR that evaluating every sample
+    the grid keeps gives, within 0.01 dB."""
+    tr = trained[0]
+    m = tr.model
+    fast = tr.evaluate()
+    ref = replace(m.render_options)
+    m.render_options = replace(ref, early_stop=0.0)
+    try:
+        slow = tr.evaluate()
+    finally:
+        m.render_options = ref
+    assert abs(fast["psnr_test"] - slow["psnr_test"]) < 0.01
+    assert abs(fast["ssim_test"] - slow["ssim_test"]) < 1e-3
+
+
 def test_trained_grid_skips_most_samples(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import render_rays
