@@ -111,6 +111,10 @@ class DetectParams:
     the ring out to ``min_spacing``: a column of a bush's foliage has foliage beside it. Where
     few candidates stand free (``stems.STEMS_SEEN_SHARE``) the stems are hidden and the
     crowns seed the plants; 0: off."""
+    solid_clutter: bool = True
+    """Drop solid objects with a flat top over straight walls, crates, boxes and the edges of
+    platforms and walls (``stems.box_like``); False: keep them (a crop trimmed to a flat
+    block)."""
     min_points: int = 20
     """Fewer points than this are stray returns, not a plant (stem path)."""
     min_spacing: float = 0.3

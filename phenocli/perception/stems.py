@@ -88,6 +88,20 @@ within reach (a sixth of its returns on a crop of four leaves) do not pull it.""
 STALK_SHARE = 0.3
 """A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
 line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
+BOX_TOP_SLAB = 0.03
+"""Half-height (m) of the slab about a region's top that ``box_like`` counts: a lid or a deck
+under range noise of a few centimetres."""
+BOX_TOP_SHARE = 0.15
+"""A flat top holds at least this share of a solid object's returns; the top slab of a plant
+holds a twentieth (a tenth at most, on plants under 0.8 m, on the farm matrix)."""
+BOX_TOP_SPAN = 0.6
+"""A flat top covers at least this share of the object's width: a crate's lid or a platform's
+deck spans it; a crown's top is its apex."""
+BOX_WALLS = 0.8
+"""A solid object is at least this share of its top's width at every height: walls go straight
+down, where a plant's stem or pot is narrower than its crown."""
+BOX_WALL_SLICE = 0.05
+"""Height slices (m) in which ``box_like`` measures the walls' width."""
 STALK_CORE = 0.5
 """A region seeded by a stem (a column from the ground up) that is thinner than ``min_crown`` in
 its 5-95 % core is still a plant when its core is at least this share of ``min_crown`` and its
@@ -658,6 +672,65 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     return MethodResult(out, grid, labels, {"stem_band": stats["stem_band"]}, stems=found_stems)
 
 
+def _slab_span(sel: npt.NDArray[np.bool_], starts: I64, u: F64, v: F64) -> tuple[F64, F64]:
+    """Per region (runs from ``starts``): the mean of the u and v extents of the points in
+    ``sel`` (0 where none), and their count."""
+    def extent(w: F64) -> F64:
+        hi = np.maximum.reduceat(np.where(sel, w, -np.inf), starts)
+        lo = np.minimum.reduceat(np.where(sel, w, np.inf), starts)
+        return np.asarray(hi - lo)
+
+    n = np.add.reduceat(sel.astype(np.float64), starts)
+    with np.errstate(invalid="ignore"):
+        span = 0.5 * (extent(u) + extent(v))
+    return np.where(n > 0, span, 0.0), n
+
+
+def box_like(h: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64, floor: float) -> npt.NDArray[np.bool_]:
+    """Which regions (runs of ``lab``, sorted by label; ``h`` heights above the ground, ``u``,
+    ``v`` along and across the box) are solid objects, a crate, a box, a platform's or a wall's
+    edge: a flat top (at least ``BOX_TOP_SHARE`` of the returns within ``BOX_TOP_SLAB`` of the
+    top, its 99th height percentile, which a stray return above does not set) that spans
+    ``BOX_TOP_SPAN`` of the region's width, over walls that go straight down: its foot (the
+    lowest ``BOX_WALL_SLICE`` slice from ``floor`` that holds returns) is as long as the top
+    along its longer side (``BOX_WALLS``; a wall seen from one side is a line in plan view).
+    A crown ends in a few leaves at its top; a crown with a flat top (a vase, a trimmed bush)
+    stands on a stem or a pot narrower than it."""
+    k = len(starts)
+    out = np.zeros(k, dtype=bool)
+    if k == 0:
+        return out
+    o = np.lexsort((h, lab))
+    top = h[o][starts + np.floor(0.99 * (counts - 1)).astype(np.int64)]
+    near = np.abs(h - np.repeat(top, counts)) <= BOX_TOP_SLAB
+    top_span, n_top = _slab_span(near, starts, u, v)
+    width, _ = _slab_span(np.ones(len(h), dtype=bool), starts, u, v)
+    flat = (n_top >= BOX_TOP_SHARE * counts) & (top_span >= BOX_TOP_SPAN * width)
+    for r in np.flatnonzero(flat):  # loop over the few flat-topped regions
+        sl = slice(starts[r], starts[r] + counts[r])
+        hr, ur, vr = h[sl], u[sl], v[sl]
+        below = hr < top[r] - BOX_TOP_SLAB
+        n_sl = int(np.ceil((top[r] - BOX_TOP_SLAB - floor) / BOX_WALL_SLICE))
+        if n_sl < 1 or not below.any():
+            continue
+        idx = np.clip(((hr[below] - floor) / BOX_WALL_SLICE).astype(np.int64), 0, n_sl - 1)
+        seen = np.bincount(idx, minlength=n_sl) > 0  # a sparse scan leaves slices between its rings
+        span = np.zeros(n_sl)
+        for w in (ur[below], vr[below]):
+            hi = np.full(n_sl, -np.inf)
+            lo = np.full(n_sl, np.inf)
+            np.maximum.at(hi, idx, w)
+            np.minimum.at(lo, idx, w)
+            span = np.maximum(span, np.where(seen, hi - lo, 0.0))
+        # a wall seen from one side is a line in plan view: its longer extent is the side's
+        tr = ur[near[sl]], vr[near[sl]]
+        top_side = max(float(np.ptp(tr[0])), float(np.ptp(tr[1])))
+        # its foot: the lowest slice with returns (the slices under the top hold few returns each)
+        foot = span[np.flatnonzero(seen)[0]]
+        out[r] = bool(foot >= BOX_WALLS * top_side)
+    return out
+
+
 def free_stems(xy: F64, h: F64, stems: F64, radii: F64, band: tuple[float, float], core: float,
                reach: float, isolation: float) -> npt.NDArray[np.bool_]:
     """Which stems stand free: (k,) True where, in the height ``band`` (the stem core), the
@@ -763,7 +836,10 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         # a crop's stalk with a few leaves about it
         full = np.minimum(umax - umin, vmax - vmin)
         wide |= has_stem & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
-    keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post
+    solid = np.zeros(len(ids), dtype=bool)
+    if p.solid_clutter:
+        solid = box_like(ph[order], lab_sorted, starts, counts, u, v, p.min_height)
+    keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post & ~solid
     stats["regions"] = len(ids)
     stats["dropped"] = {
         "few_points": int((counts < p.min_points).sum()),
@@ -772,6 +848,8 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
                      & ~wide).sum()),
         "post": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
                      & wide & post).sum()),
+        "box": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
+                    & wide & ~post & solid).sum()),
     }
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, HIDDEN_STEM_SCORE)

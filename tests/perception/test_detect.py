@@ -529,3 +529,34 @@ def test_stalks_placed_on_the_stalk(monkeypatch: pytest.MonkeyPatch) -> None:
     assert d.mean() < 0.02 and np.median(d) < 0.01, d  # 0.08 m without the stalk placement
     monkeypatch.setattr(stems_mod, "_on_stalks", lambda pc, tree, s: s.copy())
     assert errors().mean() > 3 * d.mean()
+
+
+def test_box_like_tells_crates_from_crowns() -> None:
+    """A crate seen from one side (its lid and one wall) is a solid object; a crown with a flat
+    top on a thin stem (a vase) and a domed bush are not."""
+    from phenocli.perception.stems import box_like
+
+    rng = np.random.default_rng(4)
+    n = 400
+    lid = np.column_stack([rng.uniform(-0.25, 0.25, n), rng.uniform(-0.2, 0.2, n), 0.45 + rng.normal(0, 0.008, n)])
+    wall = np.column_stack([rng.uniform(-0.25, 0.25, n), np.full(n, -0.2), rng.uniform(0.2, 0.45, n)])
+    crate = np.vstack([lid, wall])
+    r = np.sqrt(rng.uniform(0, 1, n)) * 0.25
+    a = rng.uniform(0, 2 * np.pi, n)
+    top = np.column_stack([r * np.cos(a), r * np.sin(a), 0.62 + rng.normal(0, 0.008, n)])
+    zc = rng.uniform(0.35, 0.6, n)  # the vase narrows to its stem
+    rc = 0.03 + 0.22 * (zc - 0.35) / 0.25
+    side = np.column_stack([rc * np.cos(a), rc * np.sin(a), zc])
+    stem = np.column_stack([rng.normal(0, 0.01, (100, 2)), rng.uniform(0.2, 0.35, 100)])
+    vase = np.vstack([top, side, stem])
+    d = rng.normal(0, 1, (n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    dome = d * [0.3, 0.3, 0.25] + [0, 0, 0.5]
+    dome = dome[dome[:, 2] > 0.2]
+    regions = [crate, vase, dome]
+    pts = np.vstack(regions)
+    counts = np.array([len(x) for x in regions])
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    lab = np.repeat(np.arange(3), counts)
+    solid = box_like(pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], 0.2)
+    assert solid.tolist() == [True, False, False]
