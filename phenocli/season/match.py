@@ -52,6 +52,9 @@ across each neighbouring row and spares for gaps and staggered rows."""
 SPLIT_FRACTION = 0.5
 """Two instances nearer than this share of the median plant spacing are one plant the detector
 split (plants stand a spacing apart): the other's points are this plant's, not a neighbour's."""
+ROW_ANGLE_DEG = 30.0
+"""Neighbours within this angle of the line through a plant and its nearest one stand in its row
+(rows bend far less from plant to plant; the next row's plants lie 45 degrees off or more)."""
 GROUND_CLEARANCE = 0.02
 """Map points this close above a plant's ground (m) are the ground itself, not the plant."""
 OWN_HEIGHT_KEY = "height_own"
@@ -138,10 +141,28 @@ def own_heights(inst: InstanceSet, xyz: F64, reach: float) -> F64:
                   & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= i.size[1] / 2)
                   & (p[:, 2] > C[a, 2] + GROUND_CLEARANCE))
         V = C[nb[a, 1:][dist[a, 1:] >= split], :2] - C[a, :2]
+        V = _along_row(V)
         toward = (d @ V.T) / (V**2).sum(axis=1)[None, :]  # (m, k) share of the way toward each neighbour
         z = p[in_box & (toward < reach).all(axis=1), 2] - C[a, 2]
         if len(z):
             out[a] = min(float(z.max()), i.height)
+    return out
+
+
+def _along_row(V: F64) -> F64:
+    """The vectors ``V`` (k, 2) to a plant's neighbours, nearest first, with those along its row
+    (within ROW_ANGLE of the axis through the nearest) put on the row's axis, their length kept:
+    the axis is the principal direction of those neighbours (either side), so one neighbour's
+    centre found off its stem does not tilt the plant's slab toward it."""
+    if len(V) < 2:
+        return V
+    L = np.linalg.norm(V, axis=1)
+    u = V / L[:, None]
+    on_row = np.abs(u @ u[0]) > np.cos(np.radians(ROW_ANGLE_DEG))
+    signed = u[on_row] * np.sign(u[on_row] @ u[0])[:, None]
+    axis = np.linalg.svd(signed, full_matrices=False)[2][0]
+    out = V.copy()
+    out[on_row] = (np.sign(u[on_row] @ axis) * L[on_row])[:, None] * axis[None, :]
     return out
 
 

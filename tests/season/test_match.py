@@ -161,20 +161,28 @@ def test_a_slot_replanted_stays_the_young_plants_when_its_neighbours_crowns_clos
 
 def test_own_heights_are_measured_where_the_neighbours_crowns_do_not_reach() -> None:
     """The young plant's own height is its own, not its neighbours' overhang; a grown plant's is
-    its box top; a plant the detector split in two keeps its height (the piece is not a
-    neighbour). Rotated and at UTM."""
+    its own top (where a taller neighbour's crown sets its box); a neighbour's centre found off its
+    stem does not tilt the slab; a plant the detector split in two keeps its height (the piece is
+    not a neighbour). Rotated and at UTM."""
     from phenocli.season.match import own_heights
 
     spacing, row_dir = 0.5, 1.1
     xy = place(np.column_stack([np.arange(7) * spacing, np.zeros(7)]), row_dir, UTM)
     h = np.array([0.9, 1.0, 0.95, 0.35, 1.05, 0.9, 1.0])
-    reach = np.array([0.32, 0.32, 0.32, 0.1, 0.32, 0.32, 0.32])  # grown crowns reach 0.64 of the spacing
+    reach = np.array([0.32, 0.32, 0.32, 0.1, 0.34, 0.32, 0.32])  # grown crowns reach 0.64-0.68 of the spacing
     pts = _bench(xy, h, reach, row_dir, seed=3)
     box = np.array(_detect(xy, pts, spacing, row_dir))
     assert box[3] > 2 * h[3]  # the young plant's box is its neighbours' crowns
     own = own_heights(instances(xy, box, np.full(7, 0.5)), pts, MatchParams().own_reach)
     assert own[3] == pytest.approx(h[3], abs=0.03)
-    assert np.allclose(own[[0, 1, 5, 6]], box[[0, 1, 5, 6]])
+    assert own[[0, 1, 5, 6]] == pytest.approx(h[[0, 1, 5, 6]], abs=0.03)  # each its own top
+    # a neighbour's centre found 0.15 m off its stem, across the row: the young plant's slab stays
+    # on the row's axis, not tilted toward that centre (where the neighbour's crown is)
+    across = np.array([-math.sin(row_dir), math.cos(row_dir)])
+    off = xy.copy()
+    off[4] += 0.15 * across
+    own_off = own_heights(instances(off, box, np.full(7, 0.5)), pts, MatchParams().own_reach)
+    assert own_off[3] == pytest.approx(h[3], abs=0.03)
     # plant 1 with a shoot standing 0.15 m over its crown, 0.08 m off its stem, and the detector
     # splitting it there: 0.13 m apart, the piece is not a neighbour, and the shoot is plant 1's
     along = np.array([math.cos(row_dir), math.sin(row_dir)])
