@@ -457,25 +457,28 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     stems = np.asarray(out, dtype=np.float64).reshape(-1, 2)
     radius = np.full(len(stems), np.nan)
     if ring is None or len(stems) == 0:
-        return Stems(_on_stalks(pc, tree, stems), stems.copy(), radius)
+        return Stems(_on_stalks(pc, tree, stems)[0], stems.copy(), radius)
     seeds = stems
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
     stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
                                      noise=0.05 * res)
     # seeds on one trunk or pot meet at its ring's centre: keep the first (higher score); two
-    # stems too thin for a ring are two plants from THIN_STEM_SPACING apart
-    keep: list[int] = []
-    for i in range(len(stems)):  # loop over stems
-        ringed = np.isfinite(radius[keep]) | np.isfinite(radius[i])
-        if not keep or np.all(np.hypot(*(stems[keep] - stems[i]).T) >= np.where(ringed, min_spacing, first)):
-            keep.append(i)
-    stems, radius = stems[keep], radius[keep]
+    # stalks (``_on_stalks``) are two plants from THIN_STEM_SPACING apart; a column without a
+    # ring that is no stalk (a shoot, the foliage under a crown) is one plant within min_spacing
     thin = ~np.isfinite(radius)
-    stems[thin] = _on_stalks(pc, tree, stems[thin])
-    return Stems(stems, seeds[keep], radius)
+    stalk = np.zeros(len(stems), dtype=bool)
+    stems[thin], stalk[thin] = _on_stalks(pc, tree, stems[thin])
+    keep: list[int] = []
+    # a stalk or a ring before a column that is neither, each in score order
+    for i in np.argsort(~(stalk | ~thin), kind="stable"):  # loop over stems
+        two_stalks = stalk[keep] & stalk[i]
+        if not keep or np.all(np.hypot(*(stems[keep] - stems[i]).T) >= np.where(two_stalks, first, min_spacing)):
+            keep.append(i)
+    keep = sorted(keep)  # score order
+    return Stems(stems[keep], seeds[keep], radius[keep])
 
 
-def _on_stalks(pc: F64, tree: Any, stems: F64) -> F64:
+def _on_stalks(pc: F64, tree: Any, stems: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
     """Stems re-placed on their stalk where they have one. The densest of the column points
     ``pc`` (KD-tree ``tree``) within ``STALK_WINDOW`` is on a stalk where at least
     ``STALK_SHARE`` of those points lie within ``STALK_DISC`` of it; the stem goes to the middle
@@ -483,15 +486,16 @@ def _on_stalks(pc: F64, tree: Any, stems: F64) -> F64:
     across is centred, not placed on its bark). A crop's stalk, a centimetre or two thick, holds
     its column's returns in one spot, and the middle of the column's extent leans to its leaves;
     a trunk or a pot shows an arc of bark around a centre it does not occupy, and stays where
-    the extent put it."""
+    the extent put it. Returns the positions and which stems are stalks."""
     out = stems.copy()
+    stalk = np.zeros(len(stems), dtype=bool)
     if len(stems) == 0 or len(pc) < 3:
-        return out
+        return out, stalk
     lists = tree.query_ball_point(stems, STALK_WINDOW)
     cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=len(stems))
     has = cnt >= 3
     if not has.any():
-        return out
+        return out, stalk
     for k in np.flatnonzero(has):  # loop over stems
         # each window point's neighbours within STALK_DISC, among the window's own points
         q = pc[np.asarray(lists[k], dtype=np.int64)]
@@ -505,7 +509,8 @@ def _on_stalks(pc: F64, tree: Any, stems: F64) -> F64:
             lo, hi = np.percentile(around, [STALK_TRIM, 100.0 - STALK_TRIM], axis=0)
             x = 0.5 * (lo + hi)
         out[k] = x
-    return out
+        stalk[k] = True
+    return out, stalk
 
 
 POST_SLICE = 0.1
@@ -517,6 +522,8 @@ above the post's top."""
 POST_BRIGHT_QUANTILE = 0.75
 """A pole's brightness: this quantile of the intensities in its thin section, where foliage
 that grows into the section (a post in a hedge) is at most half of the returns."""
+POST_PEERS = 5
+"""Stems needed to tell what a farm's stems return (``_brighter_than_the_stems``)."""
 POST_TOP_QUANTILE = 98.0
 """The top of what stands around a stem: this percentile of the heights near it (a stray
 return above does not raise it)."""
@@ -531,7 +538,7 @@ class Poles(NamedTuple):
 
 def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach: float,
                concentration: float, intensity: F64 | None = None,
-               brightness: float = 0.0) -> Poles:
+               brightness: float = 0.0, stem_core: tuple[float, float] | None = None) -> Poles:
     """Which stems go on above the stem zone as a bare pole, and the pole's top.
 
     xy, h : (n, 2), (n,) points and heights above ground; stems : (k, 2); zone_top : the stem
@@ -598,7 +605,33 @@ def bare_posts(xy: F64, h: F64, stems: F64, zone_top: float, core: float, reach:
         level = float(np.median(intensity[up]))
         bright = quantile(intensity[up][idx].astype(np.float64), in_core, POST_BRIGHT_QUANTILE, 0.0)
         pole &= bright >= brightness * level
+        if stem_core is not None:
+            pole |= _brighter_than_the_stems(xy, h, intensity, stems, stem_core, 0.5 * core, brightness)
     return Poles(pole, pole_top)
+
+
+def _brighter_than_the_stems(xy: F64, h: F64, intensity: F64, stems: F64, band: tuple[float, float],
+                             radius: float, brightness: float) -> npt.NDArray[np.bool_]:
+    """(k,) stems whose returns in the stem core (heights ``band``, within ``radius`` of the
+    axis; their ``POST_BRIGHT_QUANTILE``) are at least ``brightness`` times the median
+    stem's, among at least ``POST_PEERS`` stems: a farm's plants share one bark (or one kind of
+    pot), and a post among them, metal, concrete or treated wood, is brighter than all of them
+    (trellis posts in a vine hedge, where the foliage around hides the pole's thin section)."""
+    from scipy.spatial import cKDTree
+
+    k = len(stems)
+    out = np.zeros(k, dtype=bool)
+    low = (h >= band[0]) & (h < band[1])
+    if k < POST_PEERS or low.sum() < 3:
+        return out
+    lists = cKDTree(xy[low]).query_ball_point(stems, radius)
+    vals = intensity[low]
+    b = np.array([np.quantile(vals[q], POST_BRIGHT_QUANTILE) if len(q) >= 3 else np.nan for q in lists])
+    seen = np.isfinite(b)
+    if seen.sum() < POST_PEERS:
+        return out
+    out[seen] = b[seen] >= brightness * float(np.median(b[seen]))
+    return out
 
 
 def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
@@ -626,7 +659,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     stems, stem_r = found.positions, found.radii
     inten = scene.intensity[col] if scene.intensity is not None else None
     poles = bare_posts(xyz[col, :2], h[col], stems, band[1], 0.5 * p.min_crown, p.min_spacing,
-                       p.post_concentration, inten, p.post_brightness)
+                       p.post_concentration, inten, p.post_brightness, band_core)
     stats["stem_poles"] = int(poles.pole.sum())
     stats["stem_circles"] = int(np.isfinite(stem_r).sum())
     stats["stem_candidates"] = len(stems)

@@ -527,7 +527,7 @@ def test_stalks_placed_on_the_stalk(monkeypatch: pytest.MonkeyPatch) -> None:
 
     d = errors()
     assert d.mean() < 0.02 and np.median(d) < 0.01, d  # 0.08 m without the stalk placement
-    monkeypatch.setattr(stems_mod, "_on_stalks", lambda pc, tree, s: s.copy())
+    monkeypatch.setattr(stems_mod, "_on_stalks", lambda pc, tree, s: (s.copy(), np.ones(len(s), dtype=bool)))
     assert errors().mean() > 3 * d.mean()
 
 
@@ -560,3 +560,20 @@ def test_box_like_tells_crates_from_crowns() -> None:
     lab = np.repeat(np.arange(3), counts)
     solid = box_like(pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], 0.2)
     assert solid.tolist() == [True, False, False]
+
+
+def test_a_post_brighter_than_the_farms_stems() -> None:
+    """Among trunks of one bark, the stems that return twice as bright (trellis posts in the
+    hedge) are posts; too few stems to tell what the farm's stems return: none is."""
+    from phenocli.perception.stems import POST_PEERS, _brighter_than_the_stems
+
+    rng = np.random.default_rng(2)
+    stems = np.column_stack([np.arange(12) * 1.5, np.zeros(12)])
+    bright = np.isin(np.arange(12), [3, 9])
+    xy = np.repeat(stems, 50, axis=0) + rng.normal(0, 0.01, (600, 2))
+    h = rng.uniform(0.1, 0.6, 600)
+    inten = np.where(np.repeat(bright, 50), 140.0, 60.0) + rng.normal(0, 8, 600)
+    got = _brighter_than_the_stems(xy, h, inten, stems, (0.2, 0.5), 0.05, 1.5)
+    assert got.tolist() == bright.tolist()
+    few = _brighter_than_the_stems(xy, h, inten, stems[:POST_PEERS - 1], (0.2, 0.5), 0.05, 1.5)
+    assert not few.any()
