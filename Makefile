@@ -75,22 +75,26 @@ $(WORK)/%/poses.done: $(SAMPLE)/%/phenotyping.bag $(WORK)/%/instances.json
 	touch $@
 
 # a NeRF and a mesh for each plant the robot circled (at least MIN_VIEWS frames): the CPU preset
-# for NERF_STEPS steps (about 2 CPU-minutes a plant; `make demo NERF_PRESET=quick NERF_STEPS=300`
-# for a faster, rougher run)
+# for NERF_STEPS steps (about 3 CPU-minutes a plant; `make demo NERF_PRESET=quick NERF_STEPS=300`
+# for a faster, rougher run). NERF_JOBS plants at once, NERF_THREADS torch threads each: on 2 cores
+# two one-thread runs side by side take half the time of one after the other, where a second
+# thread in one run took a second core's CPU for about no gain in wall time (the mesh's torch
+# queries keep to NERF_THREADS too, through OMP_NUM_THREADS).
 MIN_VIEWS ?= 40
 NERF_PRESET ?= cpu
 NERF_STEPS ?= 600
+NERF_JOBS ?= 2
+NERF_THREADS ?= 1
 $(WORK)/%/meshes.done: $(WORK)/%/poses.done
 	rm -rf $(WORK)/$*/nerf $(WORK)/$*/mesh
 	for p in $(WORK)/$*/plants/plant_*; do \
-	  [ "$$(ls $$p/images | wc -l)" -ge $(MIN_VIEWS) ] || continue; \
-	  id=$${p##*/}; \
-	  $(PHENO) train-nerf $$p/transforms.json -o $(WORK)/$*/nerf/$$id --preset $(NERF_PRESET) --steps $(NERF_STEPS) \
-	    --instances $(WORK)/$*/instances.json -q; \
+	  if [ "$$(ls $$p/images | wc -l)" -ge $(MIN_VIEWS) ]; then echo $${p##*/}; fi; \
+	done | xargs -r -P $(NERF_JOBS) -I{} sh -c 'set -e; id={}; export OMP_NUM_THREADS=$(NERF_THREADS); \
+	  $(PHENO) train-nerf $(WORK)/$*/plants/$$id/transforms.json -o $(WORK)/$*/nerf/$$id --preset $(NERF_PRESET) \
+	    --steps $(NERF_STEPS) --threads $(NERF_THREADS) --instances $(WORK)/$*/instances.json -q; \
 	  $(PHENO) mesh $(WORK)/$*/nerf/$$id -o $(WORK)/$*/mesh/$$id --instances $(WORK)/$*/instances.json \
 	    --plant $${id#plant_} --map $(WORK)/$*/map.ply --resolution 192 --texture-size 1024 -q; \
-	  $(PHENO) eval mesh $(WORK)/$*/mesh/$$id --truth $(SAMPLE)/$* -o $(WORK)/$*/mesh/$$id.eval.json -q; \
-	done
+	  $(PHENO) eval mesh $(WORK)/$*/mesh/$$id --truth $(SAMPLE)/$* -o $(WORK)/$*/mesh/$$id.eval.json -q'
 	touch $@
 
 $(WORK)/%/scene/scene.json: $(WORK)/%/meshes.done
