@@ -5,7 +5,8 @@ rows are the direction whose bins are sharpest (the sum of squared bin counts, w
 rows beat many short columns at). The search is limited to directions near the one the nearest
 neighbours point along (plants stand closer along a row than across), so a square grid of
 plants is read the way it was planted. The offsets along that normal are then split at gaps
-wider than the tolerance. A missing plant, an outlier, rows of different lengths or any
+wider than the tolerance; lines of fewer than ``ROW_MIN`` centres join the nearest row where
+most plants stand in rows. A missing plant, an outlier, rows of different lengths or any
 direction change none of this.
 """
 
@@ -22,6 +23,10 @@ from phenocli.perception.detect import dominant_direction
 __all__ = ["RowFit", "find_rows"]
 
 F64 = npt.NDArray[np.float64]
+
+ROW_MIN = 3
+"""Fewer centres than this in a line are strays beside the rows, not a row, where most plants
+stand in rows: a row is planted; a crate split in two, a pair of bench legs or posts is not."""
 
 
 @dataclass
@@ -95,14 +100,16 @@ def find_rows(xy: F64, tolerance: float | None = None, search_deg: float = 30.0,
     order = np.argsort(rho, kind="stable")
     cut = np.flatnonzero(np.diff(rho[order]) > tol) + 1
     groups = [g for g in np.split(order, cut) if len(g)]
-    # a lone plant between rows (an outlier) joins the nearest row when rows are longer
+    # a plant or two between rows (outliers: posts, crates, bench legs, a split detection)
+    # join the nearest row when most plants stand in rows of ROW_MIN or more (the strays may
+    # outnumber the rows)
     sizes = np.array([len(g) for g in groups])
-    if len(groups) > 1 and np.median(sizes) >= 3:
+    if len(groups) > 1 and sizes[sizes >= ROW_MIN].sum() > 0.5 * n:
         med = np.array([np.median(rho[g]) for g in groups])
-        big = [k for k, g in enumerate(groups) if len(g) > 1]
+        big = [k for k, g in enumerate(groups) if len(g) >= ROW_MIN]
         merged: dict[int, list[npt.NDArray[np.intp]]] = {k: [groups[k]] for k in big}
         for k, g in enumerate(groups):
-            if len(g) == 1 and big:
+            if len(g) < ROW_MIN and big:
                 j = big[int(np.argmin(np.abs(med[big] - med[k])))]
                 merged[j].append(g)
         groups = [np.concatenate(merged[k]) for k in big]

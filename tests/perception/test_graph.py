@@ -54,6 +54,17 @@ def test_rows_with_an_outlier() -> None:
     assert _same_partition([r[r < len(xy)] for r in fit.rows], lab)
 
 
+def test_rows_with_more_outliers_than_rows() -> None:
+    """Bench legs or posts beside each row, one per row and more lone detections than rows:
+    they still join the rows, and no aisle opens between a row and its stray."""
+    xy, lab = _layout(3, [9, 9, 9], 0.4)
+    normal = np.array([-math.sin(0.4), math.cos(0.4)])
+    strays = xy[[1, 4, 10, 13, 19, 24]] + 0.9 * normal  # in the aisles, 0.9 m off their rows
+    fit = find_rows(np.vstack([xy, strays]))
+    assert len(fit.rows) == 3
+    assert _same_partition([r[r < len(xy)] for r in fit.rows], lab)
+
+
 def _instances(xy: np.ndarray, yaw: float) -> InstanceSet:
     return InstanceSet([Instance(k, (float(x), float(y), 0.0), (1.0, 0.8, 2.0), yaw, 2.0)
                         for k, (x, y) in enumerate(xy)])
