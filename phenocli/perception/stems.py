@@ -98,8 +98,9 @@ BOX_TOP_SPAN = 0.6
 """A flat top covers at least this share of the object's width: a crate's lid or a platform's
 deck spans it; a crown's top is its apex."""
 BOX_WALLS = 0.8
-"""A solid object is at least this share of its top's width at every height: walls go straight
-down, where a plant's stem or pot is narrower than its crown."""
+"""A solid object's foot is at least this share of its top's longer side: walls go straight
+down, where a plant's stem or pot is narrower than its crown (potted plants on the matrix stand
+at 0.6-0.7 of it)."""
 BOX_WALL_SLICE = 0.05
 """Height slices (m) in which ``box_like`` measures the walls' width."""
 STALK_CORE = 0.5
@@ -865,7 +866,7 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         above = np.add.reduceat((ph[order] > pole_top + POST_SLICE).astype(np.float64), starts)
         post = has_stem & poles.pole[stem_of] & (above < POST_CROWN_SHARE * counts)
     wide = (core >= p.min_crown) | leafy
-    if len(stems) and STALK_CORE < 1:
+    if len(stems):
         # a crop's stalk with a few leaves about it
         full = np.minimum(umax - umin, vmax - vmin)
         wide |= has_stem & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
