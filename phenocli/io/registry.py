@@ -47,7 +47,9 @@ class RegisteredPlant:
     last_visit: str
     n_seen: int = 1
     height: float | None = None
-    """Height on the last visit that saw it (m); a tie-breaker for alignment, not a trait."""
+    """Height on the last visit that saw it (m): the plant's own height where ``pheno match`` had the
+    visit's map (``season.match.own_heights``: neighbours' overhang left out), else its box height; a
+    tie-breaker for alignment and the identity gate, not a trait."""
     crown: float | None = None
     """Mean crown width (the box's sides) on the last visit that saw it (m); a tie-breaker too."""
 
