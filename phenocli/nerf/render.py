@@ -190,14 +190,6 @@ def render_rays(field: NerfField, background: Background, grid: OccupancyGrid | 
     return RenderOut(color, acc, depth, occ, int(ray.numel()), n_candidates, n_after_grid, dist)
 
 
-def _cull(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor, opts: RenderOptions) -> Tensor:
-    """``valid`` ``(R, S)`` and in an occupied cell of ``grid`` (as a mask; see ``_cull_samples``)."""
-    ray, step, _ = _cull_samples(grid, o, d, t, valid, opts)
-    out = torch.zeros_like(valid)
-    out[ray, step] = True
-    return out
-
-
 def _cull_samples(grid: OccupancyGrid, o: Tensor, d: Tensor, t: Tensor, valid: Tensor,
                   opts: RenderOptions) -> tuple[Tensor, Tensor, Tensor]:
     """The steps ``(ray, step)`` that are ``valid`` and in an occupied cell of ``grid``, sorted by
@@ -316,24 +308,23 @@ def _sample_steps(o: Tensor, d: Tensor, opts: RenderOptions, jitter: Tensor,
     t = t0[:, None] + (steps[None, :] + jitter[:, None]) * dt  # (R, S)
     valid = t < t1[:, None]
     delta = torch.full_like(t, dt)
-    if not coords:
-        if opts.space != "contract" or opts.far_steps < 1:
-            return t, delta, valid, t, t
+    far = opts.space == "contract" and opts.far_steps >= 1
+    t_all, delta_all, valid_all = t, delta, valid
+    if far:
         tf, dtf = _far_steps(t1, opts, jitter)
-        t = torch.cat([t, tf], 1)
-        return t, torch.cat([delta, dtf], 1), torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1), t, t
-    near_end = 0.5 if opts.space == "contract" and opts.far_steps >= 1 else 1.0
+        t_all, delta_all = torch.cat([t, tf], 1), torch.cat([delta, dtf], 1)
+        valid_all = torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1)
+    if not coords:
+        return t_all, delta_all, valid_all, t_all, t_all
+    near_end = 0.5 if far else 1.0
     span1 = span.clamp_min(1e-9)[:, None]
     s_near = ((t - t0[:, None]) / span1).clamp(0.0, 1.0) * near_end
     w_near = (dt / span1).clamp(max=1.0).expand_as(t) * near_end
-    if opts.space != "contract" or opts.far_steps < 1:
-        return t, delta, valid, s_near, w_near
-    tf, dtf = _far_steps(t1, opts, jitter)
+    if not far:
+        return t_all, delta_all, valid_all, s_near, w_near
     s_far = 0.5 + 0.5 * _far_mid(opts, jitter)
     w_far = torch.full_like(s_far, 0.5 / opts.far_steps)
-    return (torch.cat([t, tf], 1), torch.cat([delta, dtf], 1),
-            torch.cat([valid, torch.ones_like(tf, dtype=torch.bool)], 1), torch.cat([s_near, s_far], 1),
-            torch.cat([w_near, w_far], 1))
+    return t_all, delta_all, valid_all, torch.cat([s_near, s_far], 1), torch.cat([w_near, w_far], 1)
 
 
 def _far_mid(opts: RenderOptions, jitter: Tensor) -> Tensor:

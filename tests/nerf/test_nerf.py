@@ -222,7 +222,7 @@ def test_coarse_then_fine_culling_keeps_every_occupied_step(space: str) -> None:
     """The grid lookups every few steps in the dilated grid, then step by step, keep exactly the
     steps that looking up every step keeps (sparse random cells: small ones rays graze)."""
     from phenocli.nerf.occupancy import OccupancyGrid
-    from phenocli.nerf.render import RenderOptions, _cull, _sample_steps, to_field
+    from phenocli.nerf.render import RenderOptions, _cull_samples, _sample_steps, to_field
 
     grid = OccupancyGrid(32)
     g = torch.Generator().manual_seed(3)
@@ -234,7 +234,10 @@ def test_coarse_then_fine_culling_keeps_every_occupied_step(space: str) -> None:
     x = to_field((o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3), space)
     every = valid & grid.query(x).view(valid.shape)
     assert int(every.sum()) > 1000
-    assert torch.equal(_cull(grid, o, d, t, valid, opts), every)
+    ray, step, _ = _cull_samples(grid, o, d, t, valid, opts)
+    kept = torch.zeros_like(valid)
+    kept[ray, step] = True
+    assert torch.equal(kept, every)
 
 
 @pytest.mark.parametrize("space", ["box", "contract"])

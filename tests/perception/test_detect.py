@@ -558,7 +558,8 @@ def test_box_like_tells_crates_from_crowns() -> None:
     counts = np.array([len(x) for x in regions])
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     lab = np.repeat(np.arange(3), counts)
-    solid = box_like(pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], 0.2)
+    width = np.array([0.5 * np.ptp(r[:, 0]) + 0.5 * np.ptp(r[:, 1]) for r in regions])
+    solid = box_like(pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
     assert solid.tolist() == [True, False, False]
 
 
