@@ -181,6 +181,9 @@ class DetectParams:
             self.window = (float(self.window[0]), float(self.window[1]))
         if not 0 <= self.crown_ratio < 1:
             raise InputError(f"crown_ratio must be in [0, 1), got {self.crown_ratio}")
+        for name in ("slope", "stem_fit", "solid_clutter"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not 0 <= self.stem_visibility <= 1:
             raise InputError(f"stem_visibility must be in [0, 1], got {self.stem_visibility}")
         if self.csf.rigidness not in (1, 2, 3):

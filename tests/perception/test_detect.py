@@ -205,7 +205,8 @@ def test_params_are_checked() -> None:
     for kw, needle in (({"mode": "trees"}, "mode"), ({"resolution": 0.0}, "resolution"),
                        ({"stem_band": (1.0, 0.5)}, "stem_band"), ({"window": (0.0, 0.1)}, "window"),
                        ({"crown_ratio": 1.5}, "crown_ratio"), ({"min_points": 0}, "min_points"),
-                       ({"csf": CSFParams(rigidness=4)}, "rigidness")):
+                       ({"csf": CSFParams(rigidness=4)}, "rigidness"),
+                       ({"solid_clutter": "maybe"}, "solid_clutter")):
         with pytest.raises(InputError, match=needle):
             DetectParams(**kw)  # type: ignore[arg-type]
     p = DetectParams(slope=True)
