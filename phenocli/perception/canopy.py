@@ -17,14 +17,17 @@ plants from above are 0.3-5 m, a forest's trees 10-30 m.
 3. Crowns: marker-controlled watershed of the inverted CHM (skimage) from the tops, masked to
    the canopy above ``min_height``; a cell lower than ``crown_ratio`` times its crown's top stays
    out (gaps, understory; Dalponte and Coomes 2016).
-4. Instances: the centre is the crown's centre (``crown_centres``: the height-weighted
-   centroid of its returns in its upper part, above where the neighbours cut into it), where
-   the stem of a symmetric crown stands; measured on the airborne farms, it is nearer the stem
-   than the tree top's cell (``extra["top"]`` keeps the top, where forestry plot lists put a
-   tree). The box is the crown's extent (along the plant layout's direction), the height the
-   CHM's top, the ground z the terrain under the centre, the score how fully the crown fills
-   its window; ``at_edge`` marks a top at the edge of the cloud's footprint (a crown the
-   map's edge may cut, its true apex outside).
+4. Instances: the centre is the crown's apex (``crown_apexes``: the top of a quadratic
+   surface fitted to the elevations of its upper part), where the stem of a symmetric crown
+   stands, or the crown's centre where no dome fits (``crown_centres``: the height-weighted
+   centroid of its returns in its upper part, above where the neighbours cut into it).
+   Measured on the ten airborne farms of the matrix, the apex is 0.02-0.09 m nearer the stems
+   than the centroid on the farms that slope (a crown's height above a slope peaks downhill
+   of its stem), and both are nearer than the tree top's cell (``extra["top"]`` keeps the
+   top, where forestry plot lists put a tree). The box is the crown's extent (along the plant
+   layout's direction), the height the CHM's top, the ground z the terrain under the centre,
+   the score how fully the crown fills its window; ``at_edge`` marks a top at the edge of the
+   cloud's footprint (a crown the map's edge may cut, its true apex outside).
 
 ``stem_visibility`` is ``auto``'s test: the share of the tree tops that stand over a column
 (``TRUNK_CELL``) of returns running up from near the ground under the crown (a trunk): ground
@@ -108,6 +111,21 @@ TOP_REACH_PX = 2.0
 MIN_CROWN_SHARE = 0.3
 """A top whose crown covers less than this share of the median crown is no plant (module step
 3); on the airborne farms, 3 of 450 plants' crowns and half the false tops were smaller."""
+APEX_MIN_RETURNS = 12
+"""A crown's apex is fitted (``crown_apexes``) from this many returns or more (a quadratic
+surface has 6 unknowns); fewer keep the centroid."""
+APEX_REACH = 0.5
+"""... and kept where it lies within this share of the crown's equivalent radius (the radius
+of a disc of its area) from the centroid: farther, the surface is a flank, not a dome."""
+APEX_ROUNDNESS = 0.1
+APEX_CAP = 0.3
+"""The apex is fitted to the crown's surface above this share of the way from its lowest cell
+to its top: its flanks low down are where neighbours and the understory bend it (MixedConifer:
+the same F1 at 0, 0.3 and 0.5, but at 0 the ALS and UAS trees of ``spanner/`` agree less, 0.83
+against 0.89; the airborne farms' positions alike at 0 and 0.3, worse at 0.5)."""
+"""... and along both axes of the dome where the flatter curves at least this share of the
+steeper; else along the steeper alone (a hedge's crowns are flat along the row: there the
+centroid of the returns stays)."""
 CAP_WEIGHT_FLOOR = 1e-3
 """Weight (m) of a return right at the cut, so a crown of one return still has a centre."""
 EDGE_DISTANCE = 1.0
@@ -412,6 +430,74 @@ def crown_centres(chm: CHM, tops: Tops, lab: I32, xy: F64, h: F64) -> F64:
     return np.where((s > 0)[:, None], c, top_xy)
 
 
+def crown_apexes(chm: CHM, lab: I32, xyz: F64, h: F64, start: F64, reach: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """(k, 2) local xy of each crown's apex, the stationary point of a quadratic surface
+    ``z = a + b x + c y + d x² + e xy + f y²`` fitted (least squares) to the elevation ``z`` of
+    its surface, the highest return of each CHM cell, above ``APEX_CAP`` of its height range
+    (a return through a gap to the ground is no crown), and (k,) whether the fit was kept: at
+    least ``APEX_MIN_RETURNS`` cells, a
+    dome (the surface curves down both ways, the flatter way at least ``APEX_ROUNDNESS`` as much
+    as the other) and its apex within ``reach`` (k,) of ``start`` (k, 2); elsewhere ``start``.
+
+    The elevation, not the height above ground: a tree grows upright, and on a slope its height
+    above the ground peaks downhill of its stem (by the slope over twice the crown's curvature,
+    0.1 m for a 3 m crown on 10°). A surface fit, not a centroid: it does not depend on where
+    the neighbours' crowns cut this one, nor on how evenly the returns fell on it. All crowns
+    at once: each crown's normal equations are sums of monomials of its returns
+    (``np.bincount``), solved as one stack."""
+    from scipy import ndimage as ndi
+
+    k = len(start)
+    idx = np.arange(1, k + 1)
+    low = np.asarray(ndi.minimum(chm.z, lab, idx), dtype=np.float64).reshape(-1)
+    high = np.asarray(ndi.maximum(chm.z, lab, idx), dtype=np.float64).reshape(-1)
+    floor = np.r_[np.inf, low + APEX_CAP * (high - low)]
+    # the crown's surface: the highest return of each cell (a scan from below or the side also
+    # sees into and under the crown)
+    cell = chm.grid.flat(xyz[:, :2])
+    order = np.lexsort((xyz[:, 2], cell))
+    last = np.r_[cell[order][1:] != cell[order][:-1], True]
+    top = order[last]
+    iy, ix = np.divmod(cell[top], chm.grid.nx)
+    q = lab[iy, ix]
+    sel = (q > 0) & (h[top] >= floor[q])
+    top, q = top[sel], q[sel]
+    z = xyz[top, 2]
+    x = xyz[top, 0] - start[q - 1, 0]
+    y = xyz[top, 1] - start[q - 1, 1]
+    # monomials x^i y^j (i + j <= 4) summed per crown: the normal matrix of [1, x, y, x², xy, y²]
+    powers = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    sums: dict[tuple[int, int], F64] = {}
+    for a in powers:
+        for b in powers:
+            key = (a[0] + b[0], a[1] + b[1])
+            if key not in sums:
+                sums[key] = np.bincount(q, x ** key[0] * y ** key[1], minlength=k + 1)[1:].astype(np.float64)
+    m = np.empty((k, 6, 6))
+    for i, a in enumerate(powers):
+        for j, b in enumerate(powers):
+            m[:, i, j] = sums[(a[0] + b[0], a[1] + b[1])]
+    rhs = np.column_stack([np.bincount(q, z * x ** a[0] * y ** a[1], minlength=k + 1)[1:] for a in powers])
+    coef = np.einsum("kij,kj->ki", np.linalg.pinv(m), rhs)
+    d, e, f = coef[:, 3], coef[:, 4], coef[:, 5]
+    # the Hessian [[2d, e], [e, 2f]]: eigenvalues (d + f) -+ sqrt((d - f)² + e²), the flatter one's
+    # axis at 0.5 atan2(e, d - f)
+    spread = np.hypot(d - f, e)
+    steep, flat = d + f - spread, d + f + spread
+    th = 0.5 * np.arctan2(e, d - f)
+    u_flat = np.column_stack([np.cos(th), np.sin(th)])
+    u_steep = np.column_stack([-np.sin(th), np.cos(th)])
+    g = coef[:, 1:3]
+    curved = (steep < 0) & (sums[(0, 0)] >= APEX_MIN_RETURNS)
+    round_ = curved & (flat < 0) & (flat <= APEX_ROUNDNESS * steep)
+    # the stationary point along each axis; along a flat one (a hedge's row) the centroid stays
+    t_steep = np.where(curved, -np.einsum("ki,ki->k", g, u_steep) / np.where(curved, steep, 1.0), 0.0)
+    t_flat = np.where(round_, -np.einsum("ki,ki->k", g, u_flat) / np.where(round_, flat, 1.0), 0.0)
+    shift = t_steep[:, None] * u_steep + t_flat[:, None] * u_flat
+    ok = curved & (np.hypot(shift[:, 0], shift[:, 1]) <= reach)
+    return start + np.where(ok[:, None], shift, 0.0), ok
+
+
 def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
     """Trees from the canopy height model (the module's steps 1-4)."""
     from scipy import ndimage as ndi
@@ -432,6 +518,10 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     k = len(tops.height)
     idx = np.arange(1, k + 1)
     centre = crown_centres(chm, tops, lab, xy, h)
+    area = np.bincount(lab.ravel(), minlength=k + 1)[1:] * grid.res ** 2
+    if APEX_REACH > 0:
+        centre, fitted = crown_apexes(chm, lab, scene.xyz, h, centre, APEX_REACH * np.sqrt(area / math.pi))
+        stats["crown_apexes_fitted"] = int(fitted.sum())
     # the tree top: the crown's highest cell (where the smoothed CHM peaks, a sharp apex can be a
     # cell or two off)
     top_pix = np.asarray(ndi.maximum_position(chm.z, lab, idx), dtype=np.float64).reshape(-1, 2)
@@ -448,7 +538,6 @@ def detect_canopy(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Metho
     umax = np.asarray(ndi.maximum(u, cl, idx)) + half
     vmin = np.asarray(ndi.minimum(v, cl, idx)) - half
     vmax = np.asarray(ndi.maximum(v, cl, idx)) + half
-    area = np.bincount(cl, minlength=k + 1)[1:] * grid.res ** 2
     iy, ix = grid.index(xy)
     pl = lab[iy, ix]
     points = np.bincount(pl[(pl > 0) & (h > p.min_height)], minlength=k + 1)[1:]

@@ -158,3 +158,40 @@ def test_canopy_scales_follow_small_plants() -> None:
     e_centre = np.mean([np.hypot(*(found[i] - stems[j])) for i, j, _ in pairs])
     e_top = np.mean([np.hypot(*(top[i] - stems[j])) for i, j, _ in pairs])
     assert e_centre < 0.8 * e_top, (e_centre, e_top)
+
+
+def test_crown_centres_on_a_slope_are_over_the_stems() -> None:
+    """Round crowns (ellipsoid domes, upright) on a 10° slope seen from above: the height above
+    the ground peaks downhill of each stem, so the centroid of the crown's upper part is pulled
+    downhill; the apex of a surface fitted to the elevations is not."""
+    import phenocli.perception.canopy as canopy
+
+    rng = np.random.default_rng(3)
+    slope = np.tan(np.radians(10.0))
+    g = np.arange(4.0, 40.0, 4.0)
+    gx, gy = np.meshgrid(g, g)
+    stems = np.column_stack([gx.ravel(), gy.ravel()]) + rng.uniform(-0.5, 0.5, (gx.size, 2))
+    p = rng.uniform(0, 44.0, (int(20 * 44.0 * 44.0), 2))
+    ground = slope * p[:, 0]
+    z = ground.copy()
+    for sx, sy in stems:  # loop over trees
+        d2 = ((p[:, 0] - sx) ** 2 + (p[:, 1] - sy) ** 2) / 1.3 ** 2
+        dome = slope * sx + 1.6 + 1.4 * np.sqrt(np.clip(1 - d2, 0, None))
+        z = np.where(d2 < 1, np.maximum(z, dome), z)
+    xyz = np.column_stack([p, z + rng.normal(0, 0.02, len(z))])
+
+    def error(reach: float) -> float:
+        old = canopy.APEX_REACH
+        canopy.APEX_REACH = reach
+        try:
+            det = detect(xyz, DetectParams(mode="canopy"))
+        finally:
+            canopy.APEX_REACH = old
+        found = np.array([i.center[:2] for i in det.instances.instances])
+        d = np.linalg.norm(found[:, None] - stems[None], axis=2).min(axis=0)
+        assert len(found) == len(stems), len(found)
+        return float(d.mean())
+
+    fitted, centroid = error(canopy.APEX_REACH), error(0.0)
+    assert fitted < 0.04, fitted  # 0.016 m measured
+    assert centroid > 0.1, centroid  # 0.25 m measured: the slope's pull
