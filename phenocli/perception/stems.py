@@ -720,33 +720,37 @@ def _slab_span(sel: npt.NDArray[np.bool_], starts: I64, u: F64, v: F64) -> tuple
     return np.where(n > 0, span, 0.0), n
 
 
-def box_like(h: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64, width: F64,
+def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64, width: F64,
              floor: float) -> npt.NDArray[np.bool_]:
-    """Which regions (runs of ``lab``, sorted by label; ``h`` heights above the ground, ``u``,
-    ``v`` along and across the box, ``width`` the mean of each box's two sides) are solid
-    objects, a crate, a box, a platform's or a wall's edge: a flat top (at least
-    ``BOX_TOP_SHARE`` of the returns within ``BOX_TOP_SLAB`` of the top, its 99th height
+    """Which regions (runs of ``lab``, sorted by label; ``h`` heights above the ground, ``z``
+    elevations, ``u``, ``v`` along and across the box, ``width`` the mean of each box's two
+    sides) are solid objects, a crate, a box, a platform's or a wall's edge: a flat top (at least
+    ``BOX_TOP_SHARE`` of the returns within ``BOX_TOP_SLAB`` of the top, its 99th elevation
     percentile, which a stray return above does not set) that spans ``BOX_TOP_SPAN`` of the
     region's width, over walls that go straight down: its foot (the lowest ``BOX_WALL_SLICE``
-    slice from ``floor`` that holds returns) is as long as the top along its longer side
-    (``BOX_WALLS``; a wall seen from one side is a line in plan view).
+    slice from ``floor`` above the ground that holds returns) is as long as the top along its
+    longer side (``BOX_WALLS``; a wall seen from one side is a line in plan view).
+    The top is flat in elevation: a crate's lid or a deck is level on a slope, where its height
+    above the sloping ground is not.
     A crown ends in a few leaves at its top; a crown with a flat top (a vase, a trimmed bush)
     stands on a stem or a pot narrower than it."""
     k = len(starts)
     out = np.zeros(k, dtype=bool)
     if k == 0:
         return out
-    o = np.lexsort((h, lab))
-    top = h[o][starts + np.floor(0.99 * (counts - 1)).astype(np.int64)]
-    near = np.abs(h - np.repeat(top, counts)) <= BOX_TOP_SLAB
+    o = np.lexsort((z, lab))
+    top = z[o][starts + np.floor(0.99 * (counts - 1)).astype(np.int64)]
+    near = np.abs(z - np.repeat(top, counts)) <= BOX_TOP_SLAB
     top_span, n_top = _slab_span(near, starts, u, v)
     flat = (n_top >= BOX_TOP_SHARE * counts) & (top_span >= BOX_TOP_SPAN * width)
     for r in np.flatnonzero(flat):  # loop over the few flat-topped regions
         sl = slice(starts[r], starts[r] + counts[r])
         hr, ur, vr = h[sl], u[sl], v[sl]
-        below = hr < top[r] - BOX_TOP_SLAB
-        n_sl = int(np.ceil((top[r] - BOX_TOP_SLAB - floor) / BOX_WALL_SLICE))
-        if n_sl < 1 or not below.any():
+        below = z[sl] < top[r] - BOX_TOP_SLAB
+        if not below.any():
+            continue
+        n_sl = int(np.ceil((float(hr[below].max()) - floor) / BOX_WALL_SLICE))
+        if n_sl < 1:
             continue
         idx = np.clip(((hr[below] - floor) / BOX_WALL_SLICE).astype(np.int64), 0, n_sl - 1)
         seen = np.bincount(idx, minlength=n_sl) > 0  # a sparse scan leaves slices between its rings
@@ -873,7 +877,7 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
         wide |= has_stem & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
     solid = np.zeros(len(ids), dtype=bool)
     if p.solid_clutter:
-        solid = box_like(ph[order], lab_sorted, starts, counts, u, v, 0.5 * (size_u + size_v), p.min_height)
+        solid = box_like(ph[order], sz, lab_sorted, starts, counts, u, v, 0.5 * (size_u + size_v), p.min_height)
     keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post & ~solid
     stats["regions"] = len(ids)
     stats["dropped"] = {

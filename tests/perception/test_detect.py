@@ -560,7 +560,7 @@ def test_box_like_tells_crates_from_crowns() -> None:
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     lab = np.repeat(np.arange(3), counts)
     width = np.array([0.5 * np.ptp(r[:, 0]) + 0.5 * np.ptp(r[:, 1]) for r in regions])
-    solid = box_like(pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
+    solid = box_like(pts[:, 2], pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
     assert solid.tolist() == [True, False, False]
 
 
