@@ -19,23 +19,40 @@ def aisle_of(gm: GraphMap, xy: F64) -> npt.NDArray[np.int64]:
     """(n,) index of the aisle each point is in (-1: headland or outside the rows).
 
     Aisles are the strips between neighbouring row lines and one half spacing beyond the outer
-    rows, along the span of the rows' corner nodes.
+    rows. Along the rows, an aisle runs where the rows on both its sides stand (the span of
+    their corner nodes; an outer aisle's, its one row's): beyond the end of a shorter row the
+    strip is open on one side, a headland where the robot may turn, even where a longer row or
+    a stray plant of another row reaches farther.
     """
     theta = float(gm.meta.get("direction", 0.0))
     u = np.array([math.cos(theta), math.sin(theta)])
     nrm = np.array([-u[1], u[0]])
-    offs = np.array(sorted(float(r["offset"]) for r in gm.rows))
+    rows = sorted(gm.rows, key=lambda r: float(r["offset"]))
+    offs = np.array([float(r["offset"]) for r in rows])
     G = gm.graph
-    cxy = np.array([d["xy"] for _, d in G.nodes(data=True) if d["kind"] == "corner"]).reshape(-1, 2)
-    if len(offs) == 0 or len(cxy) == 0:
+    corners = [(int(d["row"]), float(np.asarray(d["xy"]) @ u)) for _, d in G.nodes(data=True) if d["kind"] == "corner"]
+    if len(offs) == 0 or not corners:
         return np.full(len(xy), -1, dtype=np.int64)
-    t_lo, t_hi = float((cxy @ u).min()), float((cxy @ u).max())
+    ct = np.array([t for _, t in corners])
+    span = {int(r["id"]): (ct.min(), ct.max()) for r in rows}  # a row without corners: all rows' span
+    for rid in {r for r, _ in corners}:
+        t_r = np.array([t for r, t in corners if r == rid])
+        span[rid] = (float(t_r.min()), float(t_r.max()))
+    ids = [int(r["id"]) for r in rows]
+    lo = np.empty(len(rows) + 1)
+    hi = np.empty(len(rows) + 1)
+    for a in range(len(rows) + 1):  # aisle a lies between sorted rows a - 1 and a
+        sides = [span.get(ids[k], (ct.min(), ct.max())) for k in (a - 1, a) if 0 <= k < len(rows)]
+        lo[a] = max(sp[0] for sp in sides)
+        hi[a] = min(sp[1] for sp in sides)
     half = float(np.median(np.diff(offs))) / 2 if len(offs) > 1 else 1.0
     edges = np.concatenate([[offs[0] - half], offs, [offs[-1] + half]])
     t = xy @ u
     lat = xy @ nrm
     a = np.searchsorted(edges, lat) - 1
-    inside = (t >= t_lo) & (t <= t_hi) & (a >= 0) & (a < len(edges) - 1)
+    valid = (a >= 0) & (a < len(edges) - 1)
+    ac = np.clip(a, 0, len(rows))
+    inside = valid & (t >= lo[ac]) & (t <= hi[ac])
     return np.where(inside, a, -1).astype(np.int64)
 
 

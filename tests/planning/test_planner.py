@@ -462,3 +462,23 @@ def test_a_piece_that_starts_in_an_obstacles_margin_is_joined_where_it_is_free()
     joined = np.vstack([p.poly for p in pieces.items])
     assert pg.is_free(joined).all()
     assert np.allclose(pieces.items[-1].poly[0], run_in[1])
+
+
+def test_aisles_run_where_both_rows_stand() -> None:
+    """Three rows, the middle one two plants longer: beyond the short rows' ends the strips beside
+    the long row are open on one side, a headland (-1), and a loop there is no turn-round in an
+    aisle; inside the aisles a reversal still is one."""
+    from phenocli.planning.metrics import aisle_of, turn_rounds
+
+    inst = [i for i in farm(rows=3, per_row=7)[0].instances if i.center[1] == 3.0 or i.center[0] <= 8.0]
+    gm = build_graph(InstanceSet(inst), clearance=0.45)
+    assert len(gm.rows) == 3
+    inner = np.array([[4.0, 1.5], [4.0, 4.5]])  # between the rows, beside plants on both sides
+    beyond = np.array([[11.0, 1.5], [11.0, 4.5]])  # beside the long row only
+    assert (aisle_of(gm, inner) >= 0).all()
+    assert (aisle_of(gm, beyond) == -1).all()
+    loop = np.column_stack([11.0 + 0.6 * np.cos(np.linspace(0, 2 * np.pi, 40)),
+                            1.5 + 0.6 * np.sin(np.linspace(0, 2 * np.pi, 40))])
+    assert turn_rounds(gm, loop) == 0
+    back = np.column_stack([np.r_[np.linspace(1.0, 6.0, 30), np.linspace(6.0, 1.0, 30)], np.full(60, 1.5)])
+    assert turn_rounds(gm, back) == 1
