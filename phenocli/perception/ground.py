@@ -495,6 +495,10 @@ SHELF_MIN_POINTS = 5
 SHELF_RIM_CELLS = 1
 """A raised floor reaches this many terrain cells beyond its flat cells: its rim, whose cells
 hold its edge and the wall below it (not flat), is still the floor."""
+SHELF_UNDER_CELLS = 1
+"""... and this many more where a cell holds something, none of it higher than the floor: the
+end of a bench's top and the legs under it (the matrix's greenhouses: two of three bench-leg
+'plants' were that far out); a plant beside the floor rises above it and keeps its ground."""
 
 
 def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float,
@@ -554,6 +558,20 @@ def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float
     region = ndi.binary_dilation(region, structure=np.ones((3, 3)), iterations=SHELF_RIM_CELLS)
     # each cell of the region takes the level of the nearest floor cell
     _, (jy, jx) = ndi.distance_transform_edt(~floor, return_indices=True)
+    if SHELF_UNDER_CELLS > 0:
+        # beyond the rim, cells that hold nothing higher than the floor's level: its edge and
+        # what holds it up (a bench's end legs, a platform's wall), not what stands beside it
+        kx = np.clip(((xyz[:, 0] - terrain.x0) / res).astype(np.int64), 0, nx - 1)
+        ky = np.clip(((xyz[:, 1] - terrain.y0) / res).astype(np.int64), 0, ny - 1)
+        top = np.full(ny * nx, -np.inf)
+        np.maximum.at(top, ky * nx + kx, xyz[:, 2])
+        top = top.reshape(ny, nx)
+        for _ in range(SHELF_UNDER_CELLS):
+            ring = ndi.binary_dilation(region, structure=np.ones((3, 3))) & ~region
+            under = ring & np.isfinite(top) & (top <= lv[jy, jx] + 2 * SHELF_TOL) & (top > terrain.z + min_height)
+            if not under.any():
+                break
+            region |= under
     zz = terrain.z.copy()
     zz[region] = lv[jy[region], jx[region]]
     if stats is not None:

@@ -579,3 +579,34 @@ def test_a_post_brighter_than_the_farms_stems() -> None:
     assert got.tolist() == bright.tolist()
     few = _brighter_than_the_stems(xy, h, inten, stems[:POST_PEERS - 1], (0.2, 0.5), 0.05, 1.5)
     assert not few.any()
+
+
+def test_a_raised_floor_takes_in_what_holds_it_up_but_not_a_plant_beside_it() -> None:
+    """A bench top 0.8 m up whose deck is seen only to x = 3.0; beyond, its edge (a side face)
+    runs on to 3.4 over two legs at 3.35, nothing higher than the top (a ground scan's view of
+    a bench's end); beside its other end a plant, a stem under a crown, rises to 1.5 m. The
+    floor takes in the legs' cells, so they are no plant, but not the plant's."""
+    from phenocli.perception.ground import flat_terrain, raised_floors
+
+    rng = np.random.default_rng(5)
+    top = 0.8
+    deck = np.column_stack([rng.uniform(0.0, 3.0, 20000), rng.uniform(0.0, 1.0, 20000),
+                            top + rng.normal(0, 0.004, 20000)])
+    edge = np.column_stack([rng.uniform(3.0, 3.4, 800), rng.choice([0.0, 1.0], 800), rng.uniform(top - 0.04, top, 800)])
+    legs = [np.column_stack([3.35 + rng.uniform(-0.025, 0.025, 400), y + rng.uniform(-0.025, 0.025, 400),
+                             rng.uniform(0.0, top - 0.04, 400)]) for y in (0.15, 0.85)]
+    a = rng.uniform(0, 2 * np.pi, 400)
+    stem = np.column_stack([-0.4 + 0.01 * np.cos(a), 0.5 + 0.01 * np.sin(a), rng.uniform(0.0, 0.6, 400)])
+    d = rng.normal(size=(2000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    crown = np.array([-0.4, 0.5, 1.05]) + d * [0.3, 0.3, 0.45]
+    ground = np.column_stack([rng.uniform(-2, 5, 20000), rng.uniform(-1.5, 2.5, 20000), np.zeros(20000)])
+    xyz = np.vstack([ground, deck, edge, *legs, stem, crown])
+    terrain = flat_terrain(xyz[:, :2], 0.0, 0.25)
+    raised = raised_floors(xyz, terrain, 0.05, 1.0)
+    z = raised.height(np.array([[1.5, 0.5], [-0.4, 0.5]]))
+    assert abs(z[0] - top) < 0.02 and abs(z[1]) < 0.02, z  # the deck; the plant keeps its ground
+    # the legs stand under the floor: no more than a few centimetres of them above it (0.66 m
+    # where the floor stops at its rim)
+    above = raised.above(np.vstack(legs))
+    assert np.percentile(above, 95) < 0.1, np.percentile(above, 95)
