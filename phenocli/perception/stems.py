@@ -73,6 +73,16 @@ THIN_STEM_SPACING = 0.12
 """Two stems too thin for a trunk's ring (``_stems``) are two plants from this far apart (m):
 row crops (maize, 0.15-0.25 m in the row) stand closer than ``min_spacing``, which is kept for
 seeds on one trunk or pot (those have a ring, and meet at its centre)."""
+FRAGMENT_SHARE = 0.1
+"""Where at least half the plants (and ``FRAGMENT_MIN_STEMS``) show a stem, a region with no
+stem and fewer returns than this share of the stemmed plants' median is a piece of a touching
+neighbour's crown (the matrix's ground forest: three of 25-32 returns, its trees 600 and
+more); a young plant among grown ones holds a quarter or so."""
+FRAGMENT_MIN_STEMS = 5
+FENCE_ASPECT = 4.0
+"""A region longer than this many times its height is a fence or a rail, not a plant (the
+matrix's ground forest: pieces of a fence 5.2 and 11.5 m long, 0.95 m high; a plant's crown,
+a bush's, a vine's, is at most 2.5 times as long as it is tall on the matrix: nursery bushes)."""
 HIDDEN_STEM_SCORE = 0.85
 """Score factor of a plant found by its crown alone (no stem seen): less certain."""
 STALK_WINDOW = 0.1
@@ -879,6 +889,17 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
     if p.solid_clutter:
         solid = box_like(ph[order], sz, lab_sorted, starts, counts, u, v, 0.5 * (size_u + size_v), p.min_height)
     keep = (counts >= p.min_points) & (hmax >= p.min_plant_height) & wide & ~post & ~solid
+    # where most plants show their stems, a crown without one that holds a small share of a
+    # plant's returns is a piece of a neighbour's crown (touching crowns), not a plant
+    stemmed = keep & has_stem
+    fragment = np.zeros(len(ids), dtype=bool)
+    if FRAGMENT_SHARE > 0 and stemmed.sum() >= FRAGMENT_MIN_STEMS and stemmed.sum() >= 0.5 * keep.sum():
+        fragment = keep & ~has_stem & (counts < FRAGMENT_SHARE * np.median(counts[stemmed]))
+        keep &= ~fragment
+    # a region far longer than it is tall is a fence or a rail (the stems it has are its
+    # posts), not a plant
+    fence = keep & (np.maximum(size_u, size_v) > FENCE_ASPECT * hmax) if FENCE_ASPECT > 0 else np.zeros(len(ids), bool)
+    keep &= ~fence
     stats["regions"] = len(ids)
     stats["dropped"] = {
         "few_points": int((counts < p.min_points).sum()),
@@ -889,6 +910,8 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
                      & wide & post).sum()),
         "box": int(((counts >= p.min_points) & (hmax >= p.min_plant_height)
                     & wide & ~post & solid).sum()),
+        "crown_fragment": int(fragment.sum()),
+        "fence": int(fence.sum()),
     }
     yaw_n = math.atan2(math.sin(yaw), math.cos(yaw))
     score = np.clip(counts / (5.0 * p.min_points), 0.0, 1.0) * np.where(has_stem, 1.0, HIDDEN_STEM_SCORE)

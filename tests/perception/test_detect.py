@@ -610,3 +610,42 @@ def test_a_raised_floor_takes_in_what_holds_it_up_but_not_a_plant_beside_it() ->
     # where the floor stops at its rim)
     above = raised.above(np.vstack(legs))
     assert np.percentile(above, 95) < 0.1, np.percentile(above, 95)
+
+
+def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Six trees 2.2 m apart (trunks seen), a low fence 11 m long beside them (boards 0.9 m
+    high between two posts) and a stray tuft of 30 returns up in the air with no stem under it
+    (the tip of a neighbour's branch); map points and the trees' stems."""
+    parts = [np.column_stack([rng.uniform(-2, 14, 60000), rng.uniform(-3, 4, 60000), rng.normal(0, 0.01, 60000)])]
+    trees = np.column_stack([np.arange(6) * 2.2, np.zeros(6)])
+    for x, y in trees:
+        a = rng.uniform(0, 2 * np.pi, 1500)
+        parts.append(np.column_stack([x + 0.06 * np.cos(a), y + 0.06 * np.sin(a), rng.uniform(0, 1.6, 1500)]))
+        d = rng.normal(size=(4000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        parts.append(np.array([x, y, 2.6]) + d * [0.9, 0.9, 1.0])
+    parts.append(np.column_stack([rng.uniform(0, 11, 3000), 2.5 + rng.uniform(-0.25, 0.25, 3000),
+                                  rng.uniform(0.05, 0.9, 3000)]))
+    for px in (0.0, 11.0):
+        a = rng.uniform(0, 2 * np.pi, 300)
+        parts.append(np.column_stack([px + 0.04 * np.cos(a), 2.5 + 0.04 * np.sin(a), rng.uniform(0, 0.95, 300)]))
+    parts.append(np.array([1.1, 1.3, 3.2]) + rng.normal(0, 0.08, (30, 3)))
+    return np.vstack(parts), trees
+
+
+@pytest.mark.parametrize("rule", ["none", "FENCE_ASPECT", "FRAGMENT_SHARE"])
+def test_fences_and_stray_crown_pieces_are_no_plants(rule: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The six trees and nothing else; without the fence rule the fence's two halves (5.5 m long,
+    0.9 m high) are plants, without the fragment rule the stray tuft is."""
+    import phenocli.perception.stems as stems
+
+    if rule != "none":
+        monkeypatch.setattr(stems, rule, 0.0)
+    xyz, trees = _trees_with_clutter(np.random.default_rng(2))
+    off = np.array([300_000.0, 5_000_000.0, 100.0])
+    det = detect(xyz + off)
+    c = det.instances.centers()[:, :2] - off[:2]
+    near = np.hypot(*(c[:, None, :] - trees[None]).transpose(2, 0, 1)).min(axis=1) < 0.1
+    assert near.sum() == len(trees)
+    extra = {"none": 0, "FENCE_ASPECT": 2, "FRAGMENT_SHARE": 1}[rule]
+    assert (~near).sum() == extra, det.stats["dropped"]
