@@ -21,8 +21,10 @@
    side (up to ``leaf_span``) above a thin foot: a crop's stalk and leaves, not a post or
    a piece of fence or wall, which spreads from the ground up. Posts (too thin,
    or, standing in foliage, a bare pole: a thin section that goes on above the stem zone to a
-   top with no crown above it, ``bare_posts``), grass (too low) and stray returns (too few
-   points) are dropped.
+   top with no crown above it, ``bare_posts``), grass (too low), stray returns (too few
+   points), solid clutter (``box_like``: a crate, a platform's edge), fences (far longer than
+   tall, ``FENCE_ASPECT``) and, where most plants show a stem, stemless pieces of a touching
+   neighbour's crown (``FRAGMENT_SHARE``) are dropped.
 
 Every step is vectorised over points; loops run over plants only.
 """
