@@ -118,14 +118,15 @@ APEX_REACH = 0.5
 """... and kept where it lies within this share of the crown's equivalent radius (the radius
 of a disc of its area) from the centroid: farther, the surface is a flank, not a dome."""
 APEX_ROUNDNESS = 0.1
-APEX_CAP = 0.3
-"""The apex is fitted to the crown's surface above this share of the way from its lowest cell
-to its top: its flanks low down are where neighbours and the understory bend it (MixedConifer:
-the same F1 at 0, 0.3 and 0.5, but at 0 the ALS and UAS trees of ``spanner/`` agree less, 0.83
-against 0.89; the airborne farms' positions alike at 0 and 0.3, worse at 0.5)."""
 """... and along both axes of the dome where the flatter curves at least this share of the
 steeper; else along the steeper alone (a hedge's crowns are flat along the row: there the
 centroid of the returns stays)."""
+APEX_CAP = 0.3
+"""The apex is fitted to the crown's surface above this share of the way from its lowest cell
+to its top: its flanks low down are where neighbours and the understory bend it (MixedConifer:
+F1 0.860 at 0.3 and 0.5, as with the centroid; fitting the whole crown gave 0.843, and the ALS
+and UAS trees of ``spanner/`` agreed less, 0.83 against 0.89; the airborne farms' positions
+alike at 0 and 0.3, worse at 0.5)."""
 CAP_WEIGHT_FLOOR = 1e-3
 """Weight (m) of a return right at the cut, so a crown of one return still has a centre."""
 EDGE_DISTANCE = 1.0

@@ -526,10 +526,11 @@ def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float
     up = h > min_height
     if up.sum() < SHELF_MIN_POINTS:
         return terrain
-    ix = np.clip(((xyz[up, 0] - terrain.x0) / res).astype(np.int64), 0, nx - 1)
-    iy = np.clip(((xyz[up, 1] - terrain.y0) / res).astype(np.int64), 0, ny - 1)
+    ix = np.clip(((xyz[:, 0] - terrain.x0) / res).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((xyz[:, 1] - terrain.y0) / res).astype(np.int64), 0, ny - 1)
+    cell = iy * nx + ix
     z = xyz[up, 2]
-    key = iy * nx + ix
+    key = cell[up]
     low = np.full(ny * nx, np.inf)
     np.minimum.at(low, key, z)
     layer = z <= low[key] + SHELF_TOL
@@ -558,22 +559,21 @@ def raised_floors(xyz: F64, terrain: Terrain, min_height: float, min_area: float
     region = ndi.binary_dilation(region, structure=np.ones((3, 3)), iterations=SHELF_RIM_CELLS)
     # each cell of the region takes the level of the nearest floor cell
     _, (jy, jx) = ndi.distance_transform_edt(~floor, return_indices=True)
+    nearest = lv[jy, jx]
     if SHELF_UNDER_CELLS > 0:
         # beyond the rim, cells that hold nothing higher than the floor's level: its edge and
         # what holds it up (a bench's end legs, a platform's wall), not what stands beside it
-        kx = np.clip(((xyz[:, 0] - terrain.x0) / res).astype(np.int64), 0, nx - 1)
-        ky = np.clip(((xyz[:, 1] - terrain.y0) / res).astype(np.int64), 0, ny - 1)
         top = np.full(ny * nx, -np.inf)
-        np.maximum.at(top, ky * nx + kx, xyz[:, 2])
+        np.maximum.at(top, cell, xyz[:, 2])
         top = top.reshape(ny, nx)
         for _ in range(SHELF_UNDER_CELLS):
             ring = ndi.binary_dilation(region, structure=np.ones((3, 3))) & ~region
-            under = ring & np.isfinite(top) & (top <= lv[jy, jx] + 2 * SHELF_TOL) & (top > terrain.z + min_height)
+            under = ring & np.isfinite(top) & (top <= nearest + 2 * SHELF_TOL) & (top > terrain.z + min_height)
             if not under.any():
                 break
             region |= under
     zz = terrain.z.copy()
-    zz[region] = lv[jy[region], jx[region]]
+    zz[region] = nearest[region]
     if stats is not None:
         stats["raised_floor_m2"] = round(float(region.sum() * res * res), 2)
     return Terrain(zz, terrain.x0, terrain.y0, res, terrain.known)

@@ -30,19 +30,19 @@ def aisle_of(gm: GraphMap, xy: F64) -> npt.NDArray[np.int64]:
     rows = sorted(gm.rows, key=lambda r: float(r["offset"]))
     offs = np.array([float(r["offset"]) for r in rows])
     G = gm.graph
-    corners = [(int(d["row"]), float(np.asarray(d["xy"]) @ u)) for _, d in G.nodes(data=True) if d["kind"] == "corner"]
-    if len(offs) == 0 or not corners:
+    cd = [d for _, d in G.nodes(data=True) if d["kind"] == "corner"]
+    if len(offs) == 0 or not cd:
         return np.full(len(xy), -1, dtype=np.int64)
-    ct = np.array([t for _, t in corners])
-    span = {int(r["id"]): (ct.min(), ct.max()) for r in rows}  # a row without corners: all rows' span
-    for rid in {r for r, _ in corners}:
-        t_r = np.array([t for r, t in corners if r == rid])
-        span[rid] = (float(t_r.min()), float(t_r.max()))
-    ids = [int(r["id"]) for r in rows]
+    cr = np.array([int(d["row"]) for d in cd])
+    ct = np.array([d["xy"] for d in cd], dtype=np.float64) @ u
+    span = []  # per sorted row, the along-row span of its corners (a row without: all rows')
+    for r in rows:
+        t_r = ct[cr == int(r["id"])]
+        span.append((t_r.min(), t_r.max()) if len(t_r) else (ct.min(), ct.max()))
     lo = np.empty(len(rows) + 1)
     hi = np.empty(len(rows) + 1)
     for a in range(len(rows) + 1):  # aisle a lies between sorted rows a - 1 and a
-        sides = [span.get(ids[k], (ct.min(), ct.max())) for k in (a - 1, a) if 0 <= k < len(rows)]
+        sides = [span[k] for k in (a - 1, a) if 0 <= k < len(rows)]
         lo[a] = max(sp[0] for sp in sides)
         hi[a] = min(sp[1] for sp in sides)
     half = float(np.median(np.diff(offs))) / 2 if len(offs) > 1 else 1.0
