@@ -226,8 +226,7 @@ def eval_speed(nerf: Path, data: Path, threads: int) -> dict[str, Any]:
         big.append(replace(v, K=Intrinsics(K.fl_x * f, K.fl_y * f, w / 2, h / 2, w, h)))
     m.render_view(big[0])  # warm-up (allocator, first-call costs)
     t0, c0 = time.perf_counter(), time.process_time()
-    for v in big:
-        m.render_view(v)
+    m.render_views(big)  # as `pheno train-nerf` evaluates: chunks of every view on `threads` workers
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     fast, slow = [], []
     ref = replace(m.render_options)

@@ -10,6 +10,8 @@ This is what ``pheno mesh`` uses::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -125,23 +127,57 @@ class NerfModel:
                for i in range(0, len(x), chunk)]
         return (torch.cat(out) if out else x.new_zeros(0, 3)).cpu().numpy()
 
-    @torch.inference_mode()
     def render_view(self, view: View, chunk: int = 2**14, bg: float | None = None) -> dict[str, npt.NDArray]:
         """Render a view's camera: ``rgb`` (h, w, 3), ``acc`` and ``depth`` (h, w; metres)."""
-        o, d = view_rays(view, self.box)
-        o, d = o.to(self.device), d.to(self.device)
-        rgb, acc, depth = [], [], []
-        for i in range(0, len(o), chunk):
-            bgc = None if bg is None else torch.full((len(o[i:i + chunk]), 3), bg, device=self.device)
-            out = render_rays(self.field, self.background, self.grid, o[i:i + chunk], d[i:i + chunk],
-                              self.render_options, bg=bgc)
-            rgb.append(out.rgb)
-            acc.append(out.acc)
-            depth.append(out.depth)
-        h, w = view.K.h, view.K.w
-        return {"rgb": torch.cat(rgb).clamp(0, 1).reshape(h, w, 3).cpu().numpy(),
-                "acc": torch.cat(acc).reshape(h, w).cpu().numpy(),
-                "depth": (torch.cat(depth) * self.box.side).reshape(h, w).cpu().numpy()}
+        return self.render_views([view], chunk, bg)[0]
+
+    def render_views(self, views: Sequence[View], chunk: int = 2**14, bg: float | Sequence[float | None] | None = None,
+                     workers: int | None = None) -> list[dict[str, npt.NDArray]]:
+        """Render several views (as ``render_view``); ``bg`` is one for all or one per view.
+
+        On the CPU the rays of all the views are cut into chunks that ``workers`` threads (default:
+        torch's thread count) render side by side, each with one torch thread: the marching's many
+        small, mostly serial steps (sorts, bincounts, index puts) keep a second intra-op thread
+        half idle, while two chunks at a time keep both cores busy (8 views of 320x240 on 2
+        cores: 35.7 s with 2 intra-op threads). Each chunk's pixels are the same either way.
+        """
+        bgs = list(bg) if isinstance(bg, Sequence) else [bg] * len(views)
+        if len(bgs) != len(views):
+            raise ValueError(f"{len(bgs)} backgrounds for {len(views)} views")
+        rays = [view_rays(v, self.box) for v in views]
+        jobs = [(k, i) for k, (o, _) in enumerate(rays) for i in range(0, len(o), chunk)]
+
+        def one(job: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+            k, i = job
+            with torch.inference_mode():
+                o = rays[k][0][i:i + chunk].to(self.device)
+                d = rays[k][1][i:i + chunk].to(self.device)
+                b = bgs[k]
+                bgc = None if b is None else torch.full((len(o), 3), b, device=self.device)
+                out = render_rays(self.field, self.background, self.grid, o, d, self.render_options, bg=bgc)
+                return out.rgb, out.acc, out.depth
+
+        if workers is None:
+            workers = torch.get_num_threads() if self.device.type == "cpu" else 1
+        workers = max(1, min(workers, len(jobs)))
+        if workers == 1:
+            parts = [one(j) for j in jobs]
+        else:
+            threads = torch.get_num_threads()
+            torch.set_num_threads(max(1, threads // workers))
+            try:
+                with ThreadPoolExecutor(workers) as pool:
+                    parts = list(pool.map(one, jobs))
+            finally:
+                torch.set_num_threads(threads)
+        result = []
+        for k, v in enumerate(views):
+            mine = [p for (kk, _), p in zip(jobs, parts, strict=True) if kk == k]
+            h, w = v.K.h, v.K.w
+            result.append({"rgb": torch.cat([p[0] for p in mine]).clamp(0, 1).reshape(h, w, 3).cpu().numpy(),
+                           "acc": torch.cat([p[1] for p in mine]).reshape(h, w).cpu().numpy(),
+                           "depth": (torch.cat([p[2] for p in mine]) * self.box.side).reshape(h, w).cpu().numpy()})
+        return result
 
 
 def model_from_checkpoint(ck: dict[str, Any], device: str | torch.device = "cpu") -> NerfModel:

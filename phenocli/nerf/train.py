@@ -501,9 +501,10 @@ class Trainer:
         views = self.test_views if views is None else views
         self.model.field.eval()
         per, images = [], []
-        for v in views:
+        white = [v.image.shape[2] == 4 or self.model.background.kind == "random" for v in views]
+        renders = self.model.render_views(views, bg=[1.0 if w else None for w in white])
+        for v, r in zip(views, renders, strict=True):
             alpha = v.image.shape[2] == 4
-            r = self.model.render_view(v, bg=1.0 if alpha or self.model.background.kind == "random" else None)
             truth = v.image[:, :, :3] * v.image[:, :, 3:] + (1 - v.image[:, :, 3:]) if alpha else v.image
             per.append({"frame": v.name, "psnr": psnr(r["rgb"], truth), "ssim": ssim(r["rgb"], truth)})
             if keep_images:

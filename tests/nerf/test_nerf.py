@@ -294,6 +294,31 @@ def test_evaluation_psnr_equals_the_reference(trained) -> None:  # type: ignore[
     assert abs(fast["ssim_test"] - slow["ssim_test"]) < 1e-3
 
 
+def test_views_rendered_side_by_side_equal_one_at_a_time(trained) -> None:  # type: ignore[no-untyped-def]
+    """render_views on 2 worker threads (chunks of several views at once, one torch thread each)
+    gives the pixels of rendering each view alone on one thread, in the views' order, and puts
+    torch's thread count back."""
+    tr = trained[0]
+    m = tr.model
+    views = tr.test_views[:3]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        alone = [m.render_view(v, chunk=300) for v in views]
+        torch.set_num_threads(2)
+        together = m.render_views(views, chunk=300, workers=2)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert len(together) == len(views)
+    for a, b in zip(alone, together, strict=True):
+        for key in ("rgb", "acc", "depth"):
+            assert a[key].shape == b[key].shape
+            np.testing.assert_array_equal(a[key], b[key])
+    with pytest.raises(ValueError, match="backgrounds"):
+        m.render_views(views, bg=[1.0])
+
+
 def test_trained_grid_skips_most_samples(trained) -> None:  # type: ignore[no-untyped-def]
     from phenocli.nerf.data import view_rays
     from phenocli.nerf.render import render_rays
