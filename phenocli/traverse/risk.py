@@ -9,7 +9,8 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
   to the robot's clearance, clipped to [0, 1]. Ground cover does not count: returns up to
   ``max_vegetation_height`` in a cell where the sensor sees the ground below them, or that
   stand alone where it does not (grass, weeds). A solid top with nothing seen below it (a
-  stone, a crate) counts. A cell needs ``obstacle_min_points`` such returns around it, so a
+  stone, a crate) counts, and so do the low returns of a cell beside a solid obstacle (the
+  cell a crate's side crosses). A cell needs ``obstacle_min_points`` such returns around it, so a
   single stray return is no obstacle.
 - s, slope: an SVD plane fit to the surface's returns in a window of side l_s around each
   cell, leaving out the window's cells across a step (another surface); the angle between the
@@ -26,7 +27,8 @@ terrain only tells overhang (a canopy higher than the robot) from a surface.
   point spacing leaves (``fill_holes``) are known, and cost what the seen cells around them do.
 - Υ = θ + α_s max(s, s_wheel)/s_crit + α_λ λ/λ_crit. Three rules of where a robot can be come on
   top: the seen cells on the rim of an unseen void (``void_min_area``: a hole, a ditch's hidden
-  floor; only where the density of returns around it says it cannot be empty by chance) are
+  floor; only where the density of returns around it says it cannot be empty by chance, and not
+  where returns above the robot cover it: a crown's shadow) are
   obstacles; a drivable patch smaller than ``min_patch_area``, walled in by obstacles and
   unknown cells (a crate's or a boulder's top), costs as much as an unknown cell; and drivable
   ground narrower than ``min_patch_width`` between obstacles (a ditch's floor) is an obstacle.
@@ -92,6 +94,9 @@ VOID_EXPECTED = 30.0
 """An unseen region is a void (a hole, a hidden floor) only where the returns around it promise this
 many in it: a uniform scatter would leave it empty one time in e^30; the margin is for scan lines,
 which leave elongated gaps far from the sensor that no hole makes."""
+VOID_MAX_OVERHANG = 0.02
+"""An unseen region with returns above the robot over more than this share of its cells lies
+under or behind a crown that hid it from the sensor: no void (its cells stay unknown)."""
 WHEEL_SLOPE_SE = 2.0
 """The wheel-scale (3 x 3 cells) slope counts only what its fit knows beyond this many standard
 errors: on a sparse or noisy scan nine cells' plane tilts by chance."""
@@ -267,7 +272,7 @@ def _terrain_at_cells(fr: _Frame, p: TraverseParams, ground_mask: npt.NDArray[np
 def _collision(cp: CellPoints, surf: Surface, terrain_z: F64, p: TraverseParams,
                stats: dict[str, Any]) -> tuple[F64, F64]:
     """θ (ny, nx) and the height of the ground cover above the surface (ny, nx, m)."""
-    from scipy.ndimage import uniform_filter
+    from scipy.ndimage import binary_dilation, uniform_filter
 
     ny, nx = cp.shape
     base = np.where(np.isfinite(surf.z), surf.z, terrain_z).ravel()
@@ -285,14 +290,20 @@ def _collision(cp: CellPoints, surf: Surface, terrain_z: F64, p: TraverseParams,
         hmax[co[last]] = ho[last]
     theta = np.clip(hmax.reshape(ny, nx) / p.clearance, 0.0, 1.0)
     theta[np.rint(company) < p.obstacle_min_points] = 0.0
-    veg = np.zeros(cp.n_cells)
+    top = np.zeros(cp.n_cells)
     cc, hc = cp.cell[cover], h[cover]
     if len(cc):
         last = np.r_[cc[1:] != cc[:-1], True]
-        veg[cc[last]] = hc[last]
+        top[cc[last]] = hc[last]
+    veg = top.reshape(ny, nx)
+    # a cell beside a solid obstacle that holds low returns is the obstacle's edge as much as
+    # ground cover: the cell a crate's or a boulder's side crosses holds the ground and the
+    # side's returns below the cover height. Its returns count as the obstacle's there.
+    beside = binary_dilation(theta >= 1.0, structure=np.ones((3, 3), bool)) & (veg > 0)
+    theta = np.where(beside, np.maximum(theta, np.clip(veg / p.clearance, 0.0, 1.0)), theta)
     stats.update(cover_points=int(cover.sum()), obstacle_points=int(obst.sum()),
                  lone_obstacle_cells=int(((hmax.reshape(ny, nx) > 0) & (theta == 0)).sum()))
-    return theta, veg.reshape(ny, nx)
+    return theta, veg
 
 
 def _box_sum(M: F64, r: int) -> F64:
@@ -551,6 +562,10 @@ def _void_rims(known: npt.NDArray[np.bool_], min_cells: float, count: npt.NDArra
         cells = np.bincount(near, minlength=n + 1)
         density = pts / np.maximum(cells, 1)
         big &= density * size >= VOID_EXPECTED
+        # returns above the robot over the region (overhang only: a crown seen from above or from
+        # the side): something hid the ground from the sensor there, it is the crown's shadow
+        overhang = np.bincount(lab.ravel(), weights=((count > 0) & ~seen).ravel(), minlength=n + 1)
+        big &= overhang <= VOID_MAX_OVERHANG * size
     void = big[lab]
     if fill > 0 and void.any():
         # the closing that fills the point spacing's gaps also narrows a void: the unseen cells

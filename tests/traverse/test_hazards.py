@@ -105,3 +105,61 @@ def test_sparse_map_has_a_slope() -> None:
         s = np.degrees(grid.slope[grid.known])
         assert abs(np.median(s) - 12.0) < 1.5
         assert (s < 1.0).mean() < 0.02
+
+
+def test_ground_hidden_under_a_crown_has_no_rim() -> None:
+    """The same unseen disc as a hole, but with a crown's returns 2.5 m above it (seen from above:
+    the canopy hid the ground) is no void: its cells stay unknown, the ground around is free."""
+    rng = np.random.default_rng(2)
+    dense = _plane(rng, 150_000)
+    gap = np.hypot(dense[:, 0] - 3.0, dense[:, 1] - 4.0) < 0.6
+    crown = rng.uniform([2.4, 3.4, 2.3], [3.6, 4.6, 2.7], size=(3_000, 3))
+    crown = crown[np.hypot(crown[:, 0] - 3.0, crown[:, 1] - 4.0) < 0.6]
+    pts = np.vstack([dense[~gap], crown])
+    at = np.array([[3.0, 4.0, 0.0]])
+    for cloud, centre in ((pts, at[:, :2]), (_rotate(pts, 33.0) + UTM, _rotate(at, 33.0)[:, :2] + UTM[:2])):
+        grid, stats = compute_traverse(cloud, TraverseParams())
+        assert stats["void_rim_cells"] == 0
+        assert not grid.known[_cells(grid, centre)].any()  # the ground under the crown stays unknown
+    # without the crown the same disc is a hole, with its rim
+    _, stats = compute_traverse(dense[~gap], TraverseParams())
+    assert stats["void_rim_cells"] > 0
+
+
+def test_cells_a_crates_side_crosses_are_obstacles() -> None:
+    """A 0.5 x 0.4 m crate 0.33 m tall at 30°: the cells its sides cross hold ground returns and
+    the side's returns below the ground-cover height (its top's returns lie in the cells further
+    in, as a scan from the side sees them). They are the crate's (collision), while grass of the
+    same height away from it stays ground cover."""
+    rng = np.random.default_rng(3)
+    ground = _plane(rng, 150_000)
+    c, s = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+    u = (ground[:, 0] - 3.0) * c + (ground[:, 1] - 3.0) * s
+    v = -(ground[:, 0] - 3.0) * s + (ground[:, 1] - 3.0) * c
+    ground = ground[~((np.abs(u) < 0.25) & (np.abs(v) < 0.2))]
+    # the crate's four sides and its top, as a scan sees them
+    side_u = rng.uniform(-0.25, 0.25, 4_000)
+    side_v = rng.uniform(-0.2, 0.2, 4_000)
+    hz = rng.uniform(0.0, 0.28, 4_000)
+    faces = np.concatenate([
+        np.column_stack([side_u[:1000], np.full(1000, -0.2), hz[:1000]]),
+        np.column_stack([side_u[1000:2000], np.full(1000, 0.2), hz[1000:2000]]),
+        np.column_stack([np.full(1000, -0.25), side_v[2000:3000], hz[2000:3000]]),
+        np.column_stack([np.full(1000, 0.25), side_v[3000:], hz[3000:]]),
+        np.column_stack([rng.uniform(-0.12, 0.12, 2000), rng.uniform(-0.08, 0.08, 2000), np.full(2000, 0.33)])])
+    crate = np.column_stack([3.0 + faces[:, 0] * c - faces[:, 1] * s, 3.0 + faces[:, 0] * s + faces[:, 1] * c,
+                             faces[:, 2]])
+    # a patch of 0.25 m grass 1.5 m away
+    grass = np.column_stack([rng.uniform(4.2, 4.8, 3000), rng.uniform(4.2, 4.8, 3000), rng.uniform(0.05, 0.25, 3000)])
+    grid, _ = compute_traverse(np.vstack([ground, crate, grass]), TraverseParams())
+    iy, ix = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    xy = grid.centers(iy.ravel(), ix.ravel())
+    cu = (xy[:, 0] - 3.0) * c + (xy[:, 1] - 3.0) * s
+    cv = -(xy[:, 0] - 3.0) * s + (xy[:, 1] - 3.0) * c
+    on = ((np.abs(cu) < 0.25) & (np.abs(cv) < 0.2)).reshape(grid.shape)  # centre on the crate
+    assert (grid.collision[on] >= 1.0).all()
+    patch = np.zeros(grid.shape, bool)
+    a, b = grid.cell_of(np.array([[x, y] for x in np.linspace(4.3, 4.7, 5) for y in np.linspace(4.3, 4.7, 5)]))
+    patch[a, b] = True
+    assert (grid.collision[patch] == 0).all()
+    assert (grid.vegetation[patch] > 0.1).all()
