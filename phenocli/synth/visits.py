@@ -100,12 +100,24 @@ class VisitChange:
 
 
 def _scale_plant(scene: Scene, pt: PlantTruth, fh: float, fc: float) -> None:
+    """Grow a plant: its height (ground to top) by ``fh``, its width by ``fc`` about its stem.
+
+    A pot does not grow: the plant grows out of it, so the stem and crown are stretched up from
+    the pot's rim (by as much as makes the whole plant ``fh`` times as tall) and widened about
+    the stem; the pot keeps its size and stays where it stands."""
     u, v = pt.stem_uv
-    for p in scene.parts:
-        if p.plant == pt.id:
-            d = p.vertices - [u, v, pt.ground_z]
-            p.vertices = np.column_stack([u + fc * d[:, 0], v + fc * d[:, 1], pt.ground_z + fh * d[:, 2]])
-    pt.top_z = pt.ground_z + fh * (pt.top_z - pt.ground_z)
+    mine = [p for p in scene.parts if p.plant == pt.id]
+    pots = [p for p in mine if p.material == "pot"]
+    rim = max((float(p.vertices[:, 2].max()) for p in pots), default=pt.ground_z)
+    tall = pt.top_z - pt.ground_z
+    above = pt.top_z - rim
+    fz = (fh * tall - (rim - pt.ground_z)) / above if above > 0 else fh
+    for p in mine:
+        if p.material == "pot":
+            continue
+        d = p.vertices - [u, v, rim]
+        p.vertices = np.column_stack([u + fc * d[:, 0], v + fc * d[:, 1], rim + fz * d[:, 2]])
+    pt.top_z = pt.ground_z + fh * tall
     umin, umax, vmin, vmax = pt.extent_uv
     pt.extent_uv = (u + fc * (umin - u), u + fc * (umax - u), v + fc * (vmin - v), v + fc * (vmax - v))
     pt.crown_uv = (u + fc * (pt.crown_uv[0] - u), v + fc * (pt.crown_uv[1] - v))
