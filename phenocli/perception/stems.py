@@ -57,6 +57,9 @@ and grass at least double the footprint of the stems they stand among (``stem_ba
 CROWN_SEED_SEPARATION = 1.5
 """A footprint peak farther from every stem than this many times its own radius is the crown
 of another plant whose stem is hidden."""
+PEAK_DISC_SLACK = 0.25
+"""The stem candidates' peak window is the disc of the window's half-width plus this (cells):
+a 3-cell window is a cross, a 5-cell one a disc of radius 2.25."""
 FREE_STEM_MARGIN = 0.05
 """A fitted trunk's thin section reaches this far (m) beyond its radius: range noise and
 bark (``free_stems``)."""
@@ -436,8 +439,12 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     cover = _slice_cover(flat, sl, n_sl, grid.shape)
     dens = ndi.gaussian_filter(grid.count(pc).astype(np.float64), 1.0)
     score = cover + dens / (dens.max() + 1e-9)  # density breaks ties between equal covers
+    # a peak is the highest within a disc of the window's radius: a square window's corners reach
+    # 1.4 times as far, and on rows at 45° the next crop 0.22 m away falls in a 0.3 m square
     win = max(3, round(min_spacing / res) | 1)
-    peak = (score == ndi.maximum_filter(score, size=win)) & (cover >= 0.5 * n_sl)
+    yy, xx = np.mgrid[-(win // 2):win // 2 + 1, -(win // 2):win // 2 + 1]
+    disc = np.hypot(yy, xx) <= win // 2 + PEAK_DISC_SLACK
+    peak = (score == ndi.maximum_filter(score, footprint=disc)) & (cover >= 0.5 * n_sl)
     iy, ix = np.nonzero(peak)
     if len(iy) == 0:
         return none

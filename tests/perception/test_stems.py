@@ -152,3 +152,33 @@ def test_row_crops_a_hand_apart_are_each_a_plant(monkeypatch: pytest.MonkeyPatch
     assert recall() >= 0.75
     monkeypatch.setattr(stems, "THIN_STEM_SPACING", 0.3)
     assert recall() <= 0.5
+
+
+
+def test_stem_candidates_on_a_diagonal_row(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Maize stalks 0.2 m apart on a row at 45° to the 0.1 m grid, a leaf across the row each:
+    the candidates' peak window is a disc (a cross at 3 cells), so each stalk is its own peak;
+    with the square window of before (the disc's slack past the corners) 4 of the 10 are."""
+    import phenocli.perception.stems as stems
+
+    rng = np.random.default_rng(11)
+    step = 0.2 / math.sqrt(2)
+    centres = np.array([[0.0535 + step * k, 0.0535 + step * k] for k in range(10)])
+    across = np.array([-1.0, 1.0]) / math.sqrt(2)
+    parts = []
+    for c in centres:
+        a = rng.uniform(0, 2 * math.pi, 400)
+        parts.append(np.column_stack([c + 0.012 * np.column_stack([np.cos(a), np.sin(a)]),
+                                      rng.uniform(0.0, 1.0, 400)]))
+        t = rng.uniform(-0.15, 0.15, 300)
+        parts.append(np.column_stack([c + np.outer(t, across), 0.5 + 0.1 * np.abs(t) + rng.normal(0, 0.005, 300)]))
+    pts = np.vstack(parts)
+
+    def found() -> int:
+        got = stems._stems(pts[:, :2], pts[:, 2], (0.2, 0.6), 0.1, 0.3, locate=0.6, ring=(0.2, 0.6)).positions
+        d = np.hypot(*(centres[:, None, :] - got[None, :, :]).transpose(2, 0, 1))
+        return int((d.min(axis=1) < 0.03).sum())
+
+    assert found() == len(centres)
+    monkeypatch.setattr(stems, "PEAK_DISC_SLACK", 0.5)  # radius 1.5 cells: the 3 x 3 square
+    assert found() <= len(centres) // 2
