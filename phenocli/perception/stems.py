@@ -124,6 +124,11 @@ its 5-95 % core is still a plant when its core is at least this share of ``min_c
 full extent across reaches ``min_crown``: a crop's stalk holds most of the returns and its few
 leaves spread beyond it; a post's returns all lie within its own width (0.1 m), and a fence or
 a rail is thinner across than ``min_crown`` end to end."""
+STALK_FULL = 0.75
+"""... or reaches this share of ``min_crown`` (0.15 m, wider than a post with its range noise)
+while it spans no more than ``leaf_span`` along: a young crop whose leaves are not yet
+``min_crown`` across (matrix fields 11, 23, 29: 5-12 such crops each, 0.17-0.2 m across), not a
+fence's piece with its post, which runs on for metres."""
 
 
 class StemBands(NamedTuple):
@@ -893,7 +898,11 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
     if len(stems):
         # a crop's stalk with a few leaves about it
         full = np.minimum(umax - umin, vmax - vmin)
-        wide |= has_stem & (core >= STALK_CORE * p.min_crown) & (full >= p.min_crown)
+        stalk = has_stem & (core >= STALK_CORE * p.min_crown)
+        wide |= stalk & (full >= p.min_crown)
+        # a young crop, its leaves not yet min_crown across, is still compact: no longer than a
+        # leaf's span (a fence's piece with its post runs on for metres)
+        wide |= stalk & (full >= STALK_FULL * p.min_crown) & (longest <= p.leaf_span)
     solid = np.zeros(len(ids), dtype=bool)
     if p.solid_clutter:
         solid = box_like(ph[order], sz, lab_sorted, starts, counts, u, v, 0.5 * (size_u + size_v), p.min_height)

@@ -182,3 +182,44 @@ def test_stem_candidates_on_a_diagonal_row(monkeypatch: pytest.MonkeyPatch) -> N
     assert found() == len(centres)
     monkeypatch.setattr(stems, "PEAK_DISC_SLACK", 0.5)  # radius 1.5 cells: the 3 x 3 square
     assert found() <= len(centres) // 2
+
+
+def test_young_crops_narrower_than_min_crown_are_plants(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Young crops whose leaves span 0.17 m (under min_crown, 0.2 m) stand on a stalk: they are
+    plants. A fence's 2.5 m piece with a post in it, as thin across, is not. With the stalk rule
+    held to min_crown the crops are dropped, so the test can fail."""
+    import phenocli.perception.stems as stems
+
+    rng = np.random.default_rng(13)
+    parts, stalks = [], []
+    for k in range(6):
+        c = np.array([0.6 * k, 0.0])
+        height = rng.uniform(0.5, 0.8)
+        a = rng.uniform(0, 2 * math.pi, 500)
+        parts.append(np.column_stack([c + 0.012 * np.column_stack([np.cos(a), np.sin(a)]),
+                                      rng.uniform(0.0, height, 500)]))
+        leaf = rng.uniform(0, math.pi)
+        for j, lz in enumerate((0.5 * height, 0.7 * height, 0.9 * height)):  # leaves 60° apart
+            t = rng.uniform(-0.09, 0.09, 300)
+            xy = c + np.outer(t, [math.cos(leaf + j * math.pi / 3), math.sin(leaf + j * math.pi / 3)])
+            parts.append(np.column_stack([xy, lz + 0.1 * np.abs(t) + rng.normal(0, 0.004, len(t))]))
+        stalks.append(c)
+    # a fence piece 2.5 m long, 0.15 m thick, 1.1 m high, with a 0.1 m post at its middle
+    fx = rng.uniform(-1.0, 1.5, 5000)
+    parts.append(np.column_stack([fx, 2.0 + rng.uniform(-0.075, 0.075, 5000), rng.uniform(0.3, 1.1, 5000)]))
+    post = rng.uniform(-0.05, 0.05, (600, 2)) + np.array([0.25, 2.0])
+    parts.append(np.column_stack([post, rng.uniform(0, 1.1, 600)]))
+    g = rng.uniform([-1.5, -1.5], [4.5, 3.5], (20000, 2))
+    parts.append(np.column_stack([g, rng.normal(0, 0.005, len(g))]))
+    pts = np.vstack(parts) + OFFSET
+    stalks = np.asarray(stalks)
+
+    def found() -> np.ndarray:
+        return detect(pts, DetectParams(mode="stems")).instances.centers()[:, :2] - OFFSET[:2]
+
+    c = found()
+    d = np.hypot(*(stalks[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+    assert np.all(d.min(axis=1) < 0.05)  # every young crop
+    assert np.all(np.abs(c[:, 1] - 2.0) > 0.5)  # nothing on the fence
+    monkeypatch.setattr(stems, "STALK_FULL", 1.0)
+    assert len(found()) < len(stalks) // 2
