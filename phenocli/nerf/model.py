@@ -139,8 +139,8 @@ class NerfModel:
         torch's thread count) render side by side, each with one torch thread: the marching's many
         small, mostly serial steps (sorts, bincounts, index puts) keep a second intra-op thread
         half idle, while two chunks at a time keep both cores busy (8 views of 320x240 on 2
-        cores: 35.7 s with 2 intra-op threads). Each chunk's pixels are the same either way.
-        """
+        cores: 35.7 s with 2 intra-op threads, 27.3 s on 2 workers). Each chunk's pixels are the
+        same either way. On CUDA the chunks run one after the other."""
         bgs = list(bg) if isinstance(bg, Sequence) else [bg] * len(views)
         if len(bgs) != len(views):
             raise ValueError(f"{len(bgs)} backgrounds for {len(views)} views")
