@@ -134,7 +134,7 @@ bench: setup ## Benchmarks (print tables; medians); the 30-farm matrix is `make 
 	$(BIN)/python bench/bench_mesh.py
 	$(BIN)/python bench/bench_farms.py --quick
 
-bench-farms: setup ## The farm matrix: 30 drawn farms through map, detect, graph, traverse, plan (about 25 min)
+bench-farms: setup ## The farm matrix: 30 drawn farms through map, detect, graph, traverse, plan (about 11 min on 2 cores)
 	nice -n 10 $(BIN)/python bench/bench_farms.py --farms 30 --work $(WORK)/farms
 
 bench-learned: setup ## Learned vs classical vs fused detection on unseen drawn farms and the real plots
