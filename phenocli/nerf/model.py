@@ -146,6 +146,22 @@ class NerfModel:
             raise ValueError(f"{len(bgs)} backgrounds for {len(views)} views")
         rays = [view_rays(v, self.box) for v in views]
         jobs = [(k, i) for k, (o, _) in enumerate(rays) for i in range(0, len(o), chunk)]
+        parts = self.render_chunks(rays, bgs, jobs, chunk, workers)
+        result = []
+        for k, v in enumerate(views):
+            mine = [p for (kk, _), p in zip(jobs, parts, strict=True) if kk == k]
+            h, w = v.K.h, v.K.w
+            result.append({"rgb": torch.cat([p[0] for p in mine]).clamp(0, 1).reshape(h, w, 3).cpu().numpy(),
+                           "acc": torch.cat([p[1] for p in mine]).reshape(h, w).cpu().numpy(),
+                           "depth": (torch.cat([p[2] for p in mine]) * self.box.side).reshape(h, w).cpu().numpy()})
+        return result
+
+    def render_chunks(self, rays: Sequence[tuple[Tensor, Tensor]], bgs: Sequence[float | None],
+                      jobs: Sequence[tuple[int, int]], chunk: int,
+                      workers: int | None = None) -> list[tuple[Tensor, Tensor, Tensor]]:
+        """Colour, opacity and depth (box units) of each job ``(k, i)``: rays ``i:i + chunk`` of the
+        ray set ``rays[k]`` (origins, directions in the box) over the background ``bgs[k]`` (the
+        model's when None); on ``workers`` threads of one torch thread each (``render_views``)."""
 
         def one(job: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
             k, i = job
@@ -161,23 +177,14 @@ class NerfModel:
             workers = torch.get_num_threads() if self.device.type == "cpu" else 1
         workers = max(1, min(workers, len(jobs)))
         if workers == 1:
-            parts = [one(j) for j in jobs]
-        else:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(max(1, threads // workers))
-            try:
-                with ThreadPoolExecutor(workers) as pool:
-                    parts = list(pool.map(one, jobs))
-            finally:
-                torch.set_num_threads(threads)
-        result = []
-        for k, v in enumerate(views):
-            mine = [p for (kk, _), p in zip(jobs, parts, strict=True) if kk == k]
-            h, w = v.K.h, v.K.w
-            result.append({"rgb": torch.cat([p[0] for p in mine]).clamp(0, 1).reshape(h, w, 3).cpu().numpy(),
-                           "acc": torch.cat([p[1] for p in mine]).reshape(h, w).cpu().numpy(),
-                           "depth": (torch.cat([p[2] for p in mine]) * self.box.side).reshape(h, w).cpu().numpy()})
-        return result
+            return [one(j) for j in jobs]
+        threads = torch.get_num_threads()
+        torch.set_num_threads(max(1, threads // workers))
+        try:
+            with ThreadPoolExecutor(workers) as pool:
+                return list(pool.map(one, jobs))
+        finally:
+            torch.set_num_threads(threads)
 
 
 def model_from_checkpoint(ck: dict[str, Any], device: str | torch.device = "cpu") -> NerfModel:

@@ -415,9 +415,10 @@ class Trainer:
         o, d, n_total = self._probe
         m = self.model
         m.field.eval()
+        # as the evaluation renders: chunks on one worker per torch thread (NerfModel.render_views)
+        step = max(1, -(-len(o) // max(1, torch.get_num_threads() if m.device.type == "cpu" else 1)))
         t0 = time.perf_counter()
-        with torch.inference_mode():
-            render_rays(m.field, m.background, m.grid, o, d, m.render_options)
+        m.render_chunks([(o, d)], [None], [(0, i) for i in range(0, len(o), step)], step)
         seconds = time.perf_counter() - t0
         m.field.train()
         return seconds * n_total / len(o) * EVAL_PROBE_SAFETY + EVAL_FIXED_S
