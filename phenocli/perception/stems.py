@@ -103,6 +103,13 @@ within reach (a sixth of its returns on a crop of four leaves) do not pull it.""
 STALK_SHARE = 0.3
 """A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
 line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
+NEEDLE_DISC = 0.02
+NEEDLE_SHARE = 0.3
+"""A seed is on a needle, a crop's stalk, where this share of its window's column returns lie
+within ``NEEDLE_DISC`` of one point. A circle fitted through a needle and the leaves about it
+(wider than ``STALK_WINDOW``) is no trunk's ring: matrix field 29's false rings hold 0.31-0.58 on
+their needle, forest 4's trunks (radius 0.12-0.15 m) 0.10-0.26; the TreeLS pine plot keeps all
+15 of its rings."""
 BOX_TOP_SLAB = 0.03
 """Half-height (m) of the slab about a region's top that ``box_like`` counts: a lid or a deck
 under range noise of a few centimetres."""
@@ -487,6 +494,13 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
     stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
                                      noise=0.05 * res)
+    # a seed on a needle (a crop's stalk) whose ring is wider than the stalk's window is the stalk
+    # with its neighbours' leaves, not bark: it goes on its stalk (and is one plant within
+    # min_spacing, as the ring would have been)
+    needle = _densest(pc, tree, seeds, NEEDLE_DISC)[1] >= NEEDLE_SHARE
+    with np.errstate(invalid="ignore"):
+        swap = needle & (radius > STALK_WINDOW)
+    stems[swap] = _on_stalks(pc, tree, seeds[swap])[0]
     # seeds on one trunk or pot meet at its ring's centre: keep the first (higher score); two
     # stalks (``_on_stalks``) are two plants from THIN_STEM_SPACING apart; a column without a
     # ring that is no stalk (a shoot, the foliage under a crown) is one plant within min_spacing
@@ -500,7 +514,26 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
         if not keep or np.all(np.hypot(*(stems[keep] - stems[i]).T) >= np.where(two_stalks, first, min_spacing)):
             keep.append(i)
     keep = sorted(keep)  # score order
+    radius[swap] = np.nan  # a stalk has no trunk's diameter
     return Stems(stems[keep], seeds[keep], radius[keep])
+
+
+def _densest(pc: F64, tree: Any, at: F64, disc: float) -> tuple[F64, F64]:
+    """For each point of ``at`` (k, 2): among the column points ``pc`` (KD-tree ``tree``) within
+    ``STALK_WINDOW`` of it, the one with the most others within ``disc`` (k, 2), and the share of
+    the window's points that lie within ``disc`` of it (k,; 0 with fewer than 3 points)."""
+    best_xy = at.copy()
+    share = np.zeros(len(at))
+    if len(at) == 0 or len(pc) < 3:
+        return best_xy, share
+    for k, q in enumerate(tree.query_ball_point(at, STALK_WINDOW)):  # loop over the points
+        if len(q) < 3:
+            continue
+        w = pc[np.asarray(q, dtype=np.int64)]
+        near = np.hypot(*(w[:, None, :] - w[None, :, :]).transpose(2, 0, 1)) <= disc
+        best = int(np.argmax(near.sum(1)))
+        best_xy[k], share[k] = w[best], near[best].mean()
+    return best_xy, share
 
 
 def _on_stalks(pc: F64, tree: Any, stems: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
@@ -513,30 +546,16 @@ def _on_stalks(pc: F64, tree: Any, stems: F64) -> tuple[F64, npt.NDArray[np.bool
     a trunk or a pot shows an arc of bark around a centre it does not occupy, and stays where
     the extent put it. Returns the positions and which stems are stalks."""
     out = stems.copy()
-    stalk = np.zeros(len(stems), dtype=bool)
-    if len(stems) == 0 or len(pc) < 3:
-        return out, stalk
-    lists = tree.query_ball_point(stems, STALK_WINDOW)
-    cnt = np.fromiter((len(q) for q in lists), dtype=np.int64, count=len(stems))
-    has = cnt >= 3
-    if not has.any():
-        return out, stalk
-    for k in np.flatnonzero(has):  # loop over stems
-        # each window point's neighbours within STALK_DISC, among the window's own points
-        q = pc[np.asarray(lists[k], dtype=np.int64)]
-        near = np.hypot(*(q[:, None, :] - q[None, :, :]).transpose(2, 0, 1)) <= STALK_DISC
-        best = int(np.argmax(near.sum(1)))
-        if near[best].mean() < STALK_SHARE:
-            continue
-        x = q[best]
+    best, share = _densest(pc, tree, stems, STALK_DISC)
+    stalk = share >= STALK_SHARE
+    for k in np.flatnonzero(stalk):  # loop over stalks
+        x = best[k]
         for _ in range(3):  # the middle of what stands about it: a stalk's, or a vine trunk's
             around = pc[tree.query_ball_point(x, 2 * STALK_DISC)]
             lo, hi = np.percentile(around, [STALK_TRIM, 100.0 - STALK_TRIM], axis=0)
             x = 0.5 * (lo + hi)
         out[k] = x
-        stalk[k] = True
     return out, stalk
-
 
 POST_SLICE = 0.1
 """Height slices (m) in which a post's thin section is compared with the ring around it."""

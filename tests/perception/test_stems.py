@@ -223,3 +223,40 @@ def test_young_crops_narrower_than_min_crown_are_plants(monkeypatch: pytest.Monk
     assert np.all(np.abs(c[:, 1] - 2.0) > 0.5)  # nothing on the fence
     monkeypatch.setattr(stems, "STALK_FULL", 1.0)
     assert len(found()) < len(stalks) // 2
+
+
+def test_a_stalk_with_its_neighbours_leaves_is_no_trunk_ring(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Crop stalks 0.37 m apart, each with five leaves 0.25 m long at random bearings: a circle
+    through a stalk and the leaves about it passes the trunk-ring tests and used to pull the stem
+    0.2 m off its stalk. A seed on a needle (NEEDLE_SHARE of its window within 2 cm of one point)
+    keeps its stalk; a trunk's bark, an arc, is no needle."""
+    from scipy.spatial import cKDTree
+
+    import phenocli.perception.stems as stems
+
+    rng = np.random.default_rng(5)
+    centres = np.array([[0.37 * k + 0.05, 0.03] for k in range(8)])
+    parts = []
+    for c in centres:
+        a = rng.uniform(0, 2 * math.pi, 300)
+        parts.append(np.column_stack([c + 0.012 * np.column_stack([np.cos(a), np.sin(a)]),
+                                      rng.uniform(0.0, 1.2, 300)]))
+        for j in range(5):
+            bearing, t = rng.uniform(0, 2 * math.pi), rng.uniform(0.02, 0.25, 80)
+            xy = c + np.outer(t, [math.cos(bearing), math.sin(bearing)])
+            parts.append(np.column_stack([xy, 0.35 + 0.15 * j + 0.2 * t + rng.normal(0, 0.005, 80)]))
+    pts = np.vstack(parts)
+
+    def found() -> int:
+        got = stems._stems(pts[:, :2], pts[:, 2], (0.4, 0.7), 0.1, 0.3, locate=0.7, ring=(0.4, 0.7))
+        d = np.hypot(*(centres[:, None, :] - got.positions[None, :, :]).transpose(2, 0, 1))
+        return int((d.min(axis=1) < 0.03).sum())
+
+    assert found() == len(centres)
+    # half a trunk's bark, radius 0.13 m, as one scan position sees it: no needle
+    arc = rng.uniform(0, math.pi, 2000)
+    bark = np.column_stack([0.13 * np.cos(arc), 0.13 * np.sin(arc)]) + rng.normal(0, 0.003, (2000, 2))
+    share = stems._densest(bark, cKDTree(bark), np.array([[0.0, 0.07]]), stems.NEEDLE_DISC)[1]
+    assert share[0] < stems.NEEDLE_SHARE
+    monkeypatch.setattr(stems, "NEEDLE_SHARE", 1.01)  # no needles: the false rings win
+    assert found() <= len(centres) // 2
