@@ -156,6 +156,11 @@ class NerfModel:
                            "depth": (torch.cat([p[2] for p in mine]) * self.box.side).reshape(h, w).cpu().numpy()})
         return result
 
+    def default_workers(self) -> int:
+        """Threads ``render_chunks`` renders on by default: torch's thread count on the CPU, one
+        on CUDA."""
+        return torch.get_num_threads() if self.device.type == "cpu" else 1
+
     def render_chunks(self, rays: Sequence[tuple[Tensor, Tensor]], bgs: Sequence[float | None],
                       jobs: Sequence[tuple[int, int]], chunk: int,
                       workers: int | None = None) -> list[tuple[Tensor, Tensor, Tensor]]:
@@ -173,9 +178,7 @@ class NerfModel:
                 out = render_rays(self.field, self.background, self.grid, o, d, self.render_options, bg=bgc)
                 return out.rgb, out.acc, out.depth
 
-        if workers is None:
-            workers = torch.get_num_threads() if self.device.type == "cpu" else 1
-        workers = max(1, min(workers, len(jobs)))
+        workers = max(1, min(self.default_workers() if workers is None else workers, len(jobs)))
         if workers == 1:
             return [one(j) for j in jobs]
         threads = torch.get_num_threads()

@@ -416,7 +416,7 @@ class Trainer:
         m = self.model
         m.field.eval()
         # as the evaluation renders: chunks on one worker per torch thread (NerfModel.render_views)
-        step = max(1, -(-len(o) // max(1, torch.get_num_threads() if m.device.type == "cpu" else 1)))
+        step = max(1, -(-len(o) // m.default_workers()))
         t0 = time.perf_counter()
         m.render_chunks([(o, d)], [None], [(0, i) for i in range(0, len(o), step)], step)
         seconds = time.perf_counter() - t0

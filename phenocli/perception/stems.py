@@ -497,9 +497,9 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     # a seed on a needle (a crop's stalk) whose ring is wider than the stalk's window is the stalk
     # with its neighbours' leaves, not bark: it goes on its stalk (and is one plant within
     # min_spacing, as the ring would have been)
-    needle = _densest(pc, tree, seeds, NEEDLE_DISC)[1] >= NEEDLE_SHARE
     with np.errstate(invalid="ignore"):
-        swap = needle & (radius > STALK_WINDOW)
+        swap = radius > STALK_WINDOW  # the wide rings; those on a needle are swapped
+    swap[swap] = _densest(pc, tree, seeds[swap], NEEDLE_DISC)[1] >= NEEDLE_SHARE
     stems[swap] = _on_stalks(pc, tree, seeds[swap])[0]
     # seeds on one trunk or pot meet at its ring's centre: keep the first (higher score); two
     # stalks (``_on_stalks``) are two plants from THIN_STEM_SPACING apart; a column without a
@@ -556,6 +556,7 @@ def _on_stalks(pc: F64, tree: Any, stems: F64) -> tuple[F64, npt.NDArray[np.bool
             x = 0.5 * (lo + hi)
         out[k] = x
     return out, stalk
+
 
 POST_SLICE = 0.1
 """Height slices (m) in which a post's thin section is compared with the ring around it."""
