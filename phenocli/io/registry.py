@@ -52,6 +52,10 @@ class RegisteredPlant:
     tie-breaker for alignment and the identity gate, not a trait."""
     crown: float | None = None
     """Mean crown width (the box's sides) on the last visit that saw it (m); a tie-breaker too."""
+    removed: str | None = None
+    """The visit whose map showed the plant's spot bare (ground seen, nothing standing on it): the
+    plant was taken out then and is not matched again (optional; absent while it may only have
+    been missed)."""
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {"farm_id": int(self.farm_id), "position": [float(v) for v in self.position],
@@ -60,6 +64,8 @@ class RegisteredPlant:
         for k in ("height", "crown"):
             if getattr(self, k) is not None:
                 d[k] = float(getattr(self, k))
+        if self.removed is not None:
+            d["removed"] = self.removed
         return d
 
 
@@ -190,7 +196,8 @@ def _plant(item: Any, p: Path, where: str) -> RegisteredPlant:
         farm_id=require(item, "farm_id", int, p, where), position=_position(item, "position", p, where),
         first_visit=require(item, "first_visit", str, p, where), last_visit=require(item, "last_visit", str, p, where),
         n_seen=require(item, "n_seen", int, p, where) if "n_seen" in item else 1,
-        height=_opt_num(item, "height", p, where), crown=_opt_num(item, "crown", p, where))
+        height=_opt_num(item, "height", p, where), crown=_opt_num(item, "crown", p, where),
+        removed=_opt_str(item, "removed", p, where))
 
 
 def read_registry(path: str | Path) -> Registry:

@@ -16,6 +16,13 @@ distance and the trait residual together, so where two registry plants share a s
 plant takes the one it resembles; and a registry plant whose slot a plant first seen after it has
 taken (it was removed and the slot replanted) is not matched again.
 
+With the visit's map, a registry plant not seen is told apart: missed by the detector (its stem,
+trunk or pot still stands in the map) or taken out (``bare_spots``: the map shows ground there and
+nothing standing on it up to half its height). A plant taken out is marked ``removed`` in the
+registry and is not matched again, so a young plant put in its slot later is new even where the
+grown neighbours' crowns close over it and make it read as tall as the plant taken out would be;
+a plant only missed keeps its id for when it is seen again.
+
 A young plant between grown neighbours is measured by its box as tall as the neighbours' crowns
 that overhang it; with the map (``--map``) a plant's height is the top of its points that lie
 less than ``own_reach`` of the way toward every neighbouring plant, where the neighbours' crowns
@@ -57,6 +64,16 @@ ROW_ANGLE_DEG = 30.0
 (rows bend far less from plant to plant; the next row's plants lie 45 degrees off or more)."""
 GROUND_CLEARANCE = 0.02
 """Map points this close above a plant's ground (m) are the ground itself, not the plant."""
+BARE_REACH = 0.35
+"""A missing plant's spot is the disc of this share of its crown width about its stem: its stem,
+trunk or pot and the base of its crown stand there."""
+BARE_BAND = 0.5
+"""... up to this share of its height above its ground (a grown neighbour's crown overhangs a
+young plant's spot higher up, from about two thirds of its own height)."""
+BARE_FLOOR = 0.05
+"""Returns less than this above the spot's ground (m) are the ground (and short cover), and at
+least ``BARE_MIN_GROUND`` of them show that the scan saw the spot."""
+BARE_MIN_GROUND = 5
 OWN_HEIGHT_KEY = "height_own"
 """The instance field (matched.json) with the height measured where neighbours do not reach."""
 
@@ -166,6 +183,29 @@ def _along_row(V: F64) -> F64:
     return out
 
 
+def bare_spots(xyz: F64, spots: F64, heights: F64, crowns: F64) -> npt.NDArray[np.bool_]:
+    """(m,) which plants' ``spots`` (m, 3: stem xy and ground z, in the frame of the map ``xyz``)
+    the map shows bare: at least ``BARE_MIN_GROUND`` returns of the ground within ``BARE_REACH``
+    of the plant's crown width (``crowns``) and none from ``BARE_FLOOR`` above it to
+    ``BARE_BAND`` of its height (``heights``; NaN: the crown width). A plant the detector missed
+    still has its stem, trunk or pot and the base of its crown there; a plant taken out leaves
+    ground (and ground cover, which keeps the spot from counting as bare: the plant is then only
+    missing)."""
+    m = len(spots)
+    out = np.zeros(m, dtype=bool)
+    if m == 0 or not len(xyz):
+        return out
+    r = BARE_REACH * np.where(np.isfinite(crowns) & (crowns > 0), crowns, 0.0)
+    top = BARE_BAND * np.where(np.isfinite(heights) & (heights > 0), heights, crowns)
+    tree = cKDTree(xyz[:, :2])
+    for j in np.flatnonzero(r > 0):  # one query per missing plant (a few a visit)
+        z = xyz[np.asarray(tree.query_ball_point(spots[j, :2], float(r[j])), dtype=np.intp), 2] - spots[j, 2]
+        ground = int(((z > -2 * BARE_FLOOR) & (z < BARE_FLOOR)).sum())
+        standing = int(((z >= BARE_FLOOR) & (z <= max(float(top[j]), 2 * BARE_FLOOR))).sum())
+        out[j] = ground >= BARE_MIN_GROUND and standing == 0
+    return out
+
+
 def _with_own_heights(visit: InstanceSet, xyz: F64 | None, reach: float) -> InstanceSet:
     if xyz is None or reach <= 0:
         return visit
@@ -218,7 +258,7 @@ def match_visit(visit: InstanceSet, registry: Registry | None, name: str, params
     elif al.runner_up > al.score * (1 - params.align.ambiguity):
         log.warning("the plant layout alone barely tells two alignments apart (scores %.1f and %.1f): "
                     "give the maps (--map, --registry-map) to decide by ICP", al.score, al.runner_up)
-    return _assign(visit, registry, name, date, al, params, map_path)
+    return _assign(visit, registry, name, date, al, params, map_path, visit_map)
 
 
 def _visit_index(registry: Registry) -> dict[str, int]:
@@ -244,12 +284,13 @@ def _superseded(registry: Registry, gate: float) -> npt.NDArray[np.bool_]:
 
 
 def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None, al: Alignment,
-            params: MatchParams, map_path: str | None) -> tuple[Matched, Registry]:
+            params: MatchParams, map_path: str | None, visit_map: F64 | None = None) -> tuple[Matched, Registry]:
     gate = params.assign_gate or al.gate
     X = _apply(al.T, visit.centers())
     Q = registry.positions()
     D = cdist(X[:, :2], Q[:, :2])
-    cost = np.where((gate >= D) & ~_superseded(registry, gate)[None, :], (D / gate) ** 2, UNASSIGNABLE)
+    gone = np.array([p.removed is not None for p in registry.plants], dtype=bool)
+    cost = np.where((gate >= D) & ~(_superseded(registry, gate) | gone)[None, :], (D / gate) ** 2, UNASSIGNABLE)
     rows, cols = linear_sum_assignment(cost)
     ok = cost[rows, cols] < UNASSIGNABLE
     # the season's growth per visit from the first assignment (a registry plant last seen n visits
@@ -277,7 +318,7 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
     next_id = registry.next_id()
     out: list[MatchedInstance] = []
     plants = {p.farm_id: RegisteredPlant(p.farm_id, p.position, p.first_visit, p.last_visit, p.n_seen, p.height,
-                                         p.crown) for p in registry.plants}
+                                         p.crown, p.removed) for p in registry.plants}
     order = np.argsort([i.id for i in visit.instances], kind="stable")
     heights = _heights(visit)
     for k in order.tolist():
@@ -296,7 +337,16 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
             out.append(MatchedInstance(inst, next_id, "new"))
             next_id += 1
     seen = set(pair.values())
-    missing = [registry.plants[j] for j in range(len(registry.plants)) if j not in seen]
+    lost = [j for j in range(len(registry.plants)) if j not in seen and not gone[j]]
+    if visit_map is not None and lost:  # missed, or taken out: the map tells where it shows the spot bare
+        reg_h = registry.heights()
+        back = np.asarray(np.linalg.inv(al.T), dtype=np.float64)  # registry -> visit frame
+        bare = bare_spots(visit_map, _apply(back, Q[lost]), reg_h[lost], registry.crowns()[lost])
+        for j in np.asarray(lost)[bare].tolist():
+            plants[registry.plants[j].farm_id].removed = name
+        if bare.any():
+            log.info(f"{int(bare.sum())} plants not seen this visit stand on bare ground in its map: taken out")
+    missing = [plants[registry.plants[j].farm_id] for j in range(len(registry.plants)) if j not in seen]
     reg = Registry(sorted(plants.values(), key=lambda p: p.farm_id),
                    [*registry.visits, VisitRecord(name, date, al.T, None, map_path)], registry.frame,
                    registry.reference_map)

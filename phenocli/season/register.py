@@ -215,7 +215,13 @@ def _chance_agreement(h: _Hyp, fp: F64, fq: F64, sigma: float) -> tuple[float, f
 
 def _vote(P: F64, Q: F64, angles: F64, cell: float, top: int) -> list[_Hyp]:
     """The ``top`` (heading, translation) cells with the most votes, as hypotheses; a cell's
-    neighbours in heading and translation (the same alignment seen again) are suppressed."""
+    neighbours in heading and translation (the same alignment seen again) are suppressed.
+
+    A cell's votes are those of the 2 x 2 block of cells it starts: where the true translation
+    lies near a cell's corner, its votes fall into four cells (a quarter each, as on a visit that
+    moved by a whole number of cells), and the aliases of a regular planting (the layout shifted by
+    a spacing) would outvote every one of them; a block of two cells, under the spacing (``cell``
+    is under half of it), still never holds two aliases."""
     votes: list[tuple[int, int, F64]] = []  # (count, heading index, translation)
     per_chunk = 4 * top  # enough that one peak's echoes at nearby headings cannot crowd the others out
     for a0 in range(0, len(angles), ANGLE_CHUNK):
@@ -226,17 +232,25 @@ def _vote(P: F64, Q: F64, angles: F64, cell: float, top: int) -> list[_Hyp]:
         D = Q[None, None, :, :] - RP[:, :, None, :]  # (A, n, m, 2)
         k = np.floor(D / cell).astype(np.int64)
         lo = k.reshape(-1, 2).min(axis=0)
-        span = k.reshape(-1, 2).max(axis=0) - lo + 1
+        span = k.reshape(-1, 2).max(axis=0) - lo + 2  # a spare cell each way: a block never wraps
         a_idx = np.broadcast_to(np.arange(len(th))[:, None, None], k.shape[:3])
         key = (a_idx * span[0] + (k[..., 0] - lo[0])) * span[1] + (k[..., 1] - lo[1])
         uniq, inv, counts = np.unique(key.ravel(), return_inverse=True, return_counts=True)
-        n_take = min(per_chunk, len(uniq))
-        pick = np.argpartition(-counts, n_take - 1)[:n_take]
         sums = np.zeros((len(uniq), 2))
         np.add.at(sums, inv, D.reshape(-1, 2))
+        block = counts.astype(np.int64)
+        block_sums = sums.copy()
+        for off in (1, int(span[1]), int(span[1]) + 1):  # the cells above, right of and diagonal to each
+            at = np.searchsorted(uniq, uniq + off)
+            hit = at < len(uniq)
+            hit[hit] = uniq[at[hit]] == uniq[hit] + off
+            block[hit] += counts[at[hit]]
+            block_sums[hit] += sums[at[hit]]
+        n_take = min(per_chunk, len(uniq))
+        pick = np.argpartition(-block, n_take - 1)[:n_take]
         for u in pick:
             ai = int(uniq[u] // (span[0] * span[1]))
-            votes.append((int(counts[u]), a0 + ai, sums[u] / counts[u]))
+            votes.append((int(block[u]), a0 + ai, block_sums[u] / block[u]))
     votes.sort(key=lambda x: -x[0])
     kept: list[tuple[int, int, F64]] = []
     for v in votes:

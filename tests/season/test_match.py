@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from phenocli.errors import InputError
+from phenocli.io.registry import read_registry, write_registry
 from phenocli.season.match import MatchParams, match_visit
 from tests.season.layouts import UTM, grid, instances, place
 
@@ -194,3 +196,59 @@ def test_own_heights_are_measured_where_the_neighbours_crowns_do_not_reach() -> 
     split[1] -= 0.05 * along
     own2 = own_heights(instances(split, np.append(box2, box2[1]), np.full(8, 0.5)), pts2, MatchParams().own_reach)
     assert own2[[1, 7]] == pytest.approx([h[1] + 0.15, h[1] + 0.15], abs=0.01)
+
+
+def _ground(xy: np.ndarray, step: float = 0.05, ground: float = 100.0) -> np.ndarray:
+    """(k, 3) returns of flat ground under and 0.5 m round the plants at ``xy``."""
+    lo, hi = xy.min(axis=0) - 0.5, xy.max(axis=0) + 0.5
+    u, v = np.meshgrid(np.arange(lo[0], hi[0], step), np.arange(lo[1], hi[1], step))
+    return np.column_stack([u.ravel(), v.ravel(), np.full(u.size, ground)])
+
+
+def test_a_plant_whose_spot_the_map_shows_bare_was_taken_out_and_a_missed_one_comes_back(tmp_path: Path) -> None:
+    """v2: one plant taken out (its spot bare ground in the map, the grown neighbours' crowns
+    reaching over it higher up) and one the detector missed (its stem and crown still in the map).
+    The first is marked removed in the registry, the second only missing. v3: a young plant put in
+    the bare slot, measured by its box as tall as the plant taken out would be now, is new; the
+    missed plant, detected again, keeps its id. Rotated, and v2 and v3 at UTM."""
+    spacing, row_dir = 0.5, 0.35
+    xy, h, crown = grid(3, 9, spacing, 1.3, seed=7, gaps=1, noise=0.01)
+    c, s = math.cos(row_dir), math.sin(row_dir)
+    xy = xy @ np.array([[c, -s], [s, c]]).T
+    h, crown = h * 0.45, crown * 0.4
+    reach = np.full(len(xy), 0.5 * spacing)
+    map1 = np.vstack([_bench(xy, h, reach, row_dir, seed=1), _ground(xy)])
+    m1, reg = match_visit(instances(xy, h, crown), None, "v1", MatchParams(), visit_map=map1)
+    order = np.argsort(np.linalg.norm(xy - xy.mean(axis=0), axis=1))
+    gone, missed = int(order[0]), int(order[3])
+    g = 1.15
+    h2, reach2, crown2 = h * g, reach * 1.3, crown * g  # the crowns now reach 0.65 of the spacing
+    here = np.arange(len(xy)) != gone
+    yaw2, shift2 = 0.2, (UTM[0] + 0.4, UTM[1] - 0.3)
+    xy2 = place(xy, yaw2, shift2)
+    map2 = np.vstack([_bench(xy2[here], h2[here], reach2[here], row_dir + yaw2, seed=2), _ground(xy2)])
+    seen2 = here & (np.arange(len(xy)) != missed)
+    v2 = instances(xy2[seen2], h2[seen2], crown2[seen2], ids=np.flatnonzero(seen2).tolist())
+    m2, reg2 = match_visit(v2, reg, "v2", MatchParams(), visit_map=map2)
+    fid = {k: m1.instances[k].farm_id for k in range(len(xy))}
+    assert {p.farm_id: p.removed for p in m2.missing} == {fid[gone]: "v2", fid[missed]: None}
+    assert reg2.by_id()[fid[gone]].removed == "v2" and reg2.by_id()[fid[missed]].removed is None
+    # v3: a young plant in the bare slot; its box (and, here, its height: own_reach 0) reads what the
+    # plant taken out would have grown to, so only the registry's word that the slot was bare tells
+    h3, crown3 = h2 * g, crown2 * g
+    yaw3, shift3 = -0.1, (UTM[0] - 0.3, UTM[1] + 0.2)
+    xy3 = place(xy, yaw3, shift3)
+    map3 = np.vstack([_bench(xy3, h3, reach2 * 1.1, row_dir + yaw3, seed=3), _ground(xy3)])
+    v3 = instances(xy3, h3, crown3)
+    m3, reg3 = match_visit(v3, reg2, "v3", MatchParams(own_reach=0), visit_map=map3)
+    by_inst = {mi.instance.id: mi for mi in m3.instances}
+    assert by_inst[gone].status == "new" and by_inst[gone].farm_id == reg2.next_id()
+    assert by_inst[missed].status == "matched" and by_inst[missed].farm_id == fid[missed]
+    assert all(by_inst[k].farm_id == fid[k] for k in by_inst if k != gone)
+    assert [p.farm_id for p in m3.missing] == [fid[gone]]
+    # the registry file keeps the mark; without the map nothing is marked (the plant is only missing)
+    write_registry(tmp_path / "registry.json", reg3)
+    back = read_registry(tmp_path / "registry.json").by_id()
+    assert back[fid[gone]].removed == "v2" and all(p.removed is None for k, p in back.items() if k != fid[gone])
+    m2b, _ = match_visit(v2, reg, "v2", MatchParams())
+    assert all(p.removed is None for p in m2b.missing)

@@ -50,6 +50,21 @@ def test_a_periodic_shift_loses_to_the_true_alignment() -> None:
     assert al.T[0, 3] == pytest.approx(-3.0, abs=0.1)
 
 
+@pytest.mark.parametrize(("yaw", "shift"),
+                         [(0.0, (0.0, 0.0)), (-0.1, (0.0, 0.0)), (-0.1, (UTM[0] - 0.3, UTM[1] + 0.2))])
+def test_a_visit_whose_translation_falls_on_a_vote_cells_corner_aligns(yaw: float, shift: tuple[float, float]) -> None:
+    """A visit that did not move (or moved by whole cells): each plant's vote lands on a corner of
+    the translation cells and splits four ways, and the plant grid's aliases (shifted by a spacing)
+    used to outvote the true alignment: 19 of 26 plants aligned, refused as another farm."""
+    xy, h, c = grid(3, 9, 0.5, 1.3, seed=7, gaps=1, noise=0.01)
+    Q = _points3(place(xy, 0.35, (0.0, 0.0)), 100.0)
+    P = _points3(place(place(xy, 0.35, (0.0, 0.0)), yaw, shift), 100.0)
+    al, _, _, _ = align_layouts(P, Q, AlignParams(), 0.45 * h, 0.45 * h, 0.4 * c, 0.4 * c)
+    X = P @ al.T[:3, :3].T + al.T[:3, 3]
+    assert al.inliers == len(xy)
+    assert np.linalg.norm(X[:, :2] - Q[:, :2], axis=1).max() < 0.01
+
+
 def test_another_farm_with_the_same_planting_grid_is_refused() -> None:
     xy, h, c = grid(4, 10, 0.5, 1.3, seed=1)
     xy2, h2, c2 = grid(4, 10, 0.5, 1.3, seed=8)
