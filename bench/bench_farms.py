@@ -132,7 +132,8 @@ def _training_farms(model: str = "default") -> set[tuple[int, str]]:
     from phenocli.perception.learned.infer import load_model
 
     farms = (load_model(model, "cpu").meta.get("training") or {}).get("farms") or []
-    return {(int(f["seed"]), str(f["kind"])) for f in farms}
+    # a farm drawn with a forced view is another farm than the generator's own draw of its seed
+    return {(int(f["seed"]), str(f["kind"])) for f in farms if "seed" in f and not f.get("view_forced")}
 
 
 def _score(e: dict[str, Any], marks: Marks) -> dict[str, Any]:

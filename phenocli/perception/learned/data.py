@@ -199,9 +199,11 @@ def load_farm(path: Path) -> tuple[FarmSample, dict[str, str]]:
         return s, {"kind": str(z["kind"]), "view": str(z["view"])}
 
 
-def synth_farm(seed: int, kind: str | None, cache: Path, p: RasterParams) -> tuple[FarmSample, dict[str, str]]:
-    """The farm ``pheno synth --vary --seed SEED [--kind KIND]`` draws, mapped as ``pheno map``
-    maps it (or its airborne ``map.ply``), as a ``FarmSample``; cached in ``cache`` (npz)."""
+def synth_farm(seed: int, kind: str | None, cache: Path, p: RasterParams,
+               view: str | None = None) -> tuple[FarmSample, dict[str, str]]:
+    """The farm ``pheno synth --vary --seed SEED [--kind KIND] [--view VIEW]`` draws, mapped as
+    ``pheno map`` maps it (or its airborne ``map.ply``), as a ``FarmSample``; cached in ``cache``
+    (npz)."""
     import shutil
     import tempfile
 
@@ -211,11 +213,11 @@ def synth_farm(seed: int, kind: str | None, cache: Path, p: RasterParams) -> tup
     from phenocli.synth import synthesize
     from phenocli.synth.variety import draw_farm, sensor_models
 
-    name = f"farm_{seed}_{kind or 'any'}_r{p.res:g}.npz"
+    name = f"farm_{seed}_{kind or 'any'}{'_' + view if view else ''}_r{p.res:g}.npz"
     path = cache / name
     if path.is_file():
         return load_farm(path)
-    spec = draw_farm(seed, kind)  # type: ignore[arg-type]
+    spec = draw_farm(seed, kind, view)  # type: ignore[arg-type]
     lidar, drive = sensor_models(spec)
     tmp = Path(tempfile.mkdtemp(prefix="farm_", dir=cache if cache.exists() else None))
     try:

@@ -51,7 +51,7 @@ from phenocli.perception.learned.data import (
 )
 
 __all__ = ["StepInfo", "TrainParams", "Trainer", "calibrate_threshold", "label_area", "label_peaks",
-           "label_sample", "leave_out", "read_labels", "replay_farms", "spare_unlabelled"]
+           "label_sample", "leave_out", "read_labels", "replay_farms", "spare_unlabelled", "training_farms"]
 
 read_labels = read_instance_labels  # the io module is the one reader of label files
 
@@ -82,6 +82,11 @@ class TrainParams:
     """Generator farms to train on (kinds in turn)."""
     seed: int = 1
     """Generator seed of the first farm; farm i is seed + i."""
+    airborne_share: float = 0.0
+    """Share of the farms drawn with the airborne (canopy-only) view, whole rounds of one farm
+    per kind at a time, spread over the list; the other farms take the view the generator draws
+    (airborne for about half the forests and 15 % of the other kinds), so 0 trains on what the
+    generator gives."""
     steps: int | None = None
     """Training steps; with ``minutes`` whichever comes first; neither: 1500 (200 fine-tuning)."""
     minutes: float | None = None
@@ -248,23 +253,38 @@ def label_sample(map_path: Path, labels_path: Path, p: TrainParams) -> FarmSampl
     return s._replace(labelled=mask, label_grid=grid)
 
 
-def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tuple[int, str]]:
-    """(seed, kind) of ``n`` replay farms: the smallest (fewest points) of each kind in turn among
-    the generator farms a model trained on (its ``training.farms`` records; label records are
-    left out), else generator farms from ``seed`` with the kinds in turn."""
+def training_farms(n: int, seed: int, airborne_share: float) -> list[tuple[int, str, str | None]]:
+    """(seed, kind, view) of the ``n`` training farms: seed ``seed + i``, the kinds in turn; the
+    rounds (one farm of each kind) ``r`` where ``floor((r + 1) * airborne_share)`` steps up are
+    airborne, the rest take the generator's own view (None)."""
+    from phenocli.synth.variety import FARM_KINDS
+
+    out: list[tuple[int, str, str | None]] = []
+    for i in range(n):
+        r = i // len(FARM_KINDS)
+        air = math.floor((r + 1) * airborne_share + 1e-9) > math.floor(r * airborne_share + 1e-9)
+        out.append((seed + i, FARM_KINDS[i % len(FARM_KINDS)], "airborne" if air else None))
+    return out
+
+
+def replay_farms(trained_on: list[dict[str, Any]], n: int, seed: int) -> list[tuple[int, str, str | None]]:
+    """(seed, kind, forced view) of ``n`` replay farms: the smallest (fewest points) of each kind
+    in turn among the generator farms a model trained on (its ``training.farms`` records; label
+    records are left out), else generator farms from ``seed`` with the kinds in turn."""
     from phenocli.synth.variety import FARM_KINDS
 
     gen = [f for f in trained_on if "seed" in f and "kind" in f]
     if not gen:
-        return [(seed + i, FARM_KINDS[i % len(FARM_KINDS)]) for i in range(n)]
+        return [(seed + i, FARM_KINDS[i % len(FARM_KINDS)], None) for i in range(n)]
     by_kind: dict[str, list[dict[str, Any]]] = {}
     for f in sorted(gen, key=lambda f: (int(f.get("points", 0)), int(f["seed"]))):
         by_kind.setdefault(str(f["kind"]), []).append(f)
     order = [k for k in FARM_KINDS if k in by_kind] + sorted(set(by_kind) - set(FARM_KINDS))
-    out: list[tuple[int, str]] = []
+    out: list[tuple[int, str, str | None]] = []
     depth = 0
     while len(out) < min(n, len(gen)):  # the smallest of each kind, then the next smallest, ...
-        out += [(int(by_kind[k][depth]["seed"]), k) for k in order if depth < len(by_kind[k])]
+        out += [(int(by_kind[k][depth]["seed"]), k, by_kind[k][depth].get("view_forced"))
+                for k in order if depth < len(by_kind[k])]
         depth += 1
     return out[:n]
 
@@ -475,7 +495,7 @@ class Trainer:
         self.calibration: dict[str, Any] | None = None
         # the farms the model it starts from learned: the replay farms are drawn from them
         self.trained_on: list[dict[str, Any]] = list(init_ck["training"].get("farms") or []) if init_ck else []
-        self.resumed_replay: list[tuple[int, str]] | None = None
+        self.resumed_replay: list[tuple[int, str, str | None]] | None = None
         self.resumed_spared: list[list[float]] | None = None
         # the threshold of the model it starts from: the calibration keeps it unless the labels disagree
         self.init_threshold: float | None = init_ck.get("score_threshold") if init_ck else None
@@ -489,7 +509,8 @@ class Trainer:
             self.cpu_seconds = float(ck["training"].get("cpu_seconds", 0.0))
             self.history = list(ck.get("history", []))
             # the replay farms of the run resumed, as it recorded them
-            self.resumed_replay = [(int(f["seed"]), str(f["kind"])) for f in ck["training"]["farms"] if f.get("replay")]
+            self.resumed_replay = [(int(f["seed"]), str(f["kind"]), f.get("view_forced"))
+                                   for f in ck["training"]["farms"] if f.get("replay")]
             self.init_threshold = ck["training"].get("init_threshold")
             self.resumed_spared = next((f.get("spared") for f in ck["training"]["farms"] if "labels" in f), None)
             log.info(f"resumed {self.out} at step {self.step} ({self.seconds:.0f} s trained)")
@@ -497,8 +518,6 @@ class Trainer:
     # -- data --------------------------------------------------------------------------------------
     def load_data(self, callback: Callable[[int, int, dict[str, Any]], None] | None = None) -> None:
         """Synthesise (or read from the cache) the farms, or read the labelled map."""
-        from phenocli.synth.variety import FARM_KINDS
-
         p = self.params
         if self.fine_tune:
             assert self.labels is not None and self.map_path is not None
@@ -529,12 +548,14 @@ class Trainer:
             farms = (self.resumed_replay if self.resumed_replay is not None
                      else replay_farms(self.trained_on, p.replay_farms, p.seed) if p.replay_share > 0 else [])
         else:
-            farms = [(p.seed + i, FARM_KINDS[i % len(FARM_KINDS)]) for i in range(p.farms)]
+            farms = training_farms(p.farms, p.seed, p.airborne_share)
         cache = Path(p.cache)
-        for i, (seed, kind) in enumerate(farms):
-            s, meta = synth_farm(seed, kind, cache, p.raster)
+        for i, (seed, kind, forced) in enumerate(farms):
+            s, meta = synth_farm(seed, kind, cache, p.raster, forced)
             rec: dict[str, Any] = {"seed": seed, "kind": kind, "view": meta["view"], "plants": len(s.stem),
                                    "points": len(s.xy)}
+            if forced is not None:  # drawn with --view: another farm than the generator's own draw
+                rec["view_forced"] = forced
             if self.fine_tune:
                 rec["replay"] = True
             self.farms.append(rec)

@@ -28,6 +28,7 @@ from phenocli.perception.learned.train import (
     leave_out,
     replay_farms,
     spare_unlabelled,
+    training_farms,
 )
 from tests.conftest import run_pheno
 
@@ -87,29 +88,45 @@ def _toy_farm(seed: int = 3) -> Any:
 
 TRAINED_ON = [{"seed": 1, "kind": "orchard", "points": 900}, {"seed": 2, "kind": "orchard", "points": 100},
               {"seed": 3, "kind": "field", "points": 500}, {"seed": 4, "kind": "field", "points": 50},
-              {"seed": 5, "kind": "forest", "points": 10},
+              {"seed": 5, "kind": "forest", "points": 10, "view": "airborne", "view_forced": "airborne"},
               {"labels": "old.json", "map": "old.ply", "plants": 9}]
 """A model's ``training.farms``: generator farms of three kinds (and the label record of an
 earlier fine-tuning)."""
 
 
 def test_replay_farms_are_the_smallest_of_each_kind() -> None:
-    assert replay_farms(TRAINED_ON, 3, 1) == [(2, "orchard"), (5, "forest"), (4, "field")]
-    assert replay_farms(TRAINED_ON, 5, 1) == [(2, "orchard"), (5, "forest"), (4, "field"), (1, "orchard"),
-                                              (3, "field")]
+    # (seed, kind, the view it was drawn with when forced: the same farm again)
+    assert replay_farms(TRAINED_ON, 3, 1) == [(2, "orchard", None), (5, "forest", "airborne"), (4, "field", None)]
+    assert replay_farms(TRAINED_ON, 5, 1) == [(2, "orchard", None), (5, "forest", "airborne"), (4, "field", None),
+                                              (1, "orchard", None), (3, "field", None)]
     assert replay_farms(TRAINED_ON, 9, 1) == replay_farms(TRAINED_ON, 5, 1)  # no more than it learned
-    kinds = [k for _, k in replay_farms([], 6, 7)]  # a model that records no farms: generator seeds
-    assert len(set(kinds)) == 6 and [s for s, _ in replay_farms([], 3, 7)] == [7, 8, 9]
+    kinds = [k for _, k, _ in replay_farms([], 6, 7)]  # a model that records no farms: generator seeds
+    assert len(set(kinds)) == 6 and [s for s, _, _ in replay_farms([], 3, 7)] == [7, 8, 9]
+
+
+def test_training_farms_take_whole_rounds_of_kinds_airborne() -> None:
+    """A quarter airborne over 48 farms: the fourth and eighth rounds (one farm of each kind), so
+    every kind is seen from above; the rest keep the generator's own view (None)."""
+    from phenocli.synth.variety import FARM_KINDS
+
+    farms = training_farms(48, 1, 0.25)
+    assert [s for s, _, _ in farms] == list(range(1, 49))
+    assert [k for _, k, _ in farms] == [FARM_KINDS[i % len(FARM_KINDS)] for i in range(48)]
+    air = [i for i, (_, _, v) in enumerate(farms) if v == "airborne"]
+    assert air == [*range(18, 24), *range(42, 48)]
+    assert all(v is None for i, (_, _, v) in enumerate(farms) if i not in air)
+    assert all(v is None for _, _, v in training_farms(24, 1, 0.0))
 
 
 def _fine_tuner(toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch, **kw: Any) -> Trainer:
     """A fine-tuning run of a small new network on the toy labels, replay farms stood in for by
     ``_toy_farm`` (``synth_farm`` patched: no synthesis in a unit test)."""
-    made: list[tuple[int, str]] = []
+    made: list[tuple[int, str, str | None]] = []
 
-    def fake_synth(seed: int, kind: str, cache: Path, p: RasterParams) -> tuple[Any, dict[str, str]]:
-        made.append((seed, kind))
-        return _toy_farm(seed), {"kind": kind, "view": "ground"}
+    def fake_synth(seed: int, kind: str, cache: Path, p: RasterParams,
+                   view: str | None = None) -> tuple[Any, dict[str, str]]:
+        made.append((seed, kind, view))
+        return _toy_farm(seed), {"kind": kind, "view": view or "ground"}
 
     monkeypatch.setattr(train_mod, "synth_farm", fake_synth)
     p = TrainParams(**{"batch": 8, "tile": 64, "width": 8, "steps": 2, "eval_every": 2, **kw})
@@ -142,8 +159,8 @@ def test_replay_mixes_farms_into_every_batch(toy: SimpleNamespace, monkeypatch: 
     t.write_outputs()
     ck = read_detector(t.out)
     farms = ck["training"]["farms"]
-    assert farms[0]["labels"] == str(toy.labels) and [(f["seed"], f["kind"]) for f in farms[1:]] == \
-        replay_farms(TRAINED_ON, 3, 1)
+    assert farms[0]["labels"] == str(toy.labels)
+    assert [(f["seed"], f["kind"], f.get("view_forced")) for f in farms[1:]] == replay_farms(TRAINED_ON, 3, 1)
     # resumed, the run replays the same farms (from its own record)
     t.save(t.partial, with_state=True)
     u = Trainer(t.out, TrainParams(steps=3), resume=True)
@@ -217,7 +234,7 @@ def test_calibrated_threshold_is_stored_and_used_unless_the_user_sets_one(
         toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     # a real fine-tuning of the shipped model stores its calibrated threshold
     monkeypatch.setattr(train_mod, "synth_farm",
-                        lambda seed, kind, cache, p: (_toy_farm(seed), {"kind": kind, "view": "ground"}))
+                        lambda seed, kind, cache, p, view=None: (_toy_farm(seed), {"kind": kind, "view": "ground"}))
     t = Trainer(tmp_path / "mine.pt", TrainParams(batch=4, tile=64, steps=1, eval_every=1, replay_farms=1),
                 init="default", labels=toy.labels, map_path=toy.map)
     t.load_data()
