@@ -60,6 +60,11 @@ of another plant whose stem is hidden."""
 PEAK_DISC_SLACK = 0.25
 """The stem candidates' peak window is the disc of the window's half-width plus this (cells):
 a 3-cell window is a cross, a 5-cell one a disc of radius 2.25."""
+STEM_LOW_SHARE = 0.25
+"""A stem candidate's column must hold returns in this lowest share of it (from ``base`` to the
+top of the stem band): a trunk, a stalk or a pot stands on the ground, while the sides of a crown
+that reaches down into the band (a young tree among grown ones, whose crown bases set the band)
+fill only its upper slices, enough for half the column's cover."""
 FREE_STEM_MARGIN = 0.05
 """A fitted trunk's thin section reaches this far (m) beyond its radius: range noise and
 bark (``free_stems``)."""
@@ -457,6 +462,8 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     yy, xx = np.mgrid[-(win // 2):win // 2 + 1, -(win // 2):win // 2 + 1]
     disc = np.hypot(yy, xx) <= win // 2 + PEAK_DISC_SLACK
     peak = (score == ndi.maximum_filter(score, footprint=disc)) & (cover >= 0.5 * n_sl)
+    if STEM_LOW_SHARE > 0:
+        peak &= ndi.maximum_filter(grid.count(pc[sl < max(1, round(STEM_LOW_SHARE * n_sl))]), size=3) > 0
     iy, ix = np.nonzero(peak)
     if len(iy) == 0:
         return none

@@ -260,3 +260,42 @@ def test_a_stalk_with_its_neighbours_leaves_is_no_trunk_ring(monkeypatch: pytest
     assert share[0] < stems.NEEDLE_SHARE
     monkeypatch.setattr(stems, "NEEDLE_SHARE", 1.01)  # no needles: the false rings win
     assert found() <= len(centres) // 2
+
+
+def _orchard_with_a_young_tree(yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two rows of grown trees (trunk to 0.9 m, crown 0.8-2.4 m) and, amid them, a young tree whose
+    round crown (0.9 m across) comes down to 0.25 m over a short trunk, on flat ground, rows at ``yaw``."""
+    rng = np.random.default_rng(11)
+    spacing, row_gap = 2.0, 3.0
+    centres, parts = [], []
+    for r in range(2):
+        for k in range(6):
+            u, v = k * spacing, r * row_gap
+            young = (r, k) == (0, 3)
+            bottom, top, rxy = (0.25, 1.15, 0.45) if young else (0.8, 2.4, 0.7)
+            rz = 0.5 * (top - bottom)
+            parts.append(_ellipsoid(rng, np.array([u, v, bottom + rz]), (rxy, rxy, rz), 3000 if young else 8000))
+            ang = rng.uniform(0, 2 * math.pi, 600)
+            z = rng.uniform(0.0, bottom + 0.2 * rz, 600)
+            parts.append(np.column_stack([u + 0.06 * np.cos(ang), v + 0.06 * np.sin(ang), z]))
+            centres.append([u, v])
+    g = rng.uniform([-2, -2], [12, 5], (60000, 2))
+    parts.append(np.column_stack([g, rng.normal(0, 0.005, len(g))]))
+    pts = np.vstack(parts)
+    cu, su = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[cu, -su], [su, cu]])
+    pts[:, :2] = pts[:, :2] @ rot.T
+    return pts + OFFSET, np.asarray(centres) @ rot.T + OFFSET[:2]
+
+
+def test_a_young_tree_whose_crown_reaches_into_the_stem_band_is_one_plant() -> None:
+    """The grown trees' crown bases set the stem band (up to about 0.8 m); the young tree's crown
+    fills the upper half of that band all round its trunk, and those columns of crown side used
+    to pass as stems: the young tree came out as three plants. A stem stands on the ground (the
+    lowest quarter of its column holds returns), so it is one plant, at its trunk."""
+    pts, cen = _orchard_with_a_young_tree(0.4)
+    inst = detect(pts, DetectParams()).instances.instances
+    P = np.array([i.center[:2] for i in inst])
+    d = np.hypot(*(cen[:, None, :] - P[None, :, :]).transpose(2, 0, 1))
+    assert len(P) == len(cen)
+    assert d.min(axis=1).max() < 0.05  # each tree found at its trunk, the young one too
