@@ -61,10 +61,11 @@ PEAK_DISC_SLACK = 0.25
 """The stem candidates' peak window is the disc of the window's half-width plus this (cells):
 a 3-cell window is a cross, a 5-cell one a disc of radius 2.25."""
 STEM_LOW_SHARE = 0.25
-"""A stem candidate's column must hold returns in this lowest share of it (from ``base`` to the
-top of the stem band): a trunk, a stalk or a pot stands on the ground, while the sides of a crown
-that reaches down into the band (a young tree among grown ones, whose crown bases set the band)
-fill only its upper slices, enough for half the column's cover."""
+"""A stem candidate's column must hold returns in this lowest share of it (from ``base``, or
+where the map's returns begin, to the top of the stem band): a trunk, a stalk or a pot stands on
+the ground, while the sides of a crown that reaches down into the band (a young tree among grown
+ones, whose crown bases set the band) fill only its upper slices, enough for half the column's
+cover."""
 FREE_STEM_MARGIN = 0.05
 """A fitted trunk's thin section reaches this far (m) beyond its radius: range noise and
 bark (``free_stems``)."""
@@ -108,6 +109,14 @@ within reach (a sixth of its returns on a crop of four leaves) do not pull it.""
 STALK_SHARE = 0.3
 """A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
 line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
+RING_SEED_ON_CIRCLE = 0.75
+"""... as is a wide ring whose seed (the middle of its column) lies on the circle, at least this
+share of the radius from its centre, on a stalk (``STALK_SHARE`` within ``STALK_DISC``), with
+``RING_CROWD`` of the ring's inliers in one sixteenth of it: a ring through a crop's stalk and
+the leaves of its neighbours, centred in the gap between the plants. A trunk wider than the
+seed's window also has its seed on the bark, but its bark spreads along the arc (an eighth of
+the inliers a sixteenth on a half circle seen from one side)."""
+RING_CROWD = 0.2
 NEEDLE_DISC = 0.02
 NEEDLE_SHARE = 0.3
 """A seed is on a needle, a crop's stalk, where this share of its window's column returns lie
@@ -176,6 +185,10 @@ class Rings(NamedTuple):
     """(k,) NaN where no ring."""
     ring: npt.NDArray[np.bool_]
     """(k,) a trunk's ring was fitted."""
+    crowd: F64 | None = None
+    """(k,) the share of each ring's inliers in its fullest sixteenth of the circle (NaN where no
+    ring): bark spreads along the arc, a crop's stalk on a ring through its neighbours' leaves
+    holds a quarter or more of it in one spot."""
 
 
 class Stems(NamedTuple):
@@ -382,7 +395,10 @@ def _ring_fit(rel: F64, owner: I64, m: int, upper: npt.NDArray[np.bool_],
         upright &= (n_half >= 0.25 * n_in) & (sectors >= 4)
     with np.errstate(invalid="ignore"):
         ring = ok & (sc < 0.25 * r) & (inside <= 0.1 * n_in) & upright
-    return Rings(c, r, ring)
+    fine = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (np.pi / 8)).astype(np.int64) % 16
+    per = np.bincount(owner[inl] * 16 + fine[inl], minlength=m * 16).reshape(m, 16)
+    crowd = per.max(axis=1) / np.maximum(n_in, 1)
+    return Rings(c, r, ring, np.where(ring, crowd, np.nan))
 
 
 def _ring_centres(pts: F64, z: F64, seeds: F64, reach: float, noise: float) -> Rings:
@@ -398,10 +414,10 @@ def _ring_centres(pts: F64, z: F64, seeds: F64, reach: float, noise: float) -> R
     from scipy.spatial import cKDTree
 
     k = len(seeds)
-    centre, radius = seeds.copy(), np.full(k, np.nan)
+    centre, radius, crowd = seeds.copy(), np.full(k, np.nan), np.full(k, np.nan)
     fitted = np.zeros(k, dtype=bool)
     if k == 0 or len(pts) < 3:
-        return Rings(centre, radius, fitted)
+        return Rings(centre, radius, fitted, crowd)
     tree = cKDTree(pts)
     zmid = 0.5 * (float(z.min()) + float(z.max()))
     for _ in range(2):
@@ -412,13 +428,14 @@ def _ring_centres(pts: F64, z: F64, seeds: F64, reach: float, noise: float) -> R
         owner = np.repeat(np.arange(k), cnt)
         idx = np.concatenate([np.asarray(q, dtype=np.int64) for q in lists])
         rel = pts[idx] - centre[owner]
-        c, r, good = _ring_fit(rel, owner, k, z[idx] >= zmid, noise)
+        c, r, good, cr = _ring_fit(rel, owner, k, z[idx] >= zmid, noise)
         with np.errstate(invalid="ignore"):
             good &= (r < reach) & (np.hypot(c[:, 0], c[:, 1]) < reach)
         centre = np.where(good[:, None], centre + c, seeds)
         radius = np.where(good, r, np.nan)
+        crowd = np.where(good, cr if cr is not None else np.nan, np.nan)
         fitted = good
-    return Rings(centre, radius, fitted)
+    return Rings(centre, radius, fitted, crowd)
 
 
 def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: float,
@@ -463,7 +480,9 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     disc = np.hypot(yy, xx) <= win // 2 + PEAK_DISC_SLACK
     peak = (score == ndi.maximum_filter(score, footprint=disc)) & (cover >= 0.5 * n_sl)
     if STEM_LOW_SHARE > 0:
-        peak &= ndi.maximum_filter(grid.count(pc[sl < max(1, round(STEM_LOW_SHARE * n_sl))]), size=3) > 0
+        # from where the map's returns begin: a ground-removed cloud has none under its cut height
+        floor = max(base, float(np.percentile(hcol, 1)))
+        peak &= ndi.maximum_filter(grid.count(pc[hcol < floor + STEM_LOW_SHARE * (band[1] - floor)]), size=3) > 0
     iy, ix = np.nonzero(peak)
     if len(iy) == 0:
         return none
@@ -499,14 +518,19 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
         return Stems(_on_stalks(pc, tree, stems)[0], stems.copy(), radius)
     seeds = stems
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
-    stems, radius, _ = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
-                                     noise=0.05 * res)
+    stems, radius, _, crowd = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
+                                            noise=0.05 * res)
+    assert crowd is not None
     # a seed on a needle (a crop's stalk) whose ring is wider than the stalk's window is the stalk
     # with its neighbours' leaves, not bark: it goes on its stalk (and is one plant within
     # min_spacing, as the ring would have been)
     with np.errstate(invalid="ignore"):
         swap = radius > STALK_WINDOW  # the wide rings; those on a needle are swapped
-    swap[swap] = _densest(pc, tree, seeds[swap], NEEDLE_DISC)[1] >= NEEDLE_SHARE
+        on_circle = np.hypot(*(seeds - stems).T) >= RING_SEED_ON_CIRCLE * radius
+    wide = np.flatnonzero(swap)
+    swap[wide] = ((_densest(pc, tree, seeds[wide], NEEDLE_DISC)[1] >= NEEDLE_SHARE)
+                  | (on_circle[wide] & (crowd[wide] >= RING_CROWD)
+                     & (_densest(pc, tree, seeds[wide], STALK_DISC)[1] >= STALK_SHARE)))
     stems[swap] = _on_stalks(pc, tree, seeds[swap])[0]
     # seeds on one trunk or pot meet at its ring's centre: keep the first (higher score); two
     # stalks (``_on_stalks``) are two plants from THIN_STEM_SPACING apart; a column without a

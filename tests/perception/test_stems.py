@@ -229,7 +229,8 @@ def test_a_stalk_with_its_neighbours_leaves_is_no_trunk_ring(monkeypatch: pytest
     """Crop stalks 0.37 m apart, each with five leaves 0.25 m long at random bearings: a circle
     through a stalk and the leaves about it passes the trunk-ring tests and used to pull the stem
     0.2 m off its stalk. A seed on a needle (NEEDLE_SHARE of its window within 2 cm of one point)
-    keeps its stalk; a trunk's bark, an arc, is no needle."""
+    keeps its stalk; a trunk's bark, an arc, is no needle. So does a seed on a stalk on the
+    ring's circle where the stalk crowds the ring (RING_CROWD)."""
     from scipy.spatial import cKDTree
 
     import phenocli.perception.stems as stems
@@ -258,7 +259,12 @@ def test_a_stalk_with_its_neighbours_leaves_is_no_trunk_ring(monkeypatch: pytest
     bark = np.column_stack([0.13 * np.cos(arc), 0.13 * np.sin(arc)]) + rng.normal(0, 0.003, (2000, 2))
     share = stems._densest(bark, cKDTree(bark), np.array([[0.0, 0.07]]), stems.NEEDLE_DISC)[1]
     assert share[0] < stems.NEEDLE_SHARE
-    monkeypatch.setattr(stems, "NEEDLE_SHARE", 1.01)  # no needles: the false rings win
+    # without needles, the rings whose seed sits on the circle, on a stalk that crowds the ring's
+    # inliers into one sixteenth of it, still go back on their stalks; without either, the false
+    # rings win
+    monkeypatch.setattr(stems, "NEEDLE_SHARE", 1.01)
+    assert found() >= len(centres) - 1
+    monkeypatch.setattr(stems, "RING_CROWD", 1.01)
     assert found() <= len(centres) // 2
 
 
