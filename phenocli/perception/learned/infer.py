@@ -88,9 +88,14 @@ class LearnedParams:
     """fused: the farthest a confirming stem may be from the learned centre (m)."""
     min_agreement: float = 0.5
     """fused: where the network confirms fewer than this share of the classical plants (a learned
-    centre on them or a heatmap of ``confirm_score`` under them), it does not know this kind of map
-    (tall trees seen from above: it finds none) and the classical plants are kept as they are,
-    with a warning. 0: always fuse."""
+    centre on them or a heatmap of ``confirm_score`` under them), and the classical stems confirm
+    fewer than this share of its own plants, it does not know this kind of map (tall trees seen
+    from above: it finds none, or others than the crowns) and the classical plants are kept as they
+    are, with a warning. 0: always fuse. Both ways: where the classical path is the one astray (a
+    greenhouse's bench legs, walls and crates taken for plants, bench_learned's farm 9008: 53
+    classical plants, P 0.44), the network confirms few of its plants but its own plants are the
+    classical stems' (28 of 49); on the real forests (MixedConifer, the spanner clips) the stems
+    confirm 0-15 % of the network's."""
 
     def __post_init__(self) -> None:
         thr = self.DEFAULT_SCORE_THRESHOLD if self.score_threshold is None else self.score_threshold
@@ -347,13 +352,16 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
 
         local = ndi.maximum_filter(learned.output[0], size=3)[iy, ix]
         seen_rest = int(np.sum(inside & (local >= p.confirm_score)))
-        if len(ci) >= FUSE_MIN_PLANTS and (len(used_c) + seen_rest) / len(ci) < p.min_agreement:
-            share = (len(used_c) + seen_rest) / len(ci)
-            log.warning(f"fused: the network confirms {100 * share:.0f} % of the {len(ci)} classical plants "
-                        f"(under min_agreement {p.min_agreement:g}): it does not know this kind of map, so the "
-                        "classical plants are kept as they are")
+        share = (len(used_c) + seen_rest) / len(ci)
+        back = len(by_l) / len(li) if li else 0.0  # the network's plants that classical stems confirm
+        if len(ci) >= FUSE_MIN_PLANTS and share < p.min_agreement and back < p.min_agreement:
+            log.warning(f"fused: the network confirms {100 * share:.0f} % of the {len(ci)} classical plants and "
+                        f"the classical stems {100 * back:.0f} % of its {len(li)} (both under min_agreement "
+                        f"{p.min_agreement:g}): it does not know this kind of map, so the classical plants are kept "
+                        "as they are")
             return InstanceSet(list(ci), "map", {**classical.meta, "fused": "classical kept",
-                                                 "network_agreement": round(share, 3)}, detector="fused")
+                                                 "network_agreement": round(share, 3),
+                                                 "classical_agreement": round(back, 3)}, detector="fused")
         for j, sc, ok in zip(rest, local, inside, strict=True):
             need = p.confirm_score if ci[j].extra.get("stem_visible", True) else p.confirm_score_crown
             if ok and sc >= need and not _same_as_kept(ci[j], out, p.suppress_share):

@@ -363,6 +363,32 @@ def test_fused_keeps_classical_where_the_network_does_not_know_the_map() -> None
     assert len(fuse(le, classical, LearnedParams(min_agreement=0.0)).instances) == 1  # always fuse: only the one
 
 
+def test_fused_trusts_the_network_whose_plants_the_stems_confirm() -> None:
+    """The classical path astray (a greenhouse's bench legs and crates taken for plants: 4 plants
+    and 8 columns of clutter): the network confirms only a third of the classical plants, but the
+    classical stems confirm every one of its own, so it knows the map: fused keeps its 4 plants
+    (at the stems) and drops the clutter, where keeping the classical plants would keep all 12."""
+    from phenocli.perception.learned.infer import LearnedDetection, fuse
+
+    origin = np.array([500000.0, 4000000.0, 10.0])
+    grid = Grid(0.0, 0.0, 0.1, 100, 100)
+    out = np.zeros((10, 100, 100), np.float32)
+    plants = [(2.05 + 2 * k, 2.05) for k in range(4)]
+    for x, y in plants:
+        out[0, int(y / 0.1), int(x / 0.1)] = 0.9
+    learned = InstanceSet([Instance(k, (x + 0.03 + origin[0], y + origin[1], origin[2]), (0.8, 0.8, 1.0), 0.0, 1.0,
+                                    0.9) for k, (x, y) in enumerate(plants)], "map", detector="learned")
+    clutter = [(1.05 + 1.0 * k, 7.05) for k in range(8)]
+    classical = InstanceSet([Instance(k, (x + origin[0], y + origin[1], origin[2]), (0.5, 0.5, 0.6), 0.0, 0.6, 1.0,
+                                      {"stem_visible": True}) for k, (x, y) in enumerate(plants + clutter)],
+                            "map", detector="stems")
+    le = LearnedDetection(learned, origin, grid, out, None, {})
+    f = fuse(le, classical, LearnedParams())
+    assert f.meta.get("fused") != "classical kept"
+    got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
+    assert got == sorted(plants)
+
+
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no shipped model (make model)")
 def test_fine_tune_command_records_its_labels(tmp_path: Path) -> None:
     m = tmp_path / "map.ply"
