@@ -109,6 +109,12 @@ within reach (a sixth of its returns on a crop of four leaves) do not pull it.""
 STALK_SHARE = 0.3
 """A stalk holds at least this share of its window's column returns within ``STALK_DISC``; a
 line of bark across the window holds at most the disc's diameter over the window's, 0.3."""
+STALK_AT_PEAK = True
+"""A thin stem that ``_on_stalks`` finds no stalk for from the middle of its column's extent is
+looked for again from its cover peak (the extent's middle leans toward the leaves of crops a
+hand apart, and the stalk falls out of ``STALK_WINDOW``), and is put on it where the peak is on a
+needle (``NEEDLE_SHARE`` within ``NEEDLE_DISC``: a pot's wall, found as a stalk from its peak, is
+none)."""
 RING_SEED_ON_CIRCLE = 0.75
 """... as is a wide ring whose seed (the middle of its column) lies on the circle, at least this
 share of the radius from its centre, on a stalk (``STALK_SHARE`` within ``STALK_DISC``), with
@@ -508,11 +514,14 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     # as close as min_spacing
     first = min(THIN_STEM_SPACING, min_spacing) if ring is not None else min_spacing
     out: list[F64] = []
+    at_peak: list[F64] = []
     for q0 in c:
         q = centre_of(q0, 0.5 * min_spacing)
         if q is not None and (not out or np.min(np.hypot(*(np.asarray(out) - q).T)) >= first):
             out.append(q)
+            at_peak.append(q0)
     stems = np.asarray(out, dtype=np.float64).reshape(-1, 2)
+    peaks = np.asarray(at_peak, dtype=np.float64).reshape(-1, 2)
     radius = np.full(len(stems), np.nan)
     if ring is None or len(stems) == 0:
         return Stems(_on_stalks(pc, tree, stems)[0], stems.copy(), radius)
@@ -538,6 +547,13 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     thin = ~np.isfinite(radius)
     stalk = np.zeros(len(stems), dtype=bool)
     stems[thin], stalk[thin] = _on_stalks(pc, tree, stems[thin])
+    if STALK_AT_PEAK:
+        # the middle of a column's extent leans to the leaves of a crop a hand away (its window
+        # reaches them): where that finds no stalk, look again from the cover's peak itself
+        again = np.flatnonzero(thin & ~stalk)
+        moved, found = _on_stalks(pc, tree, peaks[again])
+        found &= _densest(pc, tree, peaks[again], NEEDLE_DISC)[1] >= NEEDLE_SHARE  # a needle: no pot's wall
+        stems[again[found]], stalk[again[found]] = moved[found], True
     keep: list[int] = []
     # a stalk or a ring before a column that is neither, each in score order
     for i in np.argsort(~(stalk | ~thin), kind="stable"):  # loop over stems

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,3 +306,25 @@ def test_a_young_tree_whose_crown_reaches_into_the_stem_band_is_one_plant() -> N
     d = np.hypot(*(cen[:, None, :] - P[None, :, :]).transpose(2, 0, 1))
     assert len(P) == len(cen)
     assert d.min(axis=1).max() < 0.05  # each tree found at its trunk, the young one too
+
+
+def test_crops_a_hand_apart_keep_their_stalks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The farm matrix's field 23 (crops 0.2-0.4 m apart with their leaves toward each other): the
+    middle of a thin stem's column leans toward its neighbour's leaves, so its stalk falls out of
+    the stalk window; looked for again from the column's cover peak, it is found, and the plant is
+    placed on it."""
+    import phenocli.perception.stems as stems
+    from phenocli.cli.main import main as pheno
+    from phenocli.evaluation.detect import evaluate_detection
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.truth import read_truth
+
+    assert pheno(["synth", str(tmp_path), "--vary", "--seed", "23", "--kind", "field", "--no-phenotyping", "-q"]) == 0
+    assert pheno(["map", str(tmp_path / "survey.bag"), "-o", str(tmp_path / "map.ply"), "-q"]) == 0
+    xyz = read_cloud(tmp_path / "map.ply").xyz
+    truth = read_truth(tmp_path).plants
+    on = evaluate_detection(detect(xyz, DetectParams()).instances, truth)
+    monkeypatch.setattr(stems, "STALK_AT_PEAK", False)
+    off = evaluate_detection(detect(xyz, DetectParams()).instances, truth)
+    assert on["recall"] >= 0.97 and on["precision"] >= 0.97 and on["mean_position_error"] <= 0.012, on
+    assert on["recall"] > off["recall"] and on["mean_position_error"] < off["mean_position_error"] - 0.003, off
