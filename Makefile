@@ -143,8 +143,8 @@ bench-learned: setup ## Learned vs classical vs fused detection on unseen drawn 
 bench-nerf: setup ## NeRF: PSNR/SSIM over time on the plant datasets (long: minutes of training per run)
 	nice -n 10 $(BIN)/python bench/bench_nerf.py
 
-model: setup ## Remake the shipped learned detector (phenocli/perception/learned/default.pt; ~26 CPU-min of training)
-	nice -n 10 $(PHENO) train-detector -o phenocli/perception/learned/default.pt --config recipes/detector.toml --steps 4000
+model: setup ## Remake the shipped learned detector (phenocli/perception/learned/default.pt; ~52 CPU-min of training)
+	nice -n 10 $(PHENO) train-detector -o phenocli/perception/learned/default.pt --config recipes/detector.toml --steps 8000
 
 clean: ## Remove work/ (not the venv)
 	rm -rf $(WORK)

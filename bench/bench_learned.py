@@ -1,7 +1,7 @@
 """Benchmark: the learned detector against the classical one, and both fused.
 
 - Farms training never saw: ``pheno synth --vary`` farms of seeds from ``--first-seed`` (9001;
-  the shipped model trained on seeds 1-48), ``--per-kind`` of each kind, mapped as ``pheno map``
+  the shipped model trained on seeds 1-72), ``--per-kind`` of each kind, mapped as ``pheno map``
   maps them (cached under ``--work``). Per farm: recall, precision, mean position and box size
   error of classical (``pheno detect``, mode auto), learned and fused; per kind the means and
   the pass rate (recall and precision at least 0.97).

@@ -310,6 +310,10 @@ def _same_as_kept(c: Instance, kept: list[Instance], share: float) -> bool:
     return bool(np.any(d < share * np.maximum(side, min(c.size[0], c.size[1]))))
 
 
+KEEP_TRUNKS = True
+"""fused: a classical plant left over whose stem is a fitted trunk ring stays, under any heat."""
+
+
 def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | None = None) -> InstanceSet:
     """Learned centres confirmed by classical stems (``--method fused``).
 
@@ -364,7 +368,10 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
                                                  "classical_agreement": round(back, 3)}, detector="fused")
         for j, sc, ok in zip(rest, local, inside, strict=True):
             need = p.confirm_score if ci[j].extra.get("stem_visible", True) else p.confirm_score_crown
-            if ok and sc >= need and not _same_as_kept(ci[j], out, p.suppress_share):
+            # a trunk's ring fitted (thin, hollow, upright through the stem band) is a tree's own
+            # word, whatever the network makes of its crown (tall trees it never learned)
+            trunk = KEEP_TRUNKS and ci[j].extra.get("stem_diameter") is not None
+            if ok and (sc >= need or trunk) and not _same_as_kept(ci[j], out, p.suppress_share):
                 c = ci[j]
                 out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, round(float(sc), 4),
                                     {"confirmed": True}))

@@ -407,3 +407,34 @@ def test_fine_tune_command_records_its_labels(tmp_path: Path) -> None:
     assert (tmp_path / "mine.log.jsonl").is_file() and (tmp_path / "mine.settings.json").is_file()
     r = run_pheno("train-detector", "-o", out, "--labels", lab)
     assert r.returncode == 2 and "--labels and --map go together" in r.stderr
+
+
+def test_fused_keeps_a_classical_trunk_the_network_does_not_see(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tall pines with their trunks scanned (TreeLS): the network sees some of the crowns, not
+    all, so it knows the map, and a classical tree it gives no heat would be dropped; one whose
+    stem is a fitted trunk ring (a stem diameter) is a tree by its own word and stays. A stem
+    without a ring (a crate's corner, a boulder's side) under no heat still goes."""
+    from phenocli.perception.learned import infer
+    from phenocli.perception.learned.infer import LearnedDetection, fuse
+
+    origin = np.array([500000.0, 4000000.0, 10.0])
+    grid = Grid(0.0, 0.0, 0.1, 100, 100)
+    out = np.zeros((10, 100, 100), np.float32)
+    seen = [(2.05 + 2 * k, 2.05) for k in range(3)]
+    for x, y in seen:
+        out[0, int(y / 0.1), int(x / 0.1)] = 0.9
+    learned = InstanceSet([Instance(k, (x + origin[0], y + origin[1], origin[2]), (2.0, 2.0, 20.0), 0.0, 20.0, 0.9)
+                           for k, (x, y) in enumerate(seen)], "map", detector="learned")
+
+    def tree(k: int, x: float, y: float, diam: float | None) -> Instance:
+        return Instance(k, (x + origin[0], y + origin[1], origin[2]), (2.0, 2.0, 20.0), 0.0, 20.0, 1.0,
+                        {"stem_visible": True, "stem_diameter": diam})
+
+    classical = InstanceSet([*(tree(k, x, y, 0.25) for k, (x, y) in enumerate(seen)),
+                             tree(3, 4.05, 7.05, 0.3), tree(4, 8.05, 7.05, None)], "map", detector="stems")
+    le = LearnedDetection(learned, origin, grid, out, None, {})
+    got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2))
+                 for i in fuse(le, classical, LearnedParams()).instances)
+    assert got == sorted([*seen, (4.05, 7.05)])
+    monkeypatch.setattr(infer, "KEEP_TRUNKS", False)
+    assert len(fuse(le, classical, LearnedParams()).instances) == 3
