@@ -115,6 +115,13 @@ looked for again from its cover peak (the extent's middle leans toward the leave
 hand apart, and the stalk falls out of ``STALK_WINDOW``), and is put on it where the peak is on a
 needle (``NEEDLE_SHARE`` within ``NEEDLE_DISC``: a pot's wall, found as a stalk from its peak, is
 none)."""
+NEEDLE_DISC = 0.02
+NEEDLE_SHARE = 0.3
+"""A seed is on a needle, a crop's stalk, where this share of its window's column returns lie
+within ``NEEDLE_DISC`` of one point. A circle fitted through a needle and the leaves about it
+(wider than ``STALK_WINDOW``) is no trunk's ring: matrix field 29's false rings hold 0.31-0.58 on
+their needle, forest 4's trunks (radius 0.12-0.15 m) 0.10-0.26; the TreeLS pine plot keeps all
+15 of its rings."""
 RING_SEED_ON_CIRCLE = 0.75
 """... as is a wide ring whose seed (the middle of its column) lies on the circle, at least this
 share of the radius from its centre, on a stalk (``STALK_SHARE`` within ``STALK_DISC``), with
@@ -123,13 +130,7 @@ the leaves of its neighbours, centred in the gap between the plants. A trunk wid
 seed's window also has its seed on the bark, but its bark spreads along the arc (an eighth of
 the inliers a sixteenth on a half circle seen from one side)."""
 RING_CROWD = 0.2
-NEEDLE_DISC = 0.02
-NEEDLE_SHARE = 0.3
-"""A seed is on a needle, a crop's stalk, where this share of its window's column returns lie
-within ``NEEDLE_DISC`` of one point. A circle fitted through a needle and the leaves about it
-(wider than ``STALK_WINDOW``) is no trunk's ring: matrix field 29's false rings hold 0.31-0.58 on
-their needle, forest 4's trunks (radius 0.12-0.15 m) 0.10-0.26; the TreeLS pine plot keeps all
-15 of its rings."""
+"""See ``RING_SEED_ON_CIRCLE``: the share of a ring's inliers in its fullest sixteenth."""
 BOX_TOP_SLAB = 0.03
 """Half-height (m) of the slab about a region's top that ``box_like`` counts: a lid or a deck
 under range noise of a few centimetres."""
@@ -191,7 +192,7 @@ class Rings(NamedTuple):
     """(k,) NaN where no ring."""
     ring: npt.NDArray[np.bool_]
     """(k,) a trunk's ring was fitted."""
-    crowd: F64 | None = None
+    crowd: F64
     """(k,) the share of each ring's inliers in its fullest sixteenth of the circle (NaN where no
     ring): bark spreads along the arc, a crop's stalk on a ring through its neighbours' leaves
     holds a quarter or more of it in one spot."""
@@ -439,7 +440,7 @@ def _ring_centres(pts: F64, z: F64, seeds: F64, reach: float, noise: float) -> R
             good &= (r < reach) & (np.hypot(c[:, 0], c[:, 1]) < reach)
         centre = np.where(good[:, None], centre + c, seeds)
         radius = np.where(good, r, np.nan)
-        crowd = np.where(good, cr if cr is not None else np.nan, np.nan)
+        crowd = np.where(good, cr, np.nan)
         fitted = good
     return Rings(centre, radius, fitted, crowd)
 
@@ -529,7 +530,6 @@ def _stems(xy: F64, h: F64, band: tuple[float, float], res: float, min_spacing: 
     in_ring = (hcol >= ring[0]) & (hcol < ring[1])
     stems, radius, _, crowd = _ring_centres(pcol[in_ring], hcol[in_ring], seeds, min_spacing,
                                             noise=0.05 * res)
-    assert crowd is not None
     # a seed on a needle (a crop's stalk) whose ring is wider than the stalk's window is the stalk
     # with its neighbours' leaves, not bark: it goes on its stalk (and is one plant within
     # min_spacing, as the ring would have been)
