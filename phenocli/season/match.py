@@ -74,6 +74,7 @@ BARE_FLOOR = 0.05
 """Returns less than this above the spot's ground (m) are the ground (and short cover), and at
 least ``BARE_MIN_GROUND`` of them show that the scan saw the spot."""
 BARE_MIN_GROUND = 5
+"""Ground returns a spot needs to count as seen (``BARE_FLOOR``)."""
 OWN_HEIGHT_KEY = "height_own"
 """The instance field (matched.json) with the height measured where neighbours do not reach."""
 
@@ -345,7 +346,8 @@ def _assign(visit: InstanceSet, registry: Registry, name: str, date: str | None,
         for j in np.asarray(lost)[bare].tolist():
             plants[registry.plants[j].farm_id].removed = name
         if bare.any():
-            log.info(f"{int(bare.sum())} plants not seen this visit stand on bare ground in its map: taken out")
+            log.info(f"the spots of {int(bare.sum())} plants not seen this visit are bare ground in its map: "
+                     "marked removed")
     missing = [plants[registry.plants[j].farm_id] for j in range(len(registry.plants)) if j not in seen]
     reg = Registry(sorted(plants.values(), key=lambda p: p.farm_id),
                    [*registry.visits, VisitRecord(name, date, al.T, None, map_path)], registry.frame,
