@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -363,26 +364,35 @@ def test_fused_keeps_classical_where_the_network_does_not_know_the_map() -> None
     assert len(fuse(le, classical, LearnedParams(min_agreement=0.0)).instances) == 1  # always fuse: only the one
 
 
+def _network_sees(plants: list[tuple[float, float]], size: tuple[float, float, float],
+                  shift: float = 0.0) -> tuple[np.ndarray, Any]:
+    """(origin, a LearnedDetection) of a 10 x 10 m map at UTM whose heatmap peaks (0.9) at
+    ``plants`` (local xy) and whose learned plants stand there, ``shift`` m along x, ``size`` each."""
+    from phenocli.perception.learned.infer import LearnedDetection
+
+    origin = np.array([500000.0, 4000000.0, 10.0])
+    grid = Grid(0.0, 0.0, 0.1, 100, 100)
+    out = np.zeros((10, 100, 100), np.float32)
+    for x, y in plants:
+        out[0, int(y / 0.1), int(x / 0.1)] = 0.9
+    learned = InstanceSet([Instance(k, (x + shift + origin[0], y + origin[1], origin[2]), size, 0.0, size[2], 0.9)
+                           for k, (x, y) in enumerate(plants)], "map", detector="learned")
+    return origin, LearnedDetection(learned, origin, grid, out, None, {})
+
+
 def test_fused_trusts_the_network_whose_plants_the_stems_confirm() -> None:
     """The classical path astray (a greenhouse's bench legs and crates taken for plants: 4 plants
     and 8 columns of clutter): the network confirms only a third of the classical plants, but the
     classical stems confirm every one of its own, so it knows the map: fused keeps its 4 plants
     (at the stems) and drops the clutter, where keeping the classical plants would keep all 12."""
-    from phenocli.perception.learned.infer import LearnedDetection, fuse
+    from phenocli.perception.learned.infer import fuse
 
-    origin = np.array([500000.0, 4000000.0, 10.0])
-    grid = Grid(0.0, 0.0, 0.1, 100, 100)
-    out = np.zeros((10, 100, 100), np.float32)
     plants = [(2.05 + 2 * k, 2.05) for k in range(4)]
-    for x, y in plants:
-        out[0, int(y / 0.1), int(x / 0.1)] = 0.9
-    learned = InstanceSet([Instance(k, (x + 0.03 + origin[0], y + origin[1], origin[2]), (0.8, 0.8, 1.0), 0.0, 1.0,
-                                    0.9) for k, (x, y) in enumerate(plants)], "map", detector="learned")
+    origin, le = _network_sees(plants, (0.8, 0.8, 1.0), shift=0.03)
     clutter = [(1.05 + 1.0 * k, 7.05) for k in range(8)]
     classical = InstanceSet([Instance(k, (x + origin[0], y + origin[1], origin[2]), (0.5, 0.5, 0.6), 0.0, 0.6, 1.0,
                                       {"stem_visible": True}) for k, (x, y) in enumerate(plants + clutter)],
                             "map", detector="stems")
-    le = LearnedDetection(learned, origin, grid, out, None, {})
     f = fuse(le, classical, LearnedParams())
     assert f.meta.get("fused") != "classical kept"
     got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
@@ -415,16 +425,10 @@ def test_fused_keeps_a_classical_trunk_the_network_does_not_see(monkeypatch: pyt
     stem is a fitted trunk ring (a stem diameter) is a tree by its own word and stays. A stem
     without a ring (a crate's corner, a boulder's side) under no heat still goes."""
     from phenocli.perception.learned import infer
-    from phenocli.perception.learned.infer import LearnedDetection, fuse
+    from phenocli.perception.learned.infer import fuse
 
-    origin = np.array([500000.0, 4000000.0, 10.0])
-    grid = Grid(0.0, 0.0, 0.1, 100, 100)
-    out = np.zeros((10, 100, 100), np.float32)
     seen = [(2.05 + 2 * k, 2.05) for k in range(3)]
-    for x, y in seen:
-        out[0, int(y / 0.1), int(x / 0.1)] = 0.9
-    learned = InstanceSet([Instance(k, (x + origin[0], y + origin[1], origin[2]), (2.0, 2.0, 20.0), 0.0, 20.0, 0.9)
-                           for k, (x, y) in enumerate(seen)], "map", detector="learned")
+    origin, le = _network_sees(seen, (2.0, 2.0, 20.0))
 
     def tree(k: int, x: float, y: float, diam: float | None) -> Instance:
         return Instance(k, (x + origin[0], y + origin[1], origin[2]), (2.0, 2.0, 20.0), 0.0, 20.0, 1.0,
@@ -432,7 +436,6 @@ def test_fused_keeps_a_classical_trunk_the_network_does_not_see(monkeypatch: pyt
 
     classical = InstanceSet([*(tree(k, x, y, 0.25) for k, (x, y) in enumerate(seen)),
                              tree(3, 4.05, 7.05, 0.3), tree(4, 8.05, 7.05, None)], "map", detector="stems")
-    le = LearnedDetection(learned, origin, grid, out, None, {})
     got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2))
                  for i in fuse(le, classical, LearnedParams()).instances)
     assert got == sorted([*seen, (4.05, 7.05)])
