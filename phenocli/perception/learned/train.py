@@ -157,6 +157,8 @@ class TrainParams:
             raise InputError(f"steps must be at least 1, got {self.steps}")
         if self.minutes is not None and not self.minutes > 0:
             raise InputError(f"minutes must be positive, got {self.minutes}")
+        if not 0 <= self.airborne_share <= 1:
+            raise InputError(f"airborne_share must be in [0, 1], got {self.airborne_share}")
         if self.tile < 32 or self.tile % 2 ** self.levels:
             raise InputError(f"tile must be >= 32 and a multiple of 2^levels, got {self.tile}")
         if (not self.lr > 0 or self.weight_decay < 0 or (self.label_margin is not None and self.label_margin < 0)

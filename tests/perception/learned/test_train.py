@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from phenocli.errors import InputError
 from phenocli.io.detector import DEFAULT_MODEL, read_detector, write_detector
 from phenocli.io.instances import Instance, InstanceSet, write_instances
 from phenocli.io.pointcloud import Cloud, write_cloud
@@ -116,6 +117,8 @@ def test_training_farms_take_whole_rounds_of_kinds_airborne() -> None:
     assert air == [*range(18, 24), *range(42, 48)]
     assert all(v is None for i, (_, _, v) in enumerate(farms) if i not in air)
     assert all(v is None for _, _, v in training_farms(24, 1, 0.0))
+    with pytest.raises(InputError, match="airborne_share must be in"):
+        TrainParams(airborne_share=1.5)
 
 
 def _fine_tuner(toy: SimpleNamespace, monkeypatch: pytest.MonkeyPatch, **kw: Any) -> Trainer:
