@@ -57,15 +57,16 @@ class NerfModel:
         return [*self.field.parameters(), *self.background.parameters()]
 
     @torch.no_grad()
-    def update_grid(self, generator: torch.Generator, all_cells: bool, cull: bool) -> None:
+    def update_grid(self, generator: torch.Generator, all_cells: bool, cull: bool, relative: bool = True) -> None:
         """Refresh the occupancy grid from the field (densities in the contracted shell are scaled
-        by how much longer a marching step is there)."""
+        by how much longer a marching step is there); ``relative``: ``OccupancyGrid.update``."""
         space = self.render_options.space
         if self.render_options.shell_density:  # σ is already per unit of contracted length
-            self.grid.update(lambda u: self.field.density(u)[0], generator, all_cells=all_cells, cull=cull)
+            self.grid.update(lambda u: self.field.density(u)[0], generator, all_cells=all_cells, cull=cull,
+                             relative=relative)
             return
         self.grid.update(lambda u: self.field.density(u)[0] * cell_scale(u, space), generator,
-                         all_cells=all_cells, cull=cull)
+                         all_cells=all_cells, cull=cull, relative=relative)
 
     # -- queries (world frame) -----------------------------------------------------------------
     @property

@@ -59,12 +59,16 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def update(self, density_fn: Callable[[Tensor], Tensor], generator: torch.Generator,
-               all_cells: bool = True, cull: bool = True, chunk: int = 2**16) -> None:
+               all_cells: bool = True, cull: bool = True, relative: bool = True, chunk: int = 2**16) -> None:
         """Evaluate ``density_fn`` at one random point in each chosen cell and refresh the grid.
 
         ``all_cells`` updates every cell (early training); otherwise a random quarter of the cells
         plus up to as many occupied ones (Instant-NGP's schedule). Without ``cull`` the values are
         kept but every cell stays occupied (warm-up: the young field's density says little yet).
+        ``relative`` keeps a cell above ``min(mean, threshold)`` (Instant-NGP: a young field,
+        fainter everywhere than the threshold, is not culled away); otherwise only cells above
+        ``threshold``: once the field has formed, a faint haze that the mean lets through would
+        be marched through on every ray.
         """
         r, n_cells, dev = self.res, self.res**3, self.density.device
         if all_cells:
@@ -84,7 +88,7 @@ class OccupancyGrid(nn.Module):
         seen = self.density[torch.isfinite(self.density)]
         mean = float(seen.mean()) if seen.numel() else 0.0
         if cull:
-            self.occupied.copy_(self.density > min(mean, self.threshold))
+            self.occupied.copy_(self.density > (min(mean, self.threshold) if relative else self.threshold))
         else:
             self.occupied.fill_(True)
 

@@ -39,6 +39,13 @@ METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 DIST_WEIGHT = 0.01
 """mip-NeRF 360's λ_dist, the default in contracted space."""
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
+GRID_RELATIVE_WARMUPS = 8
+"""The occupancy grid keeps cells above ``min(mean, threshold)`` for this many grid warm-ups, then
+only those above the threshold (``OccupancyGrid.update``'s ``relative``). With the far shell's
+density per contracted length the mean is small, and under it a faint haze stayed in the grid:
+the ground-plane scene marched 52 samples a ray inside the box (2 CPU-minutes, 321 steps); with
+the threshold alone after 128 steps, 22 (641 steps). Without ``shell_density`` the mean, raised
+by the shell's stretched densities, is above the threshold anyway."""
 EVAL_ALLOWANCE_MIN = 1.0
 """--minutes N with held-out views: the run, evaluation included, ends within N + this (issue 14)."""
 EVAL_PROBE_RAYS = 4096
@@ -125,11 +132,24 @@ class NerfSettings:
     far: float = 32.0
     """contract: the last far sample lies this many times farther than where the box ends; what
     lies beyond is the background's (a colour per direction)."""
-    shell_density: bool = False
+    shell_density: bool = True
     """contract: σ beyond the box is per unit of contracted length (world density σ / r²), so
     the far shell does not start as a wall and the background can show what lies at infinity.
-    Off: on the ground-plane scene at 2 CPU-minutes (far_steps 16) it cleared the sky's floaters
-    but left a haze and cost 82 samples a ray (217 steps): 22.65 dB against 23.24 dB."""
+    With world density the young shell, tens of box sides deep, caught the sky just outside the
+    box as a haze. On by default since the grid keeps only cells above its threshold once the
+    field has formed (``GRID_RELATIVE_WARMUPS``; before, a haze under the mean stayed: 82
+    samples a ray) and the background is pre-fitted (``bg_warmup``). 6 CPU-minutes on one
+    thread, both on against both off: the ground-plane scene 23.60 -> 25.57 dB, the infinity
+    scene 15.75 -> 24.37 dB (``bench/bench_nerf.py``, issue 14)."""
+    bg_warmup: int = 300
+    """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
+    second on one CPU thread) to the training rays (contract: those that look above the cameras'
+    horizon; box: all, since all outside the box is background), so that the sky is the
+    background's from the start. Otherwise the young field, opaque at first,
+    catches the sky just outside the box as a haze that each view sees differently, and the
+    background (grey, behind it) never takes it over (2 CPU-minutes, with shell_density: the
+    infinity scene 19.5 -> 23.2 dB; all of the background's directions pre-fitted gave the ground
+    below the horizon to it as well, a blurred ground without the stem's shadow). 0: off."""
     checkpoint_every: int = 500
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
@@ -441,12 +461,30 @@ class Trainer:
             return True
         return False
 
+    def fit_background(self, steps: int, batch: int = 4096) -> None:
+        """The learned background alone, fitted to the training rays (``bg_warmup``): in
+        contracted space those that look above the horizon (up is the cameras' mean up axis)."""
+        bg = self.model.background
+        opt = torch.optim.Adam(bg.parameters(), lr=self.settings.lr, betas=(0.9, 0.99), eps=1e-15)
+        up = torch.as_tensor(np.mean([v.c2w[:3, 1] for v in self.train_views], 0), dtype=torch.float32,
+                             device=self.device)
+        for _ in range(steps):
+            _, d, target = self.bank.sample(batch, self.gen)
+            # contracted space: only the sky is at infinity, the ground below the horizon is the
+            # field's; in a box everything outside it is the background's, the ground included
+            w = (d @ up > 0).float() if self.settings.space == "contract" else torch.ones_like(d[:, 0])
+            loss = torch.sum(w[:, None] * (bg(d) - target[:, :3]) ** 2) / w.sum().clamp_min(1.0)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
     def train_step(self) -> tuple[float, float, int]:
         """One step; returns (loss, batch PSNR, samples evaluated)."""
         s, m = self.settings, self.model
         if self.step > 0 and self.step % int(s.grid_every or 16) == 0:
             warm = self.step < int(s.grid_warmup or 0)
-            m.update_grid(self.gen, all_cells=warm, cull=not warm)
+            m.update_grid(self.gen, all_cells=warm, cull=not warm,
+                          relative=self.step < GRID_RELATIVE_WARMUPS * int(s.grid_warmup or 0))
         o, d, target = self.bank.sample(int(s.batch_rays or 1024), self.gen)
         jitter = torch.rand(o.shape[0], generator=self.gen, device=self.device)
         bg = None
@@ -483,6 +521,11 @@ class Trainer:
         s = self.settings
         self.model.field.train()
         self.stop_requested = False
+        if self.step == 0 and s.bg_warmup > 0 and self.model.background.kind == "learned":
+            t0, c0 = time.perf_counter(), time.process_time()
+            self.fit_background(s.bg_warmup)
+            self.train_seconds += time.perf_counter() - t0
+            self.train_cpu_seconds += time.process_time() - c0
         while not self.done() and not self.stop_requested:
             t0, c0 = time.perf_counter(), time.process_time()
             loss, p, _ = self.train_step()

@@ -406,6 +406,50 @@ def test_shell_density_leaves_the_far_shell_to_the_background() -> None:
     assert torch.allclose(cell_scale(u, "contract"), torch.tensor([1.0, 25.0]))
 
 
+def test_grid_keeps_only_cells_above_the_threshold_once_formed() -> None:
+    """The relative rule (a young field) keeps faint cells above the mean; once formed, only cells
+    whose density gives a step more than the threshold's opacity stay: a faint haze is culled."""
+    from phenocli.nerf.occupancy import OccupancyGrid
+
+    grid = OccupancyGrid(4, threshold=1.0, decay=1.0)
+    cells = grid.voxel_centers()
+    faint, solid = cells[:, 0] < 0.25, cells[:, 0] > 0.75  # one slab of haze, one of surface
+
+    def sigma(u: torch.Tensor) -> torch.Tensor:
+        return torch.where(u[:, 0] < 0.25, 0.8, torch.where(u[:, 0] > 0.75, 2.0, 0.0))
+
+    gen = torch.Generator().manual_seed(0)
+    grid.update(sigma, gen, all_cells=True, relative=True)
+    assert bool(grid.occupied[faint].all()) and bool(grid.occupied[solid].all())  # mean 0.7: haze kept
+    grid.update(sigma, gen, all_cells=True, relative=False)
+    assert not bool(grid.occupied[faint].any()) and bool(grid.occupied[solid].all())
+    assert not bool(grid.occupied[~faint & ~solid].any())
+
+
+def test_background_is_prefitted_to_the_sky_above_the_horizon(sphere: Path, tmp_path: Path) -> None:
+    """bg_warmup fits the learned background to the rays that look above the cameras' horizon:
+    where they see the sky it shows the sky; the ground below the horizon, for the field to model,
+    is not fitted."""
+    from phenocli.nerf.testscene import sky
+    from phenocli.nerf.train import Trainer
+
+    tr = Trainer(sphere, tmp_path / "nerf", _settings(steps=1, bg_warmup=0))
+    bg, d, rgb = tr.model.background, tr.bank.dirs, tr.bank.rgb[:, :3]
+    shows_sky = (rgb - torch.from_numpy(sky(d.double().numpy())).float()).abs().amax(1) < 0.01
+    up, down = shows_sky & (d[:, 2] > 0.05), d[:, 2] < -0.05
+    assert int(up.sum()) > 100 and int(down.sum()) > 100
+    with torch.no_grad():
+        before = bg(d)
+    tr.fit_background(300)
+    with torch.no_grad():
+        after = bg(d)
+    err = (after[up] - rgb[up]).abs().amax(1)
+    assert float(err.median()) < 0.06  # the sky is the background's (to its degree-3 smoothness)
+    assert float((after[up] - before[up]).abs().amax(1).median()) > 0.1  # it did learn
+    # the ground below the horizon was not fitted: the background does not show it
+    assert float((after[down] - rgb[down]).abs().amax(1).median()) > 3 * float(err.median())
+
+
 def test_train_nerf_box_from_the_plant(tmp_path: Path) -> None:
     from phenocli.io.instances import Instance, InstanceSet, write_instances
     from phenocli.io.transforms import read_transforms, write_transforms
@@ -513,13 +557,15 @@ def test_model_queries(trained, tmp_path: Path) -> None:  # type: ignore[no-unty
     rgb = nerf.color(pts, np.tile([0, 0, -1.0], (1000, 1)))
     assert rgb.shape == (1000, 3) and (rgb >= 0).all() and (rgb <= 1).all()
     # world points reach the field through the box's unit cube and, for photos, the contraction
-    from phenocli.nerf.render import contract
+    # (σ beyond the box per unit of contracted length: world σ / r² there)
+    from phenocli.nerf.render import cell_scale, contract
 
-    assert tr.settings.space == "contract"
+    assert tr.settings.space == "contract" and tr.settings.shell_density
     far = np.array([[0.0, 0.0, 0.25], [0.3, -0.2, 0.1], [5.0, 0.0, 0.0]])
     u = contract(torch.from_numpy(((far - tr.box.lo) / tr.box.side).astype(np.float32)))
     with torch.no_grad():
-        direct = tr.model.field.density(u)[0].numpy() / tr.box.side
+        direct = (tr.model.field.density(u)[0] / cell_scale(u, "contract")).numpy() / tr.box.side
+    assert float(cell_scale(u, "contract")[2]) > 2.0  # 5 m out: in the shell
     assert not ((far >= lo) & (far <= hi)).all(1).all()  # one point lies beyond the box
     assert np.allclose(nerf.density(far), direct, rtol=1e-5)
     assert metrics["psnr_test"] == pytest.approx(trained[2])
