@@ -39,6 +39,8 @@ METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 DIST_WEIGHT = 0.01
 """mip-NeRF 360's λ_dist, the default in contracted space."""
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
+BG_WARMUP = 300
+"""Steps of ``bg_warmup`` where it is on (auto)."""
 GRID_RELATIVE_WARMUPS = 8
 """The occupancy grid keeps cells above ``min(mean, threshold)`` for this many grid warm-ups, then
 only those above the threshold (``OccupancyGrid.update``'s ``relative``). With the far shell's
@@ -132,16 +134,21 @@ class NerfSettings:
     far: float = 32.0
     """contract: the last far sample lies this many times farther than where the box ends; what
     lies beyond is the background's (a colour per direction)."""
-    shell_density: bool = True
+    shell_density: bool | None = None
     """contract: σ beyond the box is per unit of contracted length (world density σ / r²), so
     the far shell does not start as a wall and the background can show what lies at infinity.
     With world density the young shell, tens of box sides deep, caught the sky just outside the
-    box as a haze. On by default since the grid keeps only cells above its threshold once the
-    field has formed (``GRID_RELATIVE_WARMUPS``; before, a haze under the mean stayed: 82
-    samples a ray) and the background is pre-fitted (``bg_warmup``). 6 CPU-minutes on one
-    thread, both on against both off: the ground-plane scene 23.60 -> 25.57 dB, the infinity
-    scene 15.75 -> 24.37 dB (``bench/bench_nerf.py``, issue 14)."""
-    bg_warmup: int = 300
+    box as a haze. None (auto): on when the box comes from the poses, whose shell begins most
+    of the way to the cameras, with ``bg_warmup``; off around a plant's box (``box``,
+    ``--instances``), whose shell begins at the plant and holds the near scene (floor, posts,
+    neighbours), and where a robot's camera looking up sees the greenhouse, not sky (the
+    sample greenhouse's plant 12, 600 steps: 25.9 dB with both off, 20.4 dB with both on).
+    Both on need the grid to keep only cells above its threshold once the field has formed
+    (``GRID_RELATIVE_WARMUPS``; before, a haze under the mean stayed: 82 samples a ray). 6
+    CPU-minutes on one thread, both on against both off: the ground-plane scene 23.60 -> 25.57
+    dB, the infinity scene 15.75 -> 24.37 dB, the greenhouse scene 21.69 -> 22.95 dB, the pass
+    scene 23.94 -> 23.78 dB (issue 14)."""
+    bg_warmup: int | None = None
     """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
     second on one CPU thread) to the training rays (contract: those that look above the cameras'
     horizon; box: all, since all outside the box is background), so that the sky is the
@@ -149,7 +156,8 @@ class NerfSettings:
     catches the sky just outside the box as a haze that each view sees differently, and the
     background (grey, behind it) never takes it over (2 CPU-minutes, with shell_density: the
     infinity scene 19.5 -> 23.2 dB; all of the background's directions pre-fitted gave the ground
-    below the horizon to it as well, a blurred ground without the stem's shadow). 0: off."""
+    below the horizon to it as well, a blurred ground without the stem's shadow). 0: off; None
+    (auto): 300 where ``shell_density`` is on, else 0."""
     checkpoint_every: int = 500
     """Write the resume checkpoint every so many steps."""
     seed: int = 0
@@ -171,6 +179,8 @@ class NerfSettings:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise InputError(f"{name} must be at least 1, got {v}")
+        if self.bg_warmup is not None and self.bg_warmup < 0:
+            raise InputError(f"bg_warmup must not be negative, got {self.bg_warmup}")
         if self.dist_weight is not None and self.dist_weight < 0:
             raise InputError(f"dist_weight must not be negative, got {self.dist_weight}")
         for name in ("far_steps", "occ_weight", "occ_k", "holdout", "threads", "early_stop",
@@ -307,6 +317,8 @@ class Trainer:
             stored = NerfSettings.from_dict(ck["settings"])
             if "space" not in ck["settings"]:  # written before contraction existed: a box-only field
                 stored.space = "box"
+            if "shell_density" not in ck["settings"]:  # written before it existed: world density
+                stored.shell_density = False
             # a resumed run keeps its model and schedule; only the stopping rule may change
             stored.steps, stored.minutes = settings.steps, settings.minutes
             stored.device, stored.threads = settings.device, settings.threads
@@ -339,8 +351,12 @@ class Trainer:
             s.space = "contract" if s.model.background == "learned" else "box"
         if s.dist_weight is None:
             s.dist_weight = DIST_WEIGHT if s.space == "contract" else 0.0
+        if s.shell_density is None:  # the shell holds only what lies beyond most of the way to the cameras
+            s.shell_density = s.space == "contract" and s.box is None
+        if s.bg_warmup is None:
+            s.bg_warmup = BG_WARMUP if s.shell_density else 0
         opts = RenderOptions(n_steps=int(s.march_steps or 512), early_stop=s.early_stop, occ_k=s.occ_k,
-                             space=s.space, far_steps=s.far_steps, far=s.far, shell_density=s.shell_density,
+                             space=s.space, far_steps=s.far_steps, far=s.far, shell_density=bool(s.shell_density),
                              distortion=s.dist_weight > 0)
         torch.manual_seed(s.seed)  # the initial weights: the same seed gives the same run
         self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)
@@ -521,9 +537,9 @@ class Trainer:
         s = self.settings
         self.model.field.train()
         self.stop_requested = False
-        if self.step == 0 and s.bg_warmup > 0 and self.model.background.kind == "learned":
+        if self.step == 0 and (s.bg_warmup or 0) > 0 and self.model.background.kind == "learned":
             t0, c0 = time.perf_counter(), time.process_time()
-            self.fit_background(s.bg_warmup)
+            self.fit_background(int(s.bg_warmup or 0))
             self.train_seconds += time.perf_counter() - t0
             self.train_cpu_seconds += time.process_time() - c0
         while not self.done() and not self.stop_requested:

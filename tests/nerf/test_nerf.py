@@ -450,6 +450,20 @@ def test_background_is_prefitted_to_the_sky_above_the_horizon(sphere: Path, tmp_
     assert float((after[down] - rgb[down]).abs().amax(1).median()) > 3 * float(err.median())
 
 
+def test_shell_density_and_sky_prefit_only_around_the_poses_box(sphere: Path, tmp_path: Path) -> None:
+    """Auto: the box from the poses gets a transparent far shell and the pre-fitted sky; a plant's
+    box, whose shell holds the near scene, keeps world density and no pre-fit; a setting given
+    stands."""
+    from phenocli.nerf.train import BG_WARMUP, Trainer
+
+    poses = Trainer(sphere, tmp_path / "a", _settings(steps=1)).settings
+    plant = Trainer(sphere, tmp_path / "b", _settings(steps=1, box=(-0.5, -0.5, -0.5, 0.5, 0.5, 0.7))).settings
+    given = Trainer(sphere, tmp_path / "c", _settings(steps=1, shell_density=False, bg_warmup=50)).settings
+    assert (poses.shell_density, poses.bg_warmup) == (True, BG_WARMUP)
+    assert (plant.shell_density, plant.bg_warmup) == (False, 0)
+    assert (given.shell_density, given.bg_warmup) == (False, 50)
+
+
 def test_train_nerf_box_from_the_plant(tmp_path: Path) -> None:
     from phenocli.io.instances import Instance, InstanceSet, write_instances
     from phenocli.io.transforms import read_transforms, write_transforms
