@@ -95,11 +95,16 @@ def _horizontal(up: F64) -> tuple[F64, F64]:
     return e1, np.cross(up, e1)
 
 
-def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None = None) -> GroundPlane | None:
+def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None = None,
+               above: F64 | None = None) -> GroundPlane | None:
     """The lowest large up-facing plane of the vertices ``v`` (inliers within ``tol`` m), or None.
 
     With ``normals`` (the vertices' outward normals) a plane counts only where its surface faces
-    up: the top of the ground, not its underside or the bottom of the region closing a solid."""
+    up: the top of the ground, not its underside or the bottom of the region closing a solid.
+    With ``above`` (where the cameras look: the plant stands there) a plane counts only below that
+    point: a sheet of haze at the height of a ring of cameras is not the ground the plant stands
+    on (the ground-plane scene's NeRF with a transparent far shell: a "ground" at 1.61 m over a
+    plant 1.40 m tall)."""
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
@@ -124,8 +129,9 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
         share = len(inl) / len(v)
         span = float(np.max(np.ptp(flat[rest[inl]], axis=0))) if len(inl) else 0.0
         faces_up = normals is None or float((normals[rest[inl]] @ n).mean()) > FACING_UP
+        under = above is None or float(above @ n) > float(-d + n @ origin)
         if (n @ up >= cos_tilt and share >= GROUND_MIN_SHARE and span >= GROUND_MIN_SPAN * extent
-                and faces_up):
+                and faces_up and under):
             found.append(GroundPlane(n, float(-d + n @ origin), share))
         rest = np.delete(rest, inl)
     if not found:
@@ -146,8 +152,9 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     from phenocli.meshing.bake import vertex_normals
 
     up = up_vector(c2w)
+    look = look_point(c2w) if c2w is not None and len(c2w) else None
     # RANSAC inliers within half the band: the band is cut above the plane, the plane is the surface
-    g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None)
+    g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None, look)
     if g is None or len(f) == 0:
         log.warning("no ground plane found in the mesh: keeping it whole (give --roi)")
         return v, f, None
@@ -166,7 +173,7 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     xy = np.column_stack([cent @ e1, cent @ e2])
     cnt = np.bincount(labels, minlength=n_comp).astype(float)
     cxy = np.column_stack([np.bincount(labels, xy[:, k], n_comp) for k in range(2)]) / cnt[:, None]
-    target = look_point(c2w) if c2w is not None and len(c2w) else v.mean(0)
+    target = look if look is not None else v.mean(0)
     txy = np.array([target @ e1, target @ e2])
     standing = low <= FOOTING * clearance
     if not standing.any():

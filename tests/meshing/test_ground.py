@@ -51,3 +51,19 @@ def test_no_ground_no_cut_and_roi_overrides() -> None:
     f = _scene(np.zeros(3))
     res = extract_mesh(f, MeshSettings(resolution=96, texture_size=256, fill_unseen=False, separate_ground=False))
     assert np.ptp(res.artefact.vertices[:, 0]) > 5  # the whole ground is there
+
+
+def test_a_sheet_above_where_the_cameras_look_is_not_the_ground() -> None:
+    """A flat, up-facing sheet of haze at the height of a ring of cameras (above the plant they
+    look at) is no ground; without the look point it would be taken for one."""
+    g = np.linspace(-1.5, 1.5, 40)
+    x, y = np.meshgrid(g, g)
+    sheet = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 1.6)])
+    rng = np.random.default_rng(0)
+    crown = rng.normal([0.0, 0.0, 1.0], 0.2, (300, 3))
+    v = np.concatenate([sheet, crown])
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(sheet), 1)), rng.normal(size=(300, 3))])
+    up = np.array([0.0, 0.0, 1.0])
+    taken = fit_ground(v, up, 0.01, normals=normals)
+    assert taken is not None and float(taken.height(np.array([[0.0, 0.0, 1.6]]))[0]) == pytest.approx(0.0, abs=0.02)
+    assert fit_ground(v, up, 0.01, normals=normals, above=np.array([0.0, 0.0, 0.77])) is None
