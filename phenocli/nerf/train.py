@@ -147,7 +147,9 @@ class NerfSettings:
     (``GRID_RELATIVE_WARMUPS``; before, a haze under the mean stayed: 82 samples a ray). 6
     CPU-minutes on one thread, both on against both off: the ground-plane scene 23.60 -> 25.57
     dB, the infinity scene 15.75 -> 24.37 dB, the greenhouse scene 21.69 -> 22.95 dB, the pass
-    scene 23.94 -> 23.78 dB (issue 14)."""
+    scene 23.94 -> 24.47 dB; ``pheno mesh`` without a map, Chamfer over the plant's height:
+    infinity (2 CPU-min before) 22.6 % -> 1.26 %, greenhouse 26.5 % -> 1.34 %, pass 41.0 % ->
+    7.3 %, but the ground plane 3.4 % -> 11.9 %: its ground comes out patchy (issue 14)."""
     bg_warmup: int | None = None
     """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
     second on one CPU thread) to the training rays (contract: those that look above the cameras'
