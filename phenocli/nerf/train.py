@@ -46,8 +46,9 @@ GRID_RELATIVE_WARMUPS = 8
 only those above the threshold (``OccupancyGrid.update``'s ``relative``). With the far shell's
 density per contracted length the mean is small, and under it a faint haze stayed in the grid:
 the ground-plane scene marched 52 samples a ray inside the box (2 CPU-minutes, 321 steps); with
-the threshold alone after 128 steps, 22 (641 steps). Without ``shell_density`` the mean, raised
-by the shell's stretched densities, is above the threshold anyway."""
+the threshold alone after 128 steps, 22 (641 steps). Only with ``shell_density``: without it, in
+contracted space the mean, raised by the shell's stretched densities, is above the threshold
+anyway, and box-only fields (RGBA images) keep Instant-NGP's rule, as they were measured."""
 EVAL_ALLOWANCE_MIN = 1.0
 """--minutes N with held-out views: the run, evaluation included, ends within N + this (issue 14)."""
 EVAL_PROBE_RAYS = 4096
@@ -502,7 +503,7 @@ class Trainer:
         if self.step > 0 and self.step % int(s.grid_every or 16) == 0:
             warm = self.step < int(s.grid_warmup or 0)
             m.update_grid(self.gen, all_cells=warm, cull=not warm,
-                          relative=self.step < GRID_RELATIVE_WARMUPS * int(s.grid_warmup or 0))
+                          relative=not s.shell_density or self.step < GRID_RELATIVE_WARMUPS * int(s.grid_warmup or 0))
         o, d, target = self.bank.sample(int(s.batch_rays or 1024), self.gen)
         jitter = torch.rand(o.shape[0], generator=self.gen, device=self.device)
         bg = None
