@@ -483,9 +483,11 @@ class Trainer:
     def fit_background(self, steps: int, batch: int = 4096) -> None:
         """The learned background alone, fitted to the training rays (``bg_warmup``): in
         contracted space those that look above the horizon (up is the cameras' mean up axis)."""
+        from phenocli.meshing.ground import up_vector
+
         bg = self.model.background
         opt = torch.optim.Adam(bg.parameters(), lr=self.settings.lr, betas=(0.9, 0.99), eps=1e-15)
-        up = torch.as_tensor(np.mean([v.c2w[:3, 1] for v in self.train_views], 0), dtype=torch.float32,
+        up = torch.as_tensor(up_vector(np.stack([v.c2w for v in self.train_views])), dtype=torch.float32,
                              device=self.device)
         for _ in range(steps):
             _, d, target = self.bank.sample(batch, self.gen)
