@@ -28,7 +28,7 @@ def extract_frames_command(
     """Extract per plant the sharp (variance of the Laplacian) and well-spread frames.
 
     The other settings of ExtractSettings (radius, view_angle_deg, min_relative_sharpness,
-    neighbours, angle_weight, jpeg_quality) come from [extract-frames] of --config.
+    neighbours, angle_weight, jpeg_quality) come from \\[extract-frames] of --config.
 
     Example: pheno extract-frames phenotyping.bag -o plants/ --plan plan.json --max-frames 80
     """

@@ -24,7 +24,7 @@ def graph_command(
     """Find rows (Hough line detection over the instance centres), put eight nodes on each
     instance (four grown corners x two travel directions) and two access nodes per row, and
     link them so that a route turns round only at access nodes. access_distance and
-    row_tolerance (phenocli.perception.graph.GraphParams) are set in [graph] of --config.
+    row_tolerance (phenocli.perception.graph.GraphParams) are set in \\[graph] of --config.
 
     Example: pheno graph instances.json -o graph.json --preview graph.png
     """

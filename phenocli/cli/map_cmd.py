@@ -40,7 +40,7 @@ def map_command(
     """Build the structure map: scans placed with the pose at their stamp, voxel-downsampled.
 
     The other settings of phenocli.mapping.MapSettings (map_frame, min_range, max_range,
-    min_points, pose_tolerance) are set in the [map] table of --config (recipes/farm-defaults.toml).
+    min_points, pose_tolerance) are set in the \\[map] table of --config (recipes/farm-defaults.toml).
 
     Example: pheno map survey.bag -o map.ply --voxel 0.05 --preview map.png
     """

@@ -30,7 +30,7 @@ def match_command(
     """Align the visit to the registry (coarse by the plant layout, fine by ICP on the maps when
     --map is given), give each instance a farm-wide id (Hungarian assignment within the gate) with
     status matched or new, name the registry's plants not seen, and extend the registry. A visit
-    of another farm is refused. Alignment settings are in [match.align] of --config
+    of another farm is refused. Alignment settings are in \\[match.align] of --config
     (phenocli.season.register.AlignParams).
 
     Example: pheno match v2/instances.json --registry season/registry.json -o v2/matched.json --map v2/map.ply

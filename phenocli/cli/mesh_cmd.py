@@ -35,7 +35,7 @@ def mesh_command(
     traits (height, crown diameters and area, volumes, surface area).
 
     The other settings of phenocli.meshing.MeshSettings (margin, min_component, visibility,
-    max_faces, uv = lscm | xatlas) are set in the [mesh] table of --config.
+    max_faces, uv = lscm | xatlas) are set in the \\[mesh] table of --config.
 
     Example: pheno mesh nerf/plant_3 -o mesh/plant_3 --instances instances.json --plant 3
     """

@@ -64,9 +64,9 @@ def plan_command(
     through viewpoints around each plant, CHOMP, B-spline and a speed profile. Targets that
     cannot be reached are skipped and named with what blocks them.
 
-    The robot's size is set here or in [plan] of --config; the rest of PlanParams (viewpoint
-    spacing, CHOMP, ...) in [plan] and the robot's limits (v_sample, v_transit, a_max, a_lat)
-    in [plan.robot].
+    The robot's size is set here or in \\[plan] of --config; the rest of PlanParams (viewpoint
+    spacing, CHOMP, ...) in \\[plan] and the robot's limits (v_sample, v_transit, a_max, a_lat)
+    in \\[plan.robot].
 
     Example: pheno plan graph.json --traverse traverse.npz --targets 3,7,12 -o plan.json
     """

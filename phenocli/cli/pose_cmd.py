@@ -36,7 +36,7 @@ def pose_command(
     transforms.json (OpenGL cameras, world z up), plus sparse_pc.ply when SfM ran.
 
     The other settings of phenocli.pose.PoseSettings (matching = sequential | exhaustive | auto,
-    map_frame, pose_tolerance, sparse_ply, threads) are set in the [pose] table of --config.
+    map_frame, pose_tolerance, sparse_ply, threads) are set in the \\[pose] table of --config.
 
     Example: pheno pose plants/plant_0005 --bag phenotyping.bag -o plants/plant_0005/transforms.json
     """

@@ -35,8 +35,8 @@ def train_detector_command(
     part of the map counts). Writes the model, <stem>.log.jsonl (losses and validation figures)
     and <stem>.settings.json; <output>.partial.pt while training (--resume continues from it).
 
-    Every other setting (batch, tile, lr, width, levels, cache, label_margin, [train-detector.raster],
-    [train-detector.augment], ...) comes from the [train-detector] table of --config.
+    Every other setting (batch, tile, lr, width, levels, cache, label_margin, \\[train-detector.raster],
+    \\[train-detector.augment], ...) comes from the \\[train-detector] table of --config.
 
     Example: pheno train-detector -o detector.pt --farms 24 --farm-seed 1 --minutes 20
 

@@ -50,7 +50,7 @@ def train_nerf_command(
 
     Every other setting of phenocli.nerf.NerfSettings (lr, occ_weight, occ_k, batch_rays,
     march_steps, grid_res, bound_scale, background, space, far_steps, checkpoint_every, ...) is
-    set in the [train-nerf] table of --config, and the model sizes in [train-nerf.model]
+    set in the \\[train-nerf] table of --config, and the model sizes in \\[train-nerf.model]
     (n_levels, n_features, log2_table, max_res, hidden, color_hidden, color_layers, ...).
 
     Example: pheno train-nerf plants/plant_0003/transforms.json -o nerf/plant_0003 --minutes 5

@@ -116,3 +116,24 @@ def test_config_sets_options_and_settings_are_written(tmp_path: Path) -> None:
     _assert_input_error(run_pheno("map", src, "-o", out, "--config", tmp_path), "a folder, not a TOML file")
     # any readable file is a config: /dev/null is an empty one (the defaults)
     assert run_pheno("map", src, "-o", out, "--config", "/dev/null", "-q").returncode == 0
+
+
+def test_help_names_every_config_table() -> None:
+    """A ``[table]`` of --config named in a command's doc reaches its --help (rich markup ate the
+    unescaped ones: "set in  of --config")."""
+    import re
+
+    from phenocli.cli.main import app
+
+    checked = 0
+    for info in app.registered_commands:
+        doc = info.callback.__doc__ or "" if info.callback else ""
+        tables = set(re.findall(r"\[([a-z][a-z0-9_.\-]*)\]", doc.replace("\\", "")))
+        if not tables:
+            continue
+        name = info.name or (info.callback.__name__ if info.callback else "")
+        out = " ".join(run_pheno(name.replace("_", "-"), "--help").stdout.split())
+        for t in tables:
+            assert f"[{t}]" in out, (name, t)
+        checked += 1
+    assert checked >= 8
