@@ -149,7 +149,7 @@ def _local(uu: F64, vv: F64, cu: float, cv: float, angle_deg: float) -> tuple[F6
 
 def _terrain(spec: FarmSpec, rng: np.random.Generator, bounds: tuple[float, float, float, float],
              row_v: list[float], curve: tuple[float, float, float] | None,
-             yard: list[tuple[YardItem, float, float]], b: _Build) -> Terrain:
+             yard: list[tuple[YardItem, float, float]], b: _Build, row_u: tuple[float, float]) -> Terrain:
     t, lay = spec.terrain, spec.layout
     u0, u1, v0, v1 = bounds
     res = TERRAIN_RES
@@ -166,11 +166,15 @@ def _terrain(spec: FarmSpec, rng: np.random.Generator, bounds: tuple[float, floa
         z += t.furrow_amplitude * np.cos(2 * np.pi * vv / t.furrow_period)
     off = np.zeros_like(uu) if curve is None else curve[0] * np.sin(2 * np.pi * uu / curve[1] + curve[2])
     if t.bed_height > 0:
+        # a bed runs along its row and ends past the row's ends, sloping down as at its sides:
+        # the headlands stay open for turning from one aisle into the next
+        bu0, bu1 = row_u
         dist = np.min(np.abs(vv[..., None] - off[..., None] - np.asarray(row_v)), axis=-1)
-        z += t.bed_height * np.clip((t.bed_top_width / 2 + t.bed_side - dist) / t.bed_side, 0.0, 1.0)
+        along = np.clip(np.minimum(uu - bu0, bu1 - uu) / t.bed_side + 1.0, 0.0, 1.0)
+        z += t.bed_height * np.clip((t.bed_top_width / 2 + t.bed_side - dist) / t.bed_side, 0.0, 1.0) * along
         for r in row_v:
-            poly = np.array([[u0, r - t.bed_top_width / 2], [u1, r - t.bed_top_width / 2],
-                             [u1, r + t.bed_top_width / 2], [u0, r + t.bed_top_width / 2]])
+            poly = np.array([[bu0, r - t.bed_top_width / 2], [bu1, r - t.bed_top_width / 2],
+                             [bu1, r + t.bed_top_width / 2], [bu0, r + t.bed_top_width / 2]])
             b.feature("bed", poly, False, height=t.bed_height)
     for st in t.steps:
         v_step = row_v[st.after_row] + lay.row_spacing / 4
@@ -415,7 +419,7 @@ def build_farm_scene(params: SceneParams, spec: FarmSpec, rng: np.random.Generat
     bounds = (y_lo - TERRAIN_MARGIN + 1.5, y_hi + TERRAIN_MARGIN - 1.5, row_v[0] - TERRAIN_MARGIN,
               max(row_v[-1] + TERRAIN_MARGIN, v_yard + spec.clutter.yard_width + 2.0))
     yard = _yard_layout(spec, rng, y_lo, y_hi, v_yard)
-    terrain = _terrain(spec, rng, bounds, row_v, curve, yard, b)
+    terrain = _terrain(spec, rng, bounds, row_v, curve, yard, b, (u_min + 0.5, u_max - 0.5))
     probe = Scene(params, [], [], terrain, row_v, (u_min + 1.5, u_max - 1.5), [], curve=curve)
     _yard_parts(spec, rng, terrain, yard, y_lo, y_hi, b)
     plants: list[PlantTruth] = []
