@@ -6,13 +6,15 @@ stands on the ground in the middle of the cameras' view:
 
 1. *up* is the cameras' mean up vector (people and robots hold cameras upright), or +z;
 2. the ground is the lowest large plane of the mesh facing up: RANSAC planes (open3d) whose
-   normal lies within ``GROUND_TILT_DEG`` of up, the lowest of those that hold at least
-   ``GROUND_MIN_SHARE`` of the vertices;
+   normal lies within ``GROUND_TILT_DEG`` of up, among the vertices below where the cameras look,
+   the lowest of those that hold at least ``GROUND_MIN_SHARE`` of them (the top of its layer:
+   ``GROUND_LAYER``);
 3. faces within ``clearance`` of that plane (or below it) go;
-4. the component that reaches down to the plane nearest to where the cameras look (the point
-   closest to their optical axes) is the plant, with every other component above the ground whose
-   centre lies over the plant's footprint (its convex hull on the ground, grown by ``GROW``):
-   leaves that the surface level cut loose from the stem are the plant's too.
+4. the component that reaches down to the plane and that most cameras' optical axes meet first
+   (else the one nearest to the point closest to those axes) is the plant, with every other
+   component above the ground whose centre lies over the plant's footprint (its convex hull on
+   the ground, grown by ``GROW``): leaves that the surface level cut loose from the stem are the
+   plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) is not.
 """
 
 from __future__ import annotations
@@ -34,19 +36,31 @@ I64 = npt.NDArray[np.int64]
 GROUND_TILT_DEG = 20.0
 """A ground plane faces up within this angle (fields slope a few degrees, SfM's up is rough)."""
 GROUND_MIN_SHARE = 0.05
-"""A plane must hold this share of the mesh's vertices to be ground, not a leaf or a bench top."""
+"""A plane must hold this share of the mesh's vertices below where the cameras look (of all of
+them without cameras) to be ground, not a leaf or a bench top."""
 GROUND_MIN_SPAN = 0.5
 """... and reach across this share of the mesh's horizontal extent (the ground runs under and past
 the plant; the flat underside of a crown does not)."""
-FACING_UP = 0.5
-"""The mean cosine between a ground plane's normal and its surface's outward normals: well above 0
-(a band holding both the top and the underside of a ground slab averages 0)."""
+FACING_UP = 0.2
+"""The mean cosine between a ground plane's normal and its surface's outward normals: above 0, so
+that an underside (of the ground, of the region closing a solid) is not ground. A thin ground
+slab whose top and underside share the inlier band averages 0.25-0.45 (the pass scene's NeRF;
+0.5 found no ground there); an underside -0.4 to -0.65 (the four NeRF scenes)."""
+GROUND_LAYER = 6.0
+"""A rough ground's surface in a NeRF is a layer a few cm thick that RANSAC takes as several
+planes: those within this many inlier tolerances above the lowest are the same ground, and the
+ground is the layer's top (the infinity scene: planes at -0.022 and +0.005 m, a cut at the
+lower one left the ground in the mesh)."""
 RANSAC_TRIES = 6
 """Planes looked for, each after removing the last one's inliers."""
 GROW = 0.15
 """The plant's footprint is grown by this fraction of its size for loose leaves above it."""
 FOOTING = 3.0
 """A component stands on the ground when its lowest point is within this many clearances of it."""
+SHEET = 0.1
+"""A loose component whose height is under this share of its width is a flat layer: wider than the
+plant's footprint, it is haze or a floor over the plant, not the plant's (the ground-plane scene's
+NeRF: a sheet 2 m wide at the upper ring of cameras, its centre over a crown of 0.9 m)."""
 FOOTPRINT_ROUNDS = 3
 """Times the footprint grows to take the loose components over it."""
 
@@ -108,7 +122,10 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
-    rest = np.arange(len(v))
+    # the ground passes below where the cameras look: what lies above is never a candidate (a
+    # sheet there, top and underside, can hold a third of the vertices and every RANSAC try)
+    rest = np.arange(len(v)) if above is None else np.flatnonzero((v - above) @ up < 0)
+    n_cand = max(len(rest), 1)
     found: list[GroundPlane] = []
     cos_tilt = np.cos(np.radians(GROUND_TILT_DEG))
     origin = v.mean(0)
@@ -116,7 +133,7 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
     flat = np.column_stack([v @ e1, v @ e2])
     extent = float(np.max(np.ptp(flat, axis=0)))
     for _ in range(RANSAC_TRIES):
-        if len(rest) < 3 or len(rest) < GROUND_MIN_SHARE * len(v):
+        if len(rest) < 3 or len(rest) < GROUND_MIN_SHARE * n_cand:
             break
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(v[rest] - origin))
         (a, b, c, d), inl = pc.segment_plane(tol, 3, 200)
@@ -126,7 +143,7 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
         n, d = n / norm, d / norm
         if n @ up < 0:
             n, d = -n, -d
-        share = len(inl) / len(v)
+        share = len(inl) / n_cand
         span = float(np.max(np.ptp(flat[rest[inl]], axis=0))) if len(inl) else 0.0
         faces_up = normals is None or float((normals[rest[inl]] @ n).mean()) > FACING_UP
         under = above is None or float(above @ n) > float(-d + n @ origin)
@@ -136,8 +153,27 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
         rest = np.delete(rest, inl)
     if not found:
         return None
-    # the lowest: the one the vertices' centre stands highest above
-    return max(found, key=lambda g: float(g.height(origin[None])[0]))
+    # the lowest: the one the vertices' centre stands highest above; then the top of its layer
+    above_of = {id(g): float(g.height(origin[None])[0]) for g in found}
+    low = max(above_of.values())
+    layer = [g for g in found if above_of[id(g)] >= low - GROUND_LAYER * tol]
+    return min(layer, key=lambda g: above_of[id(g)])
+
+
+def _looked_at(v: F64, f: I64, labels: I64, n_comp: int, c2w: F64, tol: float) -> F64:
+    """Per component, the cameras whose optical axis meets it first (within ``tol`` of the axis):
+    what stands in the middle of the views. The point nearest to the axes is not enough where
+    they do not cross at the plant (a robot's pass along one side: 0.6 m in front of it)."""
+    cent = v[f].mean(1)
+    votes = np.zeros(n_comp)
+    for T in c2w:
+        o, d = T[:3, 3], -T[:3, 2] / np.linalg.norm(T[:3, 2])
+        rel = cent - o
+        t = rel @ d
+        near = (t > 0) & (np.sum(rel * rel, axis=1) - t * t < tol * tol)
+        if near.any():
+            votes[labels[np.flatnonzero(near)[np.argmin(t[near])]]] += 1
+    return votes
 
 
 def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
@@ -175,12 +211,29 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     cxy = np.column_stack([np.bincount(labels, xy[:, k], n_comp) for k in range(2)]) / cnt[:, None]
     target = look if look is not None else v.mean(0)
     txy = np.array([target @ e1, target @ e2])
+    high = np.full(n_comp, -np.inf)
+    np.maximum.at(high, labels, h[f].max(1))
+    lo_xy, hi_xy = np.full((n_comp, 2), np.inf), np.full((n_comp, 2), -np.inf)
+    np.minimum.at(lo_xy, labels, xy)
+    np.maximum.at(hi_xy, labels, xy)
+    wide = (hi_xy - lo_xy).max(1)
+    sheet = high - low < SHEET * wide
     standing = low <= FOOTING * clearance
     if not standing.any():
         standing[:] = True
-    dist = np.linalg.norm(cxy - txy, axis=1)
-    dist[~standing] = np.inf
-    main = int(np.argmin(dist))
+    votes = _looked_at(v, f, labels, n_comp, c2w, clearance) if c2w is not None else np.zeros(n_comp)
+    loose = np.flatnonzero((votes > 0) & ~standing)
+    if len(loose):  # a crown cut loose from its stem: its votes are the stem's under it
+        st = np.flatnonzero(standing)
+        under = st[np.argmin(np.linalg.norm(cxy[loose, None] - cxy[None, st], axis=2), axis=1)]
+        np.add.at(votes, under, votes[loose])
+        votes[loose] = 0
+    if votes.any():
+        main = int(np.argmax(votes))
+    else:
+        dist = np.linalg.norm(cxy - txy, axis=1)
+        dist[~standing] = np.inf
+        main = int(np.argmin(dist))
     over = np.zeros(n_comp, bool)
     over[main] = True
     for _ in range(FOOTPRINT_ROUNDS):  # loose leaves over the plant, then those over them
@@ -192,6 +245,7 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
             break
         c = hull.mean(0)
         grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
+        grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
         if not (grown & ~over).any():
             break
         over |= grown

@@ -150,7 +150,8 @@ class NerfSettings:
     dB, the infinity scene 15.75 -> 24.37 dB, the greenhouse scene 21.69 -> 22.95 dB, the pass
     scene 23.94 -> 24.47 dB; ``pheno mesh`` without a map, Chamfer over the plant's height:
     infinity (2 CPU-min before) 22.6 % -> 1.26 %, greenhouse 26.5 % -> 1.34 %, pass 41.0 % ->
-    7.3 %, but the ground plane 3.4 % -> 11.9 %: its ground comes out patchy (issue 14)."""
+    1.18 %, the ground plane 3.4 % -> 1.16 % (with the mesh's ground found below where the
+    cameras look, under a patchy ground and a sheet of haze: :mod:`phenocli.meshing.ground`)."""
     bg_warmup: int | None = None
     """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
     second on one CPU thread) to the training rays (contract: those that look above the cameras'

@@ -67,3 +67,54 @@ def test_a_sheet_above_where_the_cameras_look_is_not_the_ground() -> None:
     taken = fit_ground(v, up, 0.01, normals=normals)
     assert taken is not None and float(taken.height(np.array([[0.0, 0.0, 1.6]]))[0]) == pytest.approx(0.0, abs=0.02)
     assert fit_ground(v, up, 0.01, normals=normals, above=np.array([0.0, 0.0, 0.77])) is None
+
+
+def test_haze_sheet_at_the_cameras_and_a_ground_patch() -> None:
+    """The ground-plane scene's NeRF (issue 14): a sheet of haze 3 m wide at the upper ring of
+    cameras (1.6 m, over a tree 1.4 m tall; a third of the mesh) and only a patch of solid ground,
+    touching the stem. The ground is the patch, found below where the cameras look; the sheet,
+    whose centre lies over the crown but whose faces mostly do not, is not the plant's."""
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.meshing.carve import Camera
+    from phenocli.nerf.testscene import look_at
+
+    centers = [[0, 0, 1.1], [0, 0, 0.35], [-0.5, 0.4, 0.0], [0, 0, 1.6]]
+    radii = [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.8, 0.8, 0.04], [1.5, 1.5, 0.03]]
+    f = AnalyticField(centers, radii, [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], [0.6, 0.7, 0.9]])
+    look = np.array([0.0, 0.0, 0.77])
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    eyes = [[2 * np.cos(t), 2 * np.sin(t), z] for z in (0.7, 1.6) for t in a]
+    cams = [Camera(look_at(np.array(e), look), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96)) for e in eyes]
+    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
+                       cams)
+    v, t = res.artefact.vertices, res.artefact.traits
+    assert v[:, 2].max() < 1.45  # no sheet
+    assert v[:, 2].min() > 0.03 and np.ptp(v[:, 0]) < 1.0  # no ground
+    assert t["ground_z"] == pytest.approx(0.04, abs=0.03)
+    assert t["height_m"] == pytest.approx(1.36, rel=0.03)
+    assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
+
+
+def test_the_plant_is_what_the_cameras_centre_on() -> None:
+    """A robot's pass along one side: the optical axes do not cross at the plant, and the point
+    nearest to them lies in front of it, where a stub (a weed, a stone) stands. The plant is the
+    component that the axes meet first, not the one nearest to that point."""
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.meshing.carve import Camera
+    from phenocli.meshing.ground import look_point
+    from phenocli.nerf.testscene import look_at
+
+    eyes = [np.array([x, 2.0, 1.0]) for x in np.linspace(-1.2, 1.2, 9)]
+    cams = [Camera(look_at(e, np.array([0.15 * e[0], 0.0, 0.9])), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96))
+            for e in eyes]
+    look = look_point(np.stack([c.c2w for c in cams]))
+    assert 0.3 < float(np.hypot(*look[:2])) < 1.2  # in front of the plant
+    stub = [look[0], look[1], 0.12]
+    f = AnalyticField([[0, 0, 1.1], [0, 0, 0.35], [0, 0, 0.0], stub],
+                      [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [3.0, 3.0, 0.04], [0.06, 0.06, 0.1]],
+                      [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], [0.4, 0.4, 0.4]])
+    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
+                       cams)
+    t = res.artefact.traits
+    assert t["height_m"] == pytest.approx(1.36, rel=0.03)
+    assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
