@@ -165,3 +165,21 @@ def test_curved_rows_carry_their_plants() -> None:
     # each plant sits on its row's curve, within its position jitter
     assert np.abs(v - scene.row_offset(u)).max() < 4 * spec.layout.position_jitter + 1e-9
     assert np.ptp(scene.row_offset(u)) > spec.layout.curve_amplitude * 0.3
+
+
+def test_raised_beds_end_before_the_headlands() -> None:
+    """A bed stands under its row and ends past the row's ends: the headland beyond is the
+    field's own ground, so the robot turns there from one aisle into the next (beds through the
+    headlands closed every aisle at both ends: matrix farms 15 and 18 could not be planned)."""
+    spec = _small(draw_farm(8), slope_deg=0.0, bump_amplitude=0.0, furrow_amplitude=0.0, steps=(),
+                  bed_height=0.2, bed_top_width=0.6, bed_side=0.2)
+    spec = dataclasses.replace(spec, clutter=dataclasses.replace(spec.clutter, yard=()),
+                               layout=dataclasses.replace(spec.layout, curve_amplitude=0.0))
+    scene = build_scene(spec.scene_params(), 3)
+    t, (u_first, u_last) = scene.terrain, scene.row_u
+    base = float(np.median(t.z))
+    for v in scene.row_v:
+        along = np.linspace(u_first, u_last, 20)
+        assert np.allclose(t.height(along, np.full(20, v)), base + 0.2, atol=0.01)  # the bed under the row
+        for u in (u_first - 3.0, u_last + 3.0):  # the headlands
+            assert float(t.height(u, v)) == pytest.approx(base, abs=0.01)
