@@ -17,6 +17,9 @@ __all__ = ["RAMP_EDGE", "RAMP_MIN_CELLS", "evaluate_hazards", "evaluate_traverse
 RAMP_MIN_CELLS = 20
 """A ramp seen on fewer cells (0.2 m² at 0.1 m) is listed but not scored: one hidden behind its
 platform leaves a few rim cells whose plane is the platform's."""
+RAMP_MIN_SHARE = 0.25
+"""... nor one seen on under this share of its cells (matrix farm 6: 32 cells along one rim of a
+ramp the survey passed behind its platform, 8.4° off; the rest unknown, so an obstacle)."""
 
 RAMP_EDGE = 0.25
 """A ramp's slope is scored this far inside its outline (m): at its foot, top and sides the plane
@@ -151,19 +154,21 @@ def evaluate_hazards(grid: TraverseGrid, truth: Truth) -> dict[str, Any] | None:
         poly = shapely.Polygon(f["polygon"])
         if f["kind"] == "ramp":
             core = poly.buffer(-RAMP_EDGE)
-            m = shapely.contains_xy(core, cen[:, 0], cen[:, 1]) & known if not core.is_empty else np.zeros(0, bool)
-            est = np.degrees(grid.slope.ravel()[m]) if m.size else np.zeros(0)
+            on = shapely.contains_xy(core, cen[:, 0], cen[:, 1]) if not core.is_empty else np.zeros(ny * nx, bool)
+            m = on & known
+            est = np.degrees(grid.slope.ravel()[m])
             # scored against the truth surface under each cell: a ramp built on a hill is steeper (or
             # gentler) than its nominal slope, and the wheels meet the surface, not the nominal value
             true_s = np.full(ny * nx, np.nan)
             true_s[inside] = t["slope_deg"][ty[inside], tx[inside]]
-            ts = true_s[m] if m.size else np.zeros(0)
+            ts = true_s[m]
             ok = np.isfinite(ts)
             # the ramp's median against the truth's median over the same cells: the truth's slope
             # per 0.1 m face alternates where the ramp's plane crosses the terrain mesh's grid
             err = np.abs([np.median(est[ok]) - np.median(ts[ok])]) if ok.any() else np.zeros(0)
             ramps.append({"slope_deg": float(f["slope_deg"]), "cells": int(est.size),
-                          "scored": bool(est.size >= RAMP_MIN_CELLS),
+                          "seen_share": float(est.size / max(int(on.sum()), 1)),
+                          "scored": bool(est.size >= RAMP_MIN_CELLS and est.size >= RAMP_MIN_SHARE * on.sum()),
                           "true_median_deg": float(np.median(ts[ok])) if ok.any() else None,
                           "est_median_deg": float(np.median(est)) if est.size else None,
                           "abs_err_median_deg": float(np.median(err)) if err.size else None,

@@ -66,6 +66,14 @@ def test_hazards_scored_against_the_truth_grid(tmp_path: Path) -> None:
     (ramp,) = perfect["ramps"]
     assert ramp["abs_err_median_deg"] == pytest.approx(1.0, abs=1e-4) and ramp["cells"] > 100 and ramp["scored"]
     assert ramp["true_median_deg"] == pytest.approx(15.0)
+    # the same ramp seen only along one rim (a fifth of it: hidden behind its platform) is listed
+    # but not scored, though more than RAMP_MIN_CELLS of it is seen
+    rim = _grid(np.where(hazard, 2.0, 0.1), slope_deg=30.0)
+    rim.known[:, :] = True
+    rim.known[10:30, 30:50] = False
+    rim.known[10:30, 30:36] = True
+    (ramp,) = evaluate_hazards(rim, truth)["ramps"]  # type: ignore[index]
+    assert ramp["cells"] >= 20 and ramp["seen_share"] < 0.25 and not ramp["scored"]
     # a grid that marks a tenth of the safe ground obstacle, and misses half the hazard
     cost = np.where(hazard, 2.0, 0.1)
     cost[:4] = 1.5
