@@ -61,6 +61,9 @@ SHEET = 0.1
 """A loose component whose height is under this share of its width is a flat layer: wider than the
 plant's footprint, it is haze or a floor over the plant, not the plant's (the ground-plane scene's
 NeRF: a sheet 2 m wide at the upper ring of cameras, its centre over a crown of 0.9 m)."""
+LOOK_CAMERAS = 64
+"""At most this many cameras (evenly spaced in order) vote for what stands in the middle of the
+views: each vote passes over every face."""
 FOOTPRINT_ROUNDS = 3
 """Times the footprint grows to take the loose components over it."""
 
@@ -166,7 +169,7 @@ def _looked_at(v: F64, f: I64, labels: I64, n_comp: int, c2w: F64, tol: float) -
     they do not cross at the plant (a robot's pass along one side: 0.6 m in front of it)."""
     cent = v[f].mean(1)
     votes = np.zeros(n_comp)
-    for T in c2w:
+    for T in c2w[np.unique(np.linspace(0, len(c2w) - 1, min(len(c2w), LOOK_CAMERAS)).astype(int))]:
         o, d = T[:3, 3], -T[:3, 2] / np.linalg.norm(T[:3, 2])
         rel = cent - o
         t = rel @ d

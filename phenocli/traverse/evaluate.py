@@ -12,7 +12,8 @@ import numpy as np
 from phenocli.io.grid import TraverseGrid
 from phenocli.io.truth import Truth
 
-__all__ = ["RAMP_EDGE", "RAMP_MIN_CELLS", "evaluate_hazards", "evaluate_traverse", "ranking_auc", "truth_slope_grid"]
+__all__ = ["RAMP_EDGE", "RAMP_MIN_CELLS", "RAMP_MIN_SHARE", "evaluate_hazards", "evaluate_traverse", "ranking_auc",
+           "truth_slope_grid"]
 
 RAMP_MIN_CELLS = 20
 """A ramp seen on fewer cells (0.2 m² at 0.1 m) is listed but not scored: one hidden behind its
