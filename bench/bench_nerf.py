@@ -28,9 +28,10 @@ The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pas
 ``pip install nerfstudio``; about 8 GB; never a dependency of phenocli), then trains both on the
 same transforms.json, split (every 8th view held out) and budget with the same pinned threads
 (``--threads``), and prints them side by side (PSNR and SSIM by phenocli's metrics on both
-methods' renders). See ``bench/peers/nerfacto/runner.py`` for what differs from ``ns-train
-nerfacto`` (the budget, CPU settings, the data manager, LPIPS stubbed since its weights cannot
-be downloaded offline).
+methods' renders; on a synthetic scene also phenocli's mesh without a map, ``pheno mesh`` and
+``pheno eval mesh`` against its truth plant: Chamfer, height and crown errors). See
+``bench/peers/nerfacto/runner.py`` for what differs from ``ns-train nerfacto`` (the budget, CPU
+settings, the data manager, LPIPS stubbed since its weights cannot be downloaded offline).
 """
 
 from __future__ import annotations
@@ -319,6 +320,19 @@ def _ours(data: Path, out: Path, seconds: float, kind: str, threads: int) -> dic
     return m
 
 
+def mesh_scores(nerf: Path, truth: Path, out: Path) -> dict[str, float]:
+    """``pheno mesh`` on a phenocli NeRF folder as a user with photos and no map runs it, scored
+    with ``pheno eval mesh`` against the scene's truth mesh: Chamfer and trait errors (%)."""
+    from phenocli.evaluation.mesh import evaluate_mesh_files
+    from phenocli.meshing.pipeline import mesh_nerf_folder
+
+    mesh_nerf_folder(nerf, out)
+    r = evaluate_mesh_files(out, truth, None, 0.01, 100_000)
+    e = r["trait_errors"]
+    return {"chamfer_pct": 100 * r["chamfer_rel_height"], "height_pct": 100 * e["height_m_rel_error"],
+            "crown_pct": 100 * e["crown_diameter_m_rel_error"]}
+
+
 def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: Path) -> dict[str, Any]:
     """phenocli and nerfacto on the same data, split, budget and threads, side by side."""
     import subprocess
@@ -344,12 +358,19 @@ def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: P
     theirs = {"method": "nerfacto", "steps": res["steps"], **sc,
               "train_s": res["train_cpu_seconds" if kind == "cpu" else "train_seconds"],
               "eval_s": res["eval_seconds"], "threads": res["threads"], "n_test": len(res["eval_frames"])}
+    truth = data.parent / "truth" / "plant.ply"  # a synthetic scene of phenocli.nerf.scenes
+    if truth.is_file():  # nerfacto's field is not one pheno mesh reads: its mesh columns stay empty
+        ours.update(mesh_scores(ours_dir, truth, out / "ours_mesh"))
     label = data.parent.name
-    print(f"\n{label}: {minutes:g} min ({kind} clock), same split and threads")
-    print(f"{'method':<10}{'threads':>8}{'steps':>7}{'PSNR dB':>9}{'SSIM':>7}{'train s':>9}{'eval s':>8}{'views':>6}")
+    print(f"\n{label}: {minutes:g} min ({kind} clock), same split and threads"
+          + ("; mesh without a map (pheno mesh), errors over the truth plant's" if truth.is_file() else ""))
+    print(f"{'method':<10}{'threads':>8}{'steps':>7}{'PSNR dB':>9}{'SSIM':>7}{'train s':>9}{'eval s':>8}{'views':>6}"
+          f"{'Chamfer %':>10}{'height %':>9}{'crown %':>8}")
     for r in (ours, theirs):
+        m = "".join(f"{r[k]:>{w}.2f}" if k in r else f"{'-':>{w}}"
+                    for k, w in (("chamfer_pct", 10), ("height_pct", 9), ("crown_pct", 8)))
         print(f"{r['method']:<10}{r['threads']:>8}{r['steps']:>7}{r['psnr']:>9.2f}{r['ssim']:>7.3f}"
-              f"{r['train_s']:>9.0f}{r['eval_s']:>8.0f}{r['n_test']:>6}")
+              f"{r['train_s']:>9.0f}{r['eval_s']:>8.0f}{r['n_test']:>6}{m}")
     return {"peer": [ours, theirs], "minutes": minutes}
 
 
