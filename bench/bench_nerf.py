@@ -327,7 +327,7 @@ def mesh_scores(nerf: Path, truth: Path, out: Path) -> dict[str, float]:
     from phenocli.meshing.pipeline import mesh_nerf_folder
 
     mesh_nerf_folder(nerf, out)
-    r = evaluate_mesh_files(out, truth, None, 0.01, 100_000)
+    r = evaluate_mesh_files(out, truth)  # pheno eval mesh's own defaults
     e = r["trait_errors"]
     return {"chamfer_pct": 100 * r["chamfer_rel_height"], "height_pct": 100 * e["height_m_rel_error"],
             "crown_pct": 100 * e["crown_diameter_m_rel_error"]}

@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from phenocli.cli.common import Config, Quiet, Seed, Verbose, start
+from phenocli.evaluation.mesh import FSCORE_THRESHOLD, SURFACE_SAMPLES
 
 
 def eval_mesh_command(
@@ -16,8 +17,8 @@ def eval_mesh_command(
     mesh: Annotated[Path, typer.Argument(help="mesh.obj (or its mesh folder) to measure.")],
     truth: Annotated[Path, typer.Option(help="Synth output, its truth/ folder, truth.json, or a mesh file.")],
     plant: Annotated[Optional[int], typer.Option(help="Truth plant id (default: the nearest plant).")] = None,
-    threshold: Annotated[float, typer.Option(help="F-score distance threshold (m).")] = 0.01,
-    points: Annotated[int, typer.Option(help="Surface samples per mesh.")] = 200_000,
+    threshold: Annotated[float, typer.Option(help="F-score distance threshold (m).")] = FSCORE_THRESHOLD,
+    points: Annotated[int, typer.Option(help="Surface samples per mesh.")] = SURFACE_SAMPLES,
     output: Annotated[Optional[Path], typer.Option("-o", "--output", help="metrics JSON to write.")] = None,
     views: Annotated[Optional[Path], typer.Option(help="transforms.json of the plant: render the textured mesh "
                                                   "from some of its cameras above the real images, and measure the "

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["chamfer_fscore", "compare_views", "crown_widths_on_axes", "evaluate_mesh_files", "point_to_mesh",
-           "render_textured", "sample_surface", "trait_errors"]
+__all__ = ["FSCORE_THRESHOLD", "SURFACE_SAMPLES", "chamfer_fscore", "compare_views", "crown_widths_on_axes",
+           "evaluate_mesh_files", "point_to_mesh", "render_textured", "sample_surface", "trait_errors"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -88,8 +88,14 @@ def _load(path: Any) -> tuple[F64, npt.NDArray[np.int64]]:
     return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
 
 
-def evaluate_mesh_files(mesh: Any, truth: Any, plant: int | None, threshold: float, n_points: int,
-                        seed: int = 0) -> dict[str, Any]:
+FSCORE_THRESHOLD = 0.01
+"""``pheno eval mesh``'s F-score distance threshold (m)."""
+SURFACE_SAMPLES = 200_000
+"""``pheno eval mesh``'s surface samples per mesh."""
+
+
+def evaluate_mesh_files(mesh: Any, truth: Any, plant: int | None = None, threshold: float = FSCORE_THRESHOLD,
+                        n_points: int = SURFACE_SAMPLES, seed: int = 0) -> dict[str, Any]:
     """Metrics of a mesh (file or mesh folder) against a truth mesh or a synthetic farm's plant."""
     from pathlib import Path
 

@@ -163,11 +163,11 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
     return min(layer, key=lambda g: above_of[id(g)])
 
 
-def _looked_at(v: F64, f: I64, labels: I64, n_comp: int, c2w: F64, tol: float) -> F64:
-    """Per component, the cameras whose optical axis meets it first (within ``tol`` of the axis):
+def _looked_at(cent: F64, labels: I64, n_comp: int, c2w: F64, tol: float) -> F64:
+    """Per component (of the faces whose centres are ``cent``), the cameras whose optical axis
+    meets it first (within ``tol`` of the axis):
     what stands in the middle of the views. The point nearest to the axes is not enough where
     they do not cross at the plant (a robot's pass along one side: 0.6 m in front of it)."""
-    cent = v[f].mean(1)
     votes = np.zeros(n_comp)
     for T in c2w[np.unique(np.linspace(0, len(c2w) - 1, min(len(c2w), LOOK_CAMERAS)).astype(int))]:
         o, d = T[:3, 3], -T[:3, 2] / np.linalg.norm(T[:3, 2])
@@ -224,7 +224,7 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     standing = low <= FOOTING * clearance
     if not standing.any():
         standing[:] = True
-    votes = _looked_at(v, f, labels, n_comp, c2w, clearance) if c2w is not None else np.zeros(n_comp)
+    votes = _looked_at(cent, labels, n_comp, c2w, clearance) if c2w is not None else np.zeros(n_comp)
     loose = np.flatnonzero((votes > 0) & ~standing)
     if len(loose):  # a crown cut loose from its stem: its votes are the stem's under it
         st = np.flatnonzero(standing)
