@@ -103,3 +103,17 @@ def copy_of(tmp_path: Path):  # type: ignore[no-untyped-def]
         return dst
 
     return _copy
+
+
+@pytest.fixture()
+def caplog(caplog: pytest.LogCaptureFixture):  # type: ignore[no-untyped-def]
+    """pytest's caplog, also when the CLI ran in this process before (phenocli's logger then
+    stops propagating to the root logger that caplog listens on)."""
+    import logging
+
+    log = logging.getLogger("phenocli")
+    log.addHandler(caplog.handler)
+    try:
+        yield caplog
+    finally:
+        log.removeHandler(caplog.handler)

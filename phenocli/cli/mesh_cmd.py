@@ -29,6 +29,8 @@ def mesh_command(
                                                         "above) as matter (default: on).")] = None,
     texture_size: Annotated[Optional[int], typer.Option(help="Texture side in pixels (default 2048).")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu, cuda, cuda:N or auto (the default).")] = None,
+    views: Annotated[Optional[Path], typer.Option(help="transforms.json the NeRF was trained on (default: the "
+                                                  "one its config.json records).")] = None,
     verbose: Verbose = 0, quiet: Quiet = False, seed: Seed = 0, config: Config = None,
 ) -> None:
     """Extract the plant's surface from its NeRF: marching cubes, clean-up, UVs, baked texture,
@@ -47,7 +49,7 @@ def mesh_command(
     settings = build_params(MeshSettings, ctx, config, resolution=resolution, threshold=threshold,
                             fill_unseen=fill_unseen, texture_size=texture_size, device=device)
     res = mesh_nerf_folder(nerf, output, settings, instances=instances, plant=plant, roi=parse_box(roi, "--roi"),
-                           map_path=map_path, ground_z=ground_z)
+                           map_path=map_path, ground_z=ground_z, views=views)
     write_settings(output, ctx, {"params": asdict(settings), "timings": res.timings})
     if not quiet:
         t = res.artefact.traits

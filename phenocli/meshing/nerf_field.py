@@ -11,9 +11,13 @@ import numpy as np
 import numpy.typing as npt
 
 from phenocli.errors import InputError
+from phenocli.log import get_logger
 from phenocli.meshing.carve import Camera
+from phenocli.meshing.extract import SURFACE_SIGMA
 
-__all__ = ["NerfRadianceField", "cameras"]
+__all__ = ["NerfRadianceField", "cameras", "trained_views"]
+
+log = get_logger(__name__)
 
 
 class NerfRadianceField:
@@ -35,18 +39,46 @@ class NerfRadianceField:
         return np.asarray(self.model.color(xyz, view_dirs, chunk=self.chunk), dtype=np.float32)
 
 
-def cameras(folder: str | Path) -> list[Camera]:
-    """Poses and intrinsics of the views the NeRF in ``folder`` was trained on (empty when unknown)."""
+def trained_views(folder: str | Path) -> tuple[str | None, Path | None]:
+    """The ``transforms.json`` the NeRF in ``folder`` was trained on: the path its config.json
+    records, and where it is found (None: nowhere). Looked for as recorded (absolute, or
+    relative to the working directory), from the folder (``transforms_from_nerf``), and, for a
+    relative path of an older config, from the folder's parents (the directory training ran in)."""
     from phenocli.io.checkpoint import read_nerf_config
+
+    cfg = read_nerf_config(folder)
+    tpath = cfg.get("transforms")
+    if not tpath:
+        return None, None
+    root = Path(folder).resolve()
+    tried = [Path(tpath)]
+    if cfg.get("transforms_from_nerf"):
+        tried.append(root / str(cfg["transforms_from_nerf"]))
+    if not Path(tpath).is_absolute():
+        tried += [parent / tpath for parent in root.parents]
+    return str(tpath), next((p for p in tried if p.is_file()), None)
+
+
+def cameras(folder: str | Path, views: str | Path | None = None) -> list[Camera]:
+    """Poses and intrinsics of the views the NeRF in ``folder`` was trained on: ``views`` (a
+    transforms.json; an error when it cannot be read), else :func:`trained_views`. Without them
+    the mesh loses what the cameras tell it, so a warning says so when they are not found."""
     from phenocli.io.transforms import read_transforms
 
-    try:
-        tpath = read_nerf_config(folder).get("transforms")
-        if not tpath:
+    if views is not None:
+        t = read_transforms(views, require_images=False)
+    else:
+        recorded, found = trained_views(folder)
+        if found is None:
+            log.warning(f"the views {folder} was trained on ({recorded or 'not recorded'}) are not found: "
+                        f"meshing without cameras (the surface at σ {SURFACE_SIGMA:g}, nothing dropped as "
+                        "unseen, the plant not told from the ground by where they look); give them with --views")
             return []
-        t = read_transforms(tpath, require_images=False)
-    except (InputError, OSError):
-        return []
+        try:
+            t = read_transforms(found, require_images=False)
+        except (InputError, OSError) as e:
+            log.warning(f"the views of {folder} cannot be read ({e}): meshing without cameras; give them with --views")
+            return []
     out = []
     for f in t.frames:
         try:
@@ -54,4 +86,3 @@ def cameras(folder: str | Path) -> list[Camera]:
         except InputError:
             continue
     return out
-

@@ -225,9 +225,10 @@ def _ground_from_map(map_path: Any, roi: tuple[np.ndarray, np.ndarray]) -> float
 
 def mesh_nerf_folder(nerf: Any, out: Any, settings: MeshSettings | None = None, *, instances: Any = None,
                      plant: int | None = None, roi: tuple[float, ...] | None = None, map_path: Any = None,
-                     ground_z: float | None = None) -> MeshResult:
+                     ground_z: float | None = None, views: Any = None) -> MeshResult:
     """``pheno mesh``: load the NeRF, extract, write the mesh folder. The region, its ground and
-    the plant's footprint come from ``instances``/``plant`` or ``roi`` (+ ``map_path``)."""
+    the plant's footprint come from ``instances``/``plant`` or ``roi`` (+ ``map_path``); the
+    cameras from ``views`` (a transforms.json), else from what the NeRF's config records."""
     from phenocli.io.meshfolder import write_mesh_folder
     from phenocli.meshing.nerf_field import NerfRadianceField, cameras
     from phenocli.nerf.train import resolve_device
@@ -247,7 +248,7 @@ def mesh_nerf_folder(nerf: Any, out: Any, settings: MeshSettings | None = None, 
     s = replace(settings, roi=None if region is None else (tuple(region[0]), tuple(region[1])), ground_z=g,
                 footprint=None if footprint is None else tuple(map(tuple, footprint)),
                 separate_ground=settings.separate_ground and region is None)
-    res = extract_mesh(field, s, cameras(nerf))
+    res = extract_mesh(field, s, cameras(nerf, views))
     res.artefact.traits["plant"] = plant
     res.artefact.traits["nerf"] = str(nerf)
     write_mesh_folder(out, res.artefact)

@@ -607,7 +607,11 @@ class Trainer:
                 _write_png(tmp / f"{stem}.png", rgb)
                 _write_png(tmp / f"{stem}_vs_truth.png", np.concatenate([truth, rgb], 1))
         s = self.settings
-        config = {"schema": CONFIG_SCHEMA, "transforms": str(self.transforms), "settings": s.to_dict(),
+        # the views by absolute path, and from the NeRF folder (found again when the folder and its
+        # views move together, or from another working directory: pheno mesh needs the cameras)
+        config = {"schema": CONFIG_SCHEMA, "transforms": str(self.transforms.resolve()),
+                  "transforms_from_nerf": os.path.relpath(self.transforms.resolve(), self.out.resolve()),
+                  "settings": s.to_dict(),
                   "box": self.box.to_dict(), "device": str(self.device), "threads": self.threads,
                   "n_train": len(self.train_views), "n_test": len(self.test_views),
                   "image_size": [self.train_views[0].K.w, self.train_views[0].K.h]}

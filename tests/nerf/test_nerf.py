@@ -585,6 +585,37 @@ def test_model_queries(trained, tmp_path: Path) -> None:  # type: ignore[no-unty
     assert metrics["psnr_test"] == pytest.approx(trained[2])
 
 
+def test_mesh_finds_the_views_from_anywhere(sphere: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    """pheno mesh takes its cameras from the transforms.json the NeRF was trained on. A config
+    written with a path relative to where training ran (as `make demo` writes them) is found
+    from another working directory; a folder moved with its views is found from the folder;
+    and where they are nowhere, a warning says what is lost and how to give them (--views)."""
+    import shutil
+
+    from phenocli.meshing.nerf_field import cameras, trained_views
+
+    n = len(json.loads(sphere.read_text())["frames"])
+    run = tmp_path / "run"
+    shutil.copytree(sphere.parent, run / "data" / "plant")
+    folder = run / "work" / "nerf" / "plant"
+    _write(folder / "config.json", {"schema": "phenocli.nerf-config/1", "transforms": "data/plant/transforms.json"})
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert trained_views(folder)[1] == run / "data" / "plant" / "transforms.json"
+    assert len(cameras(folder)) == n
+    # moved with its views: the path from the folder finds them; the recorded one is gone
+    _write(folder / "config.json", {"schema": "phenocli.nerf-config/1", "transforms": str(tmp_path / "gone.json"),
+                                    "transforms_from_nerf": "../../../data/plant/transforms.json"})
+    assert len(cameras(folder)) == n
+    shutil.rmtree(run / "data")
+    assert cameras(folder) == []
+    assert "are not found" in caplog.text and "--views" in caplog.text
+    assert len(cameras(folder, sphere)) == n
+    with pytest.raises(InputError):
+        cameras(folder, tmp_path / "none.json")
+
+
 # -- the command line ---------------------------------------------------------------------------------
 
 def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
@@ -602,6 +633,9 @@ def test_cli_trains_and_writes_the_folder(sphere: Path, tmp_path: Path) -> None:
     assert metrics["psnr_test"] > 5 and 0 < metrics["ssim_test"] <= 1
     config = json.loads((out / "config.json").read_text())
     assert config["schema"] == "phenocli.nerf-config/1"
+    # the views by absolute path and from the folder: pheno mesh finds them from anywhere
+    assert Path(config["transforms"]).is_absolute() and Path(config["transforms"]).is_file()
+    assert (out / config["transforms_from_nerf"]).resolve() == sphere.resolve()
     assert config["settings"]["model"]["n_levels"] == 8 and config["settings"]["steps"] == 6
     assert config["settings"]["model"]["hidden"] == 16 and config["settings"]["batch_rays"] == 128
     assert sorted(p.name for p in (out / "renders").iterdir())[:2] == ["frame_0000.png", "frame_0000_vs_truth.png"]

@@ -20,20 +20,6 @@ from phenocli.perception.ground import CSFParams, csf_ground, ground_and_terrain
 from tests.conftest import run_pheno
 
 
-@pytest.fixture()
-def caplog(caplog: pytest.LogCaptureFixture):  # type: ignore[no-untyped-def]
-    """pytest's caplog, also when the CLI ran in this process before (phenocli's logger then
-    stops propagating to the root logger that caplog listens on)."""
-    import logging
-
-    log = logging.getLogger("phenocli")
-    log.addHandler(caplog.handler)
-    try:
-        yield caplog
-    finally:
-        log.removeHandler(caplog.handler)
-
-
 @pytest.fixture(scope="module")
 def orchard_det(orchard_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("det-orchard") / "instances.json"
