@@ -310,6 +310,17 @@ def _same_as_kept(c: Instance, kept: list[Instance], share: float) -> bool:
     return bool(np.any(d < share * np.maximum(side, min(c.size[0], c.size[1]))))
 
 
+CROWN_LEARNED_SHARE = 0.5
+"""fused: a confirmed classical plant found by its crown alone (no stem seen: a bush hiding its
+stem, a tree seen from above) moves this share of the way to the network's centre. Both are then
+estimates of the stem from the crown, made differently, and their mean is nearer than either:
+on the 30 farms of the matrix (M17), fused positions with the classical crown centre / the mean /
+the network's, in m: nursery 3 0.078 / 0.058 / 0.047, airborne orchard 0 0.083 / 0.063 / 0.070,
+vineyard 26 0.086 / 0.060 / 0.056, nursery 27 0.165 / 0.128 / 0.095, forest 10 0.102 / 0.106 /
+0.141, forest 28 0.096 / 0.102 / 0.134 (the network's tall trees are its weakest); fused passes
+18 / 19 / 19 of 30, the mean never far from the better of the two. Where a stem is seen its
+position stands (0.002-0.02 m on the ground farms)."""
+
 KEEP_TRUNKS = True
 """fused: a classical plant left over whose stem is a fitted trunk ring stays, under any heat."""
 
@@ -319,11 +330,12 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
 
     Each learned plant takes the position, ground and box of the nearest classical stem within
     ``fuse_radius`` times its box's smaller side (one stem per plant, the pairs of least total
-    distance); a learned plant no stem confirms stays when its score reaches ``alone_score``;
-    a classical plant left over stays where the heatmap under it reaches ``confirm_score``
-    (``confirm_score_crown`` for one found by its crown alone: the network saw a plant there,
-    under its threshold) unless it lies within a kept plant
-    (``suppress_share``, as between two peaks: a piece of that plant).
+    distance; for a classical plant found by its crown alone, the position moves
+    ``CROWN_LEARNED_SHARE`` of the way to the network's centre); a learned plant no stem
+    confirms stays when its score reaches ``alone_score``; a classical plant left over stays
+    where the heatmap under it reaches ``confirm_score`` (``confirm_score_crown`` for one found
+    by its crown alone: the network saw a plant there, under its threshold) unless it lies
+    within a kept plant (``suppress_share``, as between two peaks: a piece of that plant).
     """
     from phenocli.evaluation.detect import match
 
@@ -341,7 +353,12 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
             j = by_l[k][0]
             used_c.add(j)
             c = ci[j]  # the classical plant's stem and box (measured from its points), the network's score
-            out.append(Instance(len(out), c.center, c.size, c.yaw, c.height, inst.score, {"confirmed": True}))
+            centre = c.center
+            if not c.extra.get("stem_visible", True):
+                w = CROWN_LEARNED_SHARE
+                centre = (float((1 - w) * c.center[0] + w * inst.center[0]),
+                          float((1 - w) * c.center[1] + w * inst.center[1]), c.center[2])
+            out.append(Instance(len(out), centre, c.size, c.yaw, c.height, inst.score, {"confirmed": True}))
         elif inst.score >= p.alone_score:
             out.append(Instance(len(out), inst.center, inst.size, inst.yaw, inst.height, inst.score,
                                 {"confirmed": False}))

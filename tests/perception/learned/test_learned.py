@@ -344,6 +344,12 @@ def test_fused_needs_less_of_the_network_for_a_plant_found_by_its_crown() -> Non
     got = sorted((round(i.center[0] - origin[0], 2), round(i.center[1] - origin[1], 2)) for i in f.instances)
     assert got == [(2.05, 2.05), (6.05, 8.05)]
     assert len(fuse(le, classical, LearnedParams(confirm_score_crown=0.3)).instances) == 1
+    # confirmed by a plant found by its crown: two estimates of the stem from the crown, their mean
+    # (a stem seen keeps its own position, as above)
+    crown = InstanceSet([at(2.15, 2.25, False)], "map", detector="stems")
+    f = fuse(le, crown, LearnedParams())
+    assert [round(v - o, 3) for v, o in zip(f.instances[0].center[:2], origin[:2], strict=True)] == [2.1, 2.15]
+    assert f.instances[0].center[2] == origin[2] and f.instances[0].size == (0.8, 0.8, 1.0)
 
 
 def test_fused_keeps_classical_where_the_network_does_not_know_the_map() -> None:
