@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -41,13 +42,21 @@ def _farm(seed: int, kind: str, work: Path, view: str | None = None) -> tuple[Pa
     from phenocli.io.pointcloud import write_cloud
     from phenocli.mapping import map_from_bag
     from phenocli.synth import synthesize
-    from phenocli.synth.variety import draw_farm, sensor_models
+    from phenocli.synth.variety import draw_farm, farm_record, sensor_models
 
     d = work / (f"farm_{seed}_{kind}" + (f"_{view}" if view else ""))
     m = d / "map.ply"
-    if m.is_file() and (d / "truth" / "truth.json").is_file():
-        return m, d
     spec = draw_farm(seed, kind, view)  # type: ignore[arg-type]
+    truth = d / "truth" / "truth.json"
+    if m.is_file() and truth.is_file():
+        def choices(rec: dict[str, Any]) -> dict[str, Any]:
+            return {k: v for k, v in rec.items() if k != "key_features"}
+
+        if choices(json.loads(truth.read_text()).get("farm", {})) == choices(json.loads(json.dumps(farm_record(spec)))):
+            return m, d
+        # a farm cached by an older generator (another drift, layout, ...) is not this seed's farm now
+        print(f"farm {seed} {kind}: the generator draws it differently now; synthesising it again", file=sys.stderr)
+        shutil.rmtree(d)
     lidar, drive = sensor_models(spec)
     res = synthesize(d, spec.scene_params(), seed, lidar, drive, "rosbag1", None)
     if res.map_file is None:
