@@ -356,8 +356,8 @@ def fuse(learned: LearnedDetection, classical: InstanceSet, p: LearnedParams | N
             centre = c.center
             if not c.extra.get("stem_visible", True):
                 w = CROWN_LEARNED_SHARE
-                centre = (float((1 - w) * c.center[0] + w * inst.center[0]),
-                          float((1 - w) * c.center[1] + w * inst.center[1]), c.center[2])
+                mid = [float((1 - w) * a + w * b) for a, b in zip(c.center, inst.center, strict=True)]
+                centre = (mid[0], mid[1], mid[2])
             out.append(Instance(len(out), centre, c.size, c.yaw, c.height, inst.score, {"confirmed": True}))
         elif inst.score >= p.alone_score:
             out.append(Instance(len(out), inst.center, inst.size, inst.yaw, inst.height, inst.score,
