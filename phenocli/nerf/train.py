@@ -10,6 +10,7 @@ optimiser moments, occupancy grid, random stream and step.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -609,8 +610,11 @@ class Trainer:
         s = self.settings
         # the views by absolute path, and from the NeRF folder (found again when the folder and its
         # views move together, or from another working directory: pheno mesh needs the cameras)
-        config = {"schema": CONFIG_SCHEMA, "transforms": str(self.transforms.resolve()),
-                  "transforms_from_nerf": os.path.relpath(self.transforms.resolve(), self.out.resolve()),
+        views = self.transforms.resolve()
+        from_nerf = None
+        with contextlib.suppress(ValueError):  # another drive on Windows: the absolute path alone
+            from_nerf = os.path.relpath(views, self.out.resolve())
+        config = {"schema": CONFIG_SCHEMA, "transforms": str(views), "transforms_from_nerf": from_nerf,
                   "settings": s.to_dict(),
                   "box": self.box.to_dict(), "device": str(self.device), "threads": self.threads,
                   "n_train": len(self.train_views), "n_test": len(self.test_views),
