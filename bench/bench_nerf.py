@@ -17,7 +17,8 @@ plain wall time. Evaluation time is never counted.
     .venv/bin/python bench/bench_nerf.py --only speed --repeats 3
     .venv/bin/python bench/bench_nerf.py --eval work/nerf/ground --threads 1   # 8 views at 320x240
 
-The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pass) with
+The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pass, rows, topdown,
+lit) with
 ``--scene KIND`` (built into ``work/bench/nerf/scenes/KIND`` on first use), and the peer:
 
     .venv/bin/python bench/bench_nerf.py --peer nerfacto --scene ground --budget 2 --clock cpu
@@ -97,7 +98,8 @@ def run(data: Path, out: Path, marks_s: list[float], kind: str, log_every: int =
             t0 = time.perf_counter()
             ev = t.evaluate()
             rows.append({"mark_s": pending.pop(0), "steps": info.step, "psnr": ev["psnr_test"],
-                         "ssim": ev["ssim_test"], "eval_s": time.perf_counter() - t0,
+                         "psnr_aligned": ev["psnr_test_aligned"], "ssim": ev["ssim_test"],
+                         "eval_s": time.perf_counter() - t0,
                          "wall_s": t.train_seconds, "cpu_s": t.train_cpu_seconds, **t.throughput()})
             print(f"    -> {rows[-1]['mark_s'] / 60:.1f} min: step {info.step}, PSNR {ev['psnr_test']:.2f} dB",
                   file=sys.stderr)
@@ -113,15 +115,16 @@ def curve(data: Path, out: Path, marks_min: list[float], kind: str, repeats: int
     runs = [run(data, out / f"curve{r}", [60 * m for m in marks_min], kind, seed=r) for r in range(repeats)]
     print(f"\nheld-out PSNR vs training time on {data.parent.name} ({kind} clock, median of {repeats}; "
           f"preset cpu, 1 thread)")
-    print(f"{'minutes':>8}{'steps':>8}{'PSNR dB':>9}{'SSIM':>7}{'samples/ray':>13}{'grid occ.':>10}{'wall s':>8}")
+    print(f"{'minutes':>8}{'steps':>8}{'PSNR dB':>9}{'aligned':>9}{'SSIM':>7}{'samples/ray':>13}{'grid occ.':>10}"
+          f"{'wall s':>8}")
     table = []
     for k, m in enumerate(marks_min):
         rows = [r[k] for r in runs if len(r) > k]
         med = {key: statistics.median(row[key] for row in rows) for key in
-               ("steps", "psnr", "ssim", "samples_per_ray", "grid_occupied", "wall_s")}
+               ("steps", "psnr", "psnr_aligned", "ssim", "samples_per_ray", "grid_occupied", "wall_s")}
         table.append({"minutes": m, **med})
-        print(f"{m:>8.1f}{med['steps']:>8.0f}{med['psnr']:>9.2f}{med['ssim']:>7.3f}{med['samples_per_ray']:>13.1f}"
-              f"{med['grid_occupied']:>10.3f}{med['wall_s']:>8.0f}")
+        print(f"{m:>8.1f}{med['steps']:>8.0f}{med['psnr']:>9.2f}{med['psnr_aligned']:>9.2f}{med['ssim']:>7.3f}"
+              f"{med['samples_per_ray']:>13.1f}{med['grid_occupied']:>10.3f}{med['wall_s']:>8.0f}")
     return {"curve": table}
 
 
@@ -278,10 +281,10 @@ def score_renders(data: Path, renders: Path, frames: list[str]) -> dict[str, flo
     import numpy as np
 
     from phenocli.nerf.data import load_views
-    from phenocli.nerf.metrics import psnr, ssim
+    from phenocli.nerf.metrics import color_aligned, psnr, ssim
 
     truth = {Path(v.name).name: v.image[:, :, :3] for v in load_views(data)}
-    ps, ss = [], []
+    ps, ss, pa = [], [], []
     for name in frames:
         import cv2
 
@@ -289,9 +292,11 @@ def score_renders(data: Path, renders: Path, frames: list[str]) -> dict[str, flo
         if raw is None:
             raise SystemExit(f"the peer wrote no render for {name}")
         img = raw[:, :, ::-1].astype(np.float32) / 255
-        ps.append(psnr(img, truth[Path(name).name]))
-        ss.append(ssim(img, truth[Path(name).name]))
-    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss))}
+        t = truth[Path(name).name]
+        ps.append(psnr(img, t))
+        ss.append(ssim(img, t))
+        pa.append(psnr(color_aligned(img, t), t))
+    return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "psnr_aligned": float(np.mean(pa))}
 
 
 def _ours(data: Path, out: Path, seconds: float, kind: str, threads: int) -> dict[str, Any]:
@@ -344,7 +349,7 @@ def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: P
     ours_dir = out / "ours"
     metrics = _ours(data, ours_dir, 60 * minutes, kind, threads)
     ours = {"method": "phenocli", "steps": metrics["steps"], "psnr": metrics["psnr_test"],
-            "ssim": metrics["ssim_test"],
+            "psnr_aligned": metrics.get("psnr_test_aligned"), "ssim": metrics["ssim_test"],
             "train_s": metrics["train_cpu_seconds" if kind == "cpu" else "train_seconds"],
             "eval_s": metrics["eval_seconds"], "threads": metrics["threads"], "n_test": len(metrics["test_frames"])}
     pout = out / "nerfacto"
@@ -364,12 +369,13 @@ def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: P
     label = data.parent.name
     print(f"\n{label}: {minutes:g} min ({kind} clock), same split and threads"
           + ("; mesh without a map (pheno mesh), errors over the truth plant's" if truth.is_file() else ""))
-    print(f"{'method':<10}{'threads':>8}{'steps':>7}{'PSNR dB':>9}{'SSIM':>7}{'train s':>9}{'eval s':>8}{'views':>6}"
-          f"{'Chamfer %':>10}{'height %':>9}{'crown %':>8}")
+    print(f"{'method':<10}{'threads':>8}{'steps':>7}{'PSNR dB':>9}{'aligned':>9}{'SSIM':>7}{'train s':>9}{'eval s':>8}"
+          f"{'views':>6}{'Chamfer %':>10}{'height %':>9}{'crown %':>8}")
     for r in (ours, theirs):
         m = "".join(f"{r[k]:>{w}.2f}" if k in r else f"{'-':>{w}}"
                     for k, w in (("chamfer_pct", 10), ("height_pct", 9), ("crown_pct", 8)))
-        print(f"{r['method']:<10}{r['threads']:>8}{r['steps']:>7}{r['psnr']:>9.2f}{r['ssim']:>7.3f}"
+        al = f"{r['psnr_aligned']:>9.2f}" if r.get("psnr_aligned") is not None else f"{'-':>9}"
+        print(f"{r['method']:<10}{r['threads']:>8}{r['steps']:>7}{r['psnr']:>9.2f}{al}{r['ssim']:>7.3f}"
               f"{r['train_s']:>9.0f}{r['eval_s']:>8.0f}{r['n_test']:>6}{m}")
     return {"peer": [ours, theirs], "minutes": minutes}
 
@@ -390,7 +396,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--data", type=Path, help="a transforms.json (default: the plant datasets)")
     ap.add_argument("--scene", action="append", help="an issue-14 scene kind (ground, infinity, greenhouse, "
-                    "pass); repeat for several")
+                    "pass, rows, topdown, lit); repeat for several")
     ap.add_argument("--peer", choices=["nerfacto"], help="run this peer beside phenocli (and nothing else)")
     ap.add_argument("--peer-venv", type=Path, default=ROOT / "work" / "peers" / "nerfstudio")
     ap.add_argument("--budget", type=float, default=2.0, help="--peer: minutes of training for each method")

@@ -33,6 +33,14 @@ log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
+RIGHT_PLANE_RATIO = 0.3
+"""``up_vector``: the cameras' right axes span a plane where their second singular value is at
+least this share of the first (right axes 35 degrees apart or more, about)."""
+AGREE_SHARE = 0.9
+"""``up_vector``: the cameras' up axes agree (the cameras are held upright) where their mean is at
+least this long; shorter, they cancel (a heading that turns between lines of a top-down pass)."""
+
+
 GROUND_TILT_DEG = 20.0
 """A ground plane faces up within this angle (fields slope a few degrees, SfM's up is rough)."""
 GROUND_MIN_SHARE = 0.05
@@ -46,6 +54,9 @@ FACING_UP = 0.2
 that an underside (of the ground, of the region closing a solid) is not ground. A thin ground
 slab whose top and underside share the inlier band averages 0.25-0.45 (the pass scene's NeRF;
 0.5 found no ground there); an underside -0.4 to -0.65 (the four NeRF scenes)."""
+UPWARD = 0.5
+"""RANSAC looks for the ground among vertices whose normal is within 60 degrees of up (a rough
+ground's normals spread; a wall's are level)."""
 GROUND_LAYER = 6.0
 """A rough ground's surface in a NeRF is a layer a few cm thick that RANSAC takes as several
 planes: those within this many inlier tolerances above the lowest are the same ground, and the
@@ -88,12 +99,31 @@ class GroundPlane:
 
 
 def up_vector(c2w: F64 | None) -> F64:
-    """Mean camera up (OpenGL y) of ``(n, 4, 4)`` poses, or +z without cameras."""
+    """World up from ``(n, 4, 4)`` OpenGL poses, or +z without cameras.
+
+    A camera held level has its right axis (x) horizontal whichever way it looks (nerfstudio's
+    "vertical" orientation). Where the right axes span a plane (rings around a plant) up is that
+    plane's normal, the right axes' least singular vector; where they are nearly one axis (a pass
+    along one side of a row, a top-down pass flown back and forth along lines) up is in the plane
+    across it: the cameras' mean up axis (y) there, or, where those cancel (a drone's heading
+    turning with each line), the way opposite to where the cameras look. The sign: that of the
+    cameras' up axes, or where they do not agree, away from where the cameras look. A nadir
+    pass flown all in one heading cannot be told from level cameras looking ahead by the
+    rotations alone: it is taken for the latter."""
     if c2w is None or len(c2w) == 0:
         return np.array([0.0, 0.0, 1.0])
     u = c2w[:, :3, 1].mean(0)
-    n = float(np.linalg.norm(u))
-    return u / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
+    back = c2w[:, :3, 2].mean(0)  # OpenGL: the cameras look down -z
+    sv, vt = np.linalg.svd(c2w[:, :3, 0], full_matrices=False)[1:]
+    hint = u if np.linalg.norm(u) >= AGREE_SHARE else back
+    if len(c2w) >= 3 and sv[1] > RIGHT_PLANE_RATIO * sv[0]:
+        n = vt[2]
+        return n if float(n @ hint) >= 0 else -n
+    w = hint - vt[0] * float(vt[0] @ hint)
+    if np.linalg.norm(w) < 1e-6:
+        w = u
+    norm = float(np.linalg.norm(w))
+    return w / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
 
 
 def look_point(c2w: F64) -> F64:
@@ -127,8 +157,14 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
     o3d.utility.random.seed(seed)
     # the ground passes below where the cameras look: what lies above is never a candidate (a
     # sheet there, top and underside, can hold a third of the vertices and every RANSAC try)
-    rest = np.arange(len(v)) if above is None else np.flatnonzero((v - above) @ up < 0)
-    n_cand = max(len(rest), 1)
+    cand = np.ones(len(v), bool) if above is None else (v - above) @ up < 0
+    n_cand = max(int(cand.sum()), 1)
+    if normals is not None:
+        # only surface that faces up can be the ground's top: walls (the sides of a region closed
+        # as unseen matter, a box's faces) would take every RANSAC try first (a top-down pass,
+        # whose ground is rough: six vertical planes, no ground)
+        cand &= normals @ up > UPWARD
+    rest = np.flatnonzero(cand)
     found: list[GroundPlane] = []
     cos_tilt = np.cos(np.radians(GROUND_TILT_DEG))
     origin = v.mean(0)
@@ -192,6 +228,12 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
 
     up = up_vector(c2w)
     look = look_point(c2w) if c2w is not None and len(c2w) else None
+    if look is not None and c2w is not None:
+        # cameras that look down on the plant from above (a top-down pass) aim at the ground
+        # around it: the ground passes below them, not below that point
+        lowest = float((c2w[:, :3, 3] @ up).min())
+        if float(look @ up) < lowest:
+            look = look + up * (lowest - float(look @ up))
     # RANSAC inliers within half the band: the band is cut above the plane, the plane is the surface
     g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None, look)
     if g is None or len(f) == 0:

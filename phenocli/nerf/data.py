@@ -203,8 +203,14 @@ class RayBank:
 
     def sample(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
         """``n`` random rays: origins, directions ``(n, 3)`` and colours ``(n, 3 or 4)``."""
+        o, d, rgb, _ = self.sample_views(n, generator)
+        return o, d, rgb
+
+    def sample_views(self, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``sample`` and the index ``(n,)`` of the view each ray comes from."""
         i = torch.randint(0, len(self), (n,), generator=generator, device=self.dirs.device)
-        return self.origins[self.view[i]], self.dirs[i], self.rgb[i]
+        v = self.view[i]
+        return self.origins[v], self.dirs[i], self.rgb[i], v
 
 
 def plant_box(instances: str | Path, transforms: str | Path,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["psnr", "ssim"]
+__all__ = ["color_aligned", "psnr", "ssim"]
 
 
 def psnr(a: npt.NDArray, b: npt.NDArray) -> float:
@@ -36,3 +36,15 @@ def ssim(a: npt.NDArray, b: npt.NDArray) -> float:
         m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
         vals.append(m[5:-5, 5:-5].mean() if min(m.shape) > 10 else m.mean())
     return float(np.mean(vals))
+
+
+def color_aligned(render: npt.NDArray, truth: npt.NDArray) -> npt.NDArray[np.float64]:
+    """``render`` ``(h, w, 3)`` after the affine colour map (3x3 and an offset, least squares)
+    that brings it nearest to ``truth``: a held-out photo's exposure and white balance are not
+    known to the model, so its PSNR is also given after this map (as the benchmarks of
+    appearance-varying captures do); what is left is the model's error, not the camera's."""
+    r = np.asarray(render, np.float64).reshape(-1, 3)
+    t = np.asarray(truth, np.float64)[..., :3].reshape(-1, 3)
+    X = np.hstack([r, np.ones((len(r), 1))])
+    M, *_ = np.linalg.lstsq(X, t, rcond=None)
+    return np.clip(X @ M, 0.0, 1.0).reshape(np.shape(render))

@@ -9,7 +9,15 @@ images, the plant's truth mesh and its traits:
 - ``infinity``: on a small square of soil, everything else an environment at infinity (sky);
 - ``greenhouse``: on a floor between near walls and benches, sky above (no roof);
 - ``pass``: on open ground, seen by a robot passing along one side at two heights (no view
-  from behind), with two neighbouring plants in the row.
+  from behind), with two neighbouring plants in the row;
+- ``rows``: the row with neighbours and trellis posts between the plants, seen by a robot
+  passing along both sides at two heights;
+- ``topdown``: on open ground, seen from 2.6 m by a top-down pass (three lines flown back and
+  forth, the cameras tilted a little towards the plant, as a drone or a gantry sees it);
+- ``lit``: the ground scene with light that changes between views, as a capture of some
+  minutes outdoors has: clouds pass (the direct sunlight falls to half and comes back, the
+  shadows soften), and the camera's auto-exposure and white balance change from shot to shot.
+  What each view got is in ``scene.json`` (``lighting``).
 
 Rendered by ``phenocli.synth.camera.CameraRenderer`` (procedural texture fixed on the surfaces,
 sun and cast shadows, sky where nothing is hit), supersampled ``SUPERSAMPLE`` x per axis and
@@ -37,7 +45,7 @@ from phenocli.nerf.testscene import look_at
 __all__ = ["SCENE_KINDS", "NerfScene", "build_nerf_scene", "plant_mesh"]
 
 F64 = npt.NDArray[np.float64]
-SceneKind = Literal["ground", "infinity", "greenhouse", "pass"]
+SceneKind = Literal["ground", "infinity", "greenhouse", "pass", "rows", "topdown", "lit"]
 SCENE_KINDS: tuple[str, ...] = get_args(SceneKind)
 
 SUPERSAMPLE = 2
@@ -62,6 +70,8 @@ class NerfScene:
     ground_z: float
     center: tuple[float, float, float]
     """Where the cameras look (the plant's middle)."""
+    lighting: list[dict[str, float]] | None = None
+    """``lit``: per view, the sun's strength, the exposure gain and the white balance (r, g, b)."""
 
 
 def _leaf(centre: F64, normal: F64, along: F64, length: float, width: float) -> tuple[F64, npt.NDArray[np.int32]]:
@@ -151,17 +161,39 @@ def _setting(kind: str, rng: np.random.Generator) -> list[tuple[F64, npt.NDArray
                 out.append((*_box([x - 0.12, y - 0.12, 0.8], [x + 0.12, y + 0.12, 1.0]), "pot", -1))
         return out
     out = [(*_quad(0, 0, FAR_GROUND, FAR_GROUND, 0.0), "ground", -1)]
-    if kind == "pass":  # the row: neighbours at 1.6 m either side
+    if kind in ("pass", "rows"):  # the row: neighbours at 1.6 m either side
         for k, x in enumerate((-1.6, 1.6)):
             for v, f, m in plant_mesh(seed=int(rng.integers(1 << 30)), height=1.2, crown=0.8, n_leaves=350,
                                       base=(x, 0.0, 0.0)):
                 out.append((v, f, m, k + 1))
+    if kind == "rows":  # trellis posts between the plants, and a wire along their tops
+        for x in (-0.85, 0.85, -2.4, 2.4):
+            out.append((*_box([x - 0.04, -0.04, 0.0], [x + 0.04, 0.04, 1.8]), "wood", -1))
+        out.append((*_box([-2.4, -0.006, 1.70], [2.4, 0.006, 1.712]), "metal", -1))
     return out
 
 
 def _poses(kind: str, n_views: int, centre: F64) -> list[F64]:
-    """OpenGL camera-to-world poses: two rings (ground, infinity, greenhouse) or a pass along one side."""
+    """OpenGL camera-to-world poses: two rings (ground, infinity, greenhouse, lit), a pass along
+    one side (pass) or both (rows), or a top-down pass (topdown)."""
     out = []
+    if kind == "rows":  # four strips: each side of the row at two heights
+        strip = max(n_views // 4, 1)
+        for k in range(n_views):
+            s, i = divmod(k, strip)
+            side, high = (-1.0 if s % 2 == 0 else 1.0), s >= 2
+            x = -1.5 + 3.0 * i / max(strip - 1, 1)
+            out.append(look_at([x, 1.6 * side, 1.5 if high else 0.8], [x * 0.35, 0.0, centre[2]]))
+        return out
+    if kind == "topdown":  # three lines flown back and forth; the heading turns with each line
+        line = max(n_views // 3, 1)
+        for k in range(n_views):
+            j, i = divmod(k, line)
+            heading = 1.0 if j % 2 == 0 else -1.0
+            x = heading * (-1.6 + 3.2 * i / max(line - 1, 1))
+            y = (j - 1) * 0.9
+            out.append(look_at([x, y, 2.6], [0.25 * x, 0.25 * y, 0.0], up=(heading, 0.0, 0.0)))
+        return out
     if kind == "pass":
         half = n_views // 2
         for k in range(n_views):
@@ -178,6 +210,21 @@ def _poses(kind: str, n_views: int, centre: F64) -> list[F64]:
         z = 0.7 if ring == 0 else 1.6
         out.append(look_at([radius * np.cos(a), radius * np.sin(a), z], centre))
     return out
+
+
+def _lighting(n_views: int, rng: np.random.Generator) -> list[dict[str, float]]:
+    """``lit``: per view in capture order, the direct sun's strength (clouds drift over: a smooth
+    dip to about half), the auto-exposure's gain (within half a stop either way, partly
+    following the light) and a white balance (a few per cent per channel, mean 1)."""
+    t = np.arange(n_views) / max(n_views, 1)
+    p1, p2 = rng.uniform(0, 2 * np.pi, 2)
+    cloud = 0.5 + 0.25 * np.cos(2 * np.pi * 1.5 * t + p1) + 0.25 * np.cos(2 * np.pi * 0.7 * t + p2)
+    sun = 1.0 - 0.5 * np.clip(cloud, 0, 1)
+    gain = 2.0 ** (rng.uniform(-0.3, 0.3, n_views) + 0.4 * (0.75 - sun))
+    wb = 1.0 + rng.uniform(-0.05, 0.05, (n_views, 3))
+    wb /= wb.mean(1, keepdims=True)
+    return [{"sun": float(sun[k]), "gain": float(gain[k]), "wb_r": float(wb[k, 0]), "wb_g": float(wb[k, 1]),
+             "wb_b": float(wb[k, 2])} for k in range(n_views)]
 
 
 def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int = 200, seed: int = 0) -> NerfScene:
@@ -207,9 +254,14 @@ def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int
     (folder / "images").mkdir(parents=True, exist_ok=True)
     (folder / "truth").mkdir(parents=True, exist_ok=True)
     frames = []
+    lighting = _lighting(n_views, np.random.default_rng(seed + 101)) if kind == "lit" else None
     for k, c2w in enumerate(_poses(kind, n_views, centre)):
+        if lighting is not None:
+            renderer.sun_strength = lighting[k]["sun"]
         fine = renderer.render(c2w @ GL_FROM_OPTICAL, big).astype(np.float32)
         img = np.asarray(cv2.resize(fine, (size, size), interpolation=cv2.INTER_AREA))
+        if lighting is not None:  # the camera's exposure and white balance, before quantising
+            img = img * lighting[k]["gain"] * np.array([lighting[k][c] for c in ("wb_r", "wb_g", "wb_b")])
         name = f"images/frame_{k:04d}.png"
         cv2.imwrite(str(folder / name), np.clip(np.round(img), 0, 255).astype(np.uint8)[:, :, ::-1])
         frames.append(CameraFrame(name, c2w))
@@ -218,7 +270,7 @@ def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int
     mesh_path = folder / "truth" / "plant.ply"
     trimesh.Trimesh(pv, pf, process=False).export(mesh_path)
     info = NerfScene(kind, path, mesh_path, float(hi[2] - lo[2]), (float(hi[0] - lo[0]), float(hi[1] - lo[1])),
-                     0.0, (float(centre[0]), float(centre[1]), float(centre[2])))
+                     0.0, (float(centre[0]), float(centre[1]), float(centre[2])), lighting)
     d = asdict(info)
     d.update(transforms=str(path), truth_mesh=str(mesh_path))
     (folder / "scene.json").write_text(json.dumps(d, indent=2) + "\n")

@@ -26,8 +26,8 @@ import torch
 from phenocli.errors import InputError, RunError
 from phenocli.log import get_logger
 from phenocli.nerf.data import RayBank, SceneBox, View, load_views, scene_box, split, view_rays
-from phenocli.nerf.field import FieldConfig
-from phenocli.nerf.metrics import psnr, ssim
+from phenocli.nerf.field import FieldConfig, ViewAppearance
+from phenocli.nerf.metrics import color_aligned, psnr, ssim
 from phenocli.nerf.model import CHECKPOINT_NAME, NerfModel, model_from_checkpoint
 from phenocli.nerf.render import RenderOptions, render_rays
 
@@ -39,6 +39,7 @@ PARTIAL_NAME = "checkpoint.partial.pt"
 METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 DIST_WEIGHT = 0.01
 """mip-NeRF 360's λ_dist, the default in contracted space."""
+
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
 BG_WARMUP = 300
 """Steps of ``bg_warmup`` where it is on (auto)."""
@@ -90,7 +91,12 @@ class NerfSettings:
     weight_decay: float = 1e-6
     """L2 on the MLP weights (not on the hash table), as Instant-NGP."""
     occ_weight: float = 0.01
-    """λ_occ of the FreeNeRF occlusion term; 0 turns it off."""
+    """λ_occ of the FreeNeRF occlusion term; 0 turns it off. It penalises density in the first
+    ``occ_k`` steps of every ray. Off, with the box from the poses (6 CPU-minutes, one thread,
+    0.01 -> 0): the greenhouse scene 23.07 -> 24.08 dB, whose walls and benches stand in front
+    of the lenses; the ground plane 25.67 -> 25.77, infinity 24.12 -> 24.12, pass 24.65 -> 24.47;
+    the sample greenhouse's plants around their box, 600 steps: 25.51 -> 25.40 and 25.90 ->
+    25.81 dB. Left on: see the note of issue 14 for what the meshes said."""
     occ_k: int = 32
     """K: the occlusion term penalises the density of the first K marching steps of each ray."""
     dist_weight: float | None = None
@@ -153,6 +159,12 @@ class NerfSettings:
     infinity (2 CPU-min before) 22.6 % -> 1.26 %, greenhouse 26.5 % -> 1.34 %, pass 41.0 % ->
     1.18 %, the ground plane 3.4 % -> 1.16 % (with the mesh's ground found below where the
     cameras look, under a patchy ground and a sheet of haze: :mod:`phenocli.meshing.ground`)."""
+    appearance: bool = False
+    """A gain per colour channel and training view (``ViewAppearance``) for photos whose exposure
+    or white balance changes between shots (a phone's auto-exposure, clouds passing). Off by
+    default: where the light does not change the gains take up what the field has not learned
+    yet, view by view, and the held-out views, rendered with the views' mean, lose by it (the
+    greenhouse scene, 6 CPU-minutes: see the note of issue 14)."""
     bg_warmup: int | None = None
     """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
     second on one CPU thread) to the training rays (contract: those that look above the cameras'
@@ -324,6 +336,8 @@ class Trainer:
                 stored.space = "box"
             if "shell_density" not in ck["settings"]:  # written before it existed: world density
                 stored.shell_density = False
+            if "appearance" not in ck["settings"]:  # written before it existed: no colour maps
+                stored.appearance = False
             # a resumed run keeps its model and schedule; only the stopping rule may change
             stored.steps, stored.minutes = settings.steps, settings.minutes
             stored.device, stored.threads = settings.device, settings.threads
@@ -367,12 +381,15 @@ class Trainer:
         self.model = NerfModel(s.model, self.box, opts, int(s.grid_res or 64), self.device)
         self.model.grid.decay = float(s.grid_decay or 0.95)
         self.bank = RayBank(self.train_views, self.box, self.device)
+        self.appearance = ViewAppearance(len(self.train_views)).to(self.device) if s.appearance else None
+        """The training views' colour maps (``appearance``), or None."""
         mlp_params = [p for n, p in self.model.field.named_parameters() if not n.startswith("encoding.")]
         mlp_params += list(self.model.background.parameters())
-        self.opt = torch.optim.Adam(
-            [{"params": [self.model.field.encoding.embeddings], "weight_decay": 0.0},
-             {"params": mlp_params, "weight_decay": s.weight_decay}],
-            lr=s.lr, betas=(0.9, 0.99), eps=1e-15)
+        groups: list[dict[str, Any]] = [{"params": [self.model.field.encoding.embeddings], "weight_decay": 0.0},
+                                        {"params": mlp_params, "weight_decay": s.weight_decay}]
+        if self.appearance is not None:
+            groups.append({"params": list(self.appearance.parameters()), "weight_decay": 0.0})
+        self.opt = torch.optim.Adam(groups, lr=s.lr, betas=(0.9, 0.99), eps=1e-15)
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(s.seed)
         self.step, self.train_seconds, self.train_cpu_seconds = 0, 0.0, 0.0
@@ -385,6 +402,8 @@ class Trainer:
         self.samples, self.candidates, self.after_grid, self.rays = 0, 0, 0, 0
         if ck is not None:
             self.model.load_state_dict(ck["model"])
+            if self.appearance is not None:
+                self.appearance.load_state_dict(ck["appearance"])
             self.opt.load_state_dict(ck["optimizer"])
             self.gen.set_state(ck["rng"].cpu() if self.device.type == "cpu" else ck["rng"])
             self.step, self.train_seconds = int(ck["step"]), float(ck["train_seconds"])
@@ -408,6 +427,7 @@ class Trainer:
                 "settings": self.settings.to_dict(),
                 "field_config": self.settings.model.to_dict(), "box": self.box.to_dict(),
                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "appearance": None if self.appearance is None else self.appearance.state_dict(),
                 "rng": self.gen.get_state(),
                 "stats": {"samples": self.samples, "candidates": self.candidates, "after_grid": self.after_grid,
                           "rays": self.rays},
@@ -508,7 +528,7 @@ class Trainer:
             warm = self.step < int(s.grid_warmup or 0)
             m.update_grid(self.gen, all_cells=warm, cull=not warm,
                           relative=not s.shell_density or self.step < GRID_RELATIVE_WARMUPS * int(s.grid_warmup or 0))
-        o, d, target = self.bank.sample(int(s.batch_rays or 1024), self.gen)
+        o, d, target, view = self.bank.sample_views(int(s.batch_rays or 1024), self.gen)
         jitter = torch.rand(o.shape[0], generator=self.gen, device=self.device)
         bg = None
         if target.shape[1] == 4:  # RGBA: composite the truth over the background the model renders
@@ -519,7 +539,8 @@ class Trainer:
                 bg = m.background(d).detach()
             target = target[:, :3] * a + bg * (1 - a)
         out = render_rays(m.field, m.background, m.grid, o, d, m.render_options, jitter=jitter, bg=bg)
-        mse = torch.mean((out.rgb - target) ** 2)
+        rgb = out.rgb if self.appearance is None else self.appearance(out.rgb, view)
+        mse = torch.mean((rgb - target) ** 2)
         loss = mse + s.occ_weight * out.occ if s.occ_weight > 0 else mse
         if out.dist is not None:
             loss = loss + float(s.dist_weight or 0.0) * out.dist
@@ -573,12 +594,14 @@ class Trainer:
         for v, r in zip(views, renders, strict=True):
             alpha = v.image.shape[2] == 4
             truth = v.image[:, :, :3] * v.image[:, :, 3:] + (1 - v.image[:, :, 3:]) if alpha else v.image
-            per.append({"frame": v.name, "psnr": psnr(r["rgb"], truth), "ssim": ssim(r["rgb"], truth)})
+            per.append({"frame": v.name, "psnr": psnr(r["rgb"], truth), "ssim": ssim(r["rgb"], truth),
+                        "psnr_aligned": psnr(color_aligned(r["rgb"], truth), truth)})
             if keep_images:
                 images.append((r["rgb"], truth))
         self.model.field.train()
         out: dict[str, Any] = {"psnr_test": float(np.mean([q["psnr"] for q in per])) if per else None,
                                "ssim_test": float(np.mean([q["ssim"] for q in per])) if per else None,
+                               "psnr_test_aligned": float(np.mean([q["psnr_aligned"] for q in per])) if per else None,
                                "per_frame": per}
         if keep_images:
             out["images"] = images
@@ -621,6 +644,7 @@ class Trainer:
                   "image_size": [self.train_views[0].K.w, self.train_views[0].K.h]}
         write_json(self.out / "config.json", config)
         metrics = {"schema": METRICS_SCHEMA, "psnr_test": ev["psnr_test"], "ssim_test": ev["ssim_test"],
+                   "psnr_test_aligned": ev["psnr_test_aligned"],
                    "steps": self.step, "train_seconds": self.train_seconds,
                    "train_cpu_seconds": self.train_cpu_seconds, "eval_seconds": eval_seconds,
                    "eval_estimate_seconds": self.eval_estimate, "stopped_for_eval": self.stopped_for_eval,

@@ -132,6 +132,8 @@ class CameraRenderer:
             tint.append(np.ones(3) if r is None else r.uniform([0.85, 0.85, 0.8], [1.15, 1.1, 1.2]))
         self.tint = np.array(tint)
         self.sun = np.asarray(sun, dtype=np.float64) / np.linalg.norm(np.asarray(sun, dtype=np.float64))
+        self.sun_strength = 1.0
+        """The direct sunlight's share of a clear sky's (below 1: a cloud passes; ambient stays)."""
 
     def _cast(self, origins: F64, dirs: F64) -> tuple[F64, npt.NDArray[np.int64], F64]:
         import open3d as o3d
@@ -183,7 +185,7 @@ class CameraRenderer:
             so = p[lit] + nh[lit] * 2e-3
             _, sg, _ = self._cast(so, np.broadcast_to(self.sun, so.shape))
             shadow[np.flatnonzero(lit)[sg >= 0]] = True
-        light = 0.42 + 0.7 * lam * ~shadow
+        light = 0.42 + 0.7 * self.sun_strength * lam * ~shadow
         rgb[hit] = base * light[:, None]
         return rgb
 

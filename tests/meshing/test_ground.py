@@ -118,3 +118,27 @@ def test_the_plant_is_what_the_cameras_centre_on() -> None:
     t = res.artefact.traits
     assert t["height_m"] == pytest.approx(1.36, rel=0.03)
     assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
+
+
+@pytest.mark.parametrize("kind", ["ground", "pass", "rows", "topdown"])
+def test_up_is_found_from_the_cameras_in_any_frame(kind: str) -> None:
+    """World up from the poses alone, whichever way the world frame is turned: rings (the right
+    axes span a plane), passes along a row (they do not: the cameras' own up axis), and a
+    top-down pass flown back and forth (the cameras' up axes cancel: they look down)."""
+    from scipy.spatial.transform import Rotation
+
+    from phenocli.meshing.ground import up_vector
+    from phenocli.nerf.scenes import _poses
+
+    poses = np.stack(_poses(kind, 48, np.array([0.0, 0.0, 0.77])))
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        M = np.eye(4)
+        M[:3, :3] = Rotation.from_rotvec(rng.normal(0, 1.0, 3)).as_matrix()
+        M[:3, 3] = rng.uniform(-5e5, 5e5, 3)
+        up = up_vector(M @ poses)
+        assert float(up @ M[:3, 2]) > np.cos(np.radians(2.0)), (kind, up)
+    # a camera's own up axis would have said "along the first line" for the top-down pass
+    if kind == "topdown":
+        mean_y = poses[:, :3, 1].mean(0)
+        assert abs(float(mean_y[2])) < 0.2

@@ -776,3 +776,48 @@ def test_downscale_and_distortion(tmp_path: Path) -> None:
                                 np.array([K.k1, K.k2, K.p1, K.p2]))
     u, v = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
     assert np.abs(proj[:, 0, :] - np.stack([u.ravel(), v.ravel()], -1)).max() < 1e-3
+
+
+def test_each_views_exposure_is_learned_not_put_into_the_field(tmp_path: Path) -> None:
+    """Photos whose exposure and white balance change from view to view: each training view's
+    gains follow its camera's (the field keeps one appearance, the views' mean), and the held-out
+    views, rendered with that appearance, score higher than without the gains."""
+    import cv2
+
+    from phenocli.io.transforms import read_transforms
+    from phenocli.nerf.testscene import sphere_dataset
+    from phenocli.nerf.train import Trainer
+
+    data = sphere_dataset(tmp_path / "lit", n_views=20, size=32)
+    rng = np.random.default_rng(5)
+    gains = 2.0 ** rng.uniform(-0.5, 0.5, 20)
+    wb = 1.0 + rng.uniform(-0.08, 0.08, (20, 3))
+    t = read_transforms(data)
+    for k, fr in enumerate(t.frames):
+        p = str(data.parent / fr.file_path)
+        img = cv2.imread(p).astype(np.float64) * gains[k] * wb[k, ::-1] * 0.6  # BGR; dimmed: nothing clips
+        cv2.imwrite(p, np.clip(np.round(img), 0, 255).astype(np.uint8))
+    assert Trainer(data, tmp_path / "default", _settings(steps=1)).appearance is None  # opt-in
+    on = Trainer(data, tmp_path / "on", _settings(steps=300, appearance=True))
+    assert on.appearance is not None
+    assert torch.equal(on.appearance.gains(), torch.ones(len(on.train_views), 3))
+    on.run()
+    off = Trainer(data, tmp_path / "off", _settings(steps=300))
+    off.run()
+    assert off.appearance is None
+    train_idx = [k for k in range(20) if k % 8 != 0]
+    with torch.no_grad():  # each view's gains on the scene's mean colour, against the camera's
+        g = on.appearance.gains()
+        assert float(g.log().mean(0).abs().max()) < 1e-5  # the field's appearance: the views' mean
+        c0 = on.bank.rgb[:, :3].mean(0)
+        learned = ((g * c0).sum(1) / c0.sum()).numpy()
+    truth = gains[train_idx] * (wb[train_idx] * c0.numpy()).sum(1) / c0.sum().item()
+    # the view-dependent colour can take some of it (a view's direction is its own): not all
+    assert np.corrcoef(learned, truth)[0, 1] > 0.7
+    e_on, e_off = on.evaluate(), off.evaluate()
+    assert e_on["psnr_test_aligned"] >= e_on["psnr_test"]
+    assert e_on["psnr_test"] > e_off["psnr_test"] + 0.5, (e_on, e_off)
+    # resumed, the gains come back
+    on.save()
+    again = Trainer(data, tmp_path / "on", _settings(steps=300, appearance=True), resume=True)
+    assert again.appearance is not None and torch.equal(again.appearance.gains(), g)

@@ -36,3 +36,33 @@ def test_scene_is_deterministic_and_loads(tmp_path: Path) -> None:
     assert split(48, 8)[1] == [0, 8, 16, 24, 32, 40]  # the held-out views: every 8th
     with pytest.raises(InputError):
         build_nerf_scene("moon", tmp_path / "c")
+
+
+def test_more_scenes_rows_topdown_and_changing_light(tmp_path: Path) -> None:
+    """rows: both sides of the row, with posts; topdown: cameras above the plant looking down;
+    lit: each view with its own light and camera settings, recorded in scene.json."""
+    import json
+
+    from phenocli.nerf.data import load_views
+    from phenocli.nerf.scenes import build_nerf_scene
+
+    rows = build_nerf_scene("rows", tmp_path / "rows", n_views=8, size=24)
+    ys = [v.c2w[1, 3] for v in load_views(rows.transforms)]
+    assert min(ys) < -1 and max(ys) > 1  # both sides
+    top = build_nerf_scene("topdown", tmp_path / "top", n_views=6, size=24)
+    vt = load_views(top.transforms)
+    assert all(v.c2w[2, 3] > 2.0 and v.c2w[2, 2] > 0.8 for v in vt)  # high up, looking down (OpenGL -z)
+    lit = build_nerf_scene("lit", tmp_path / "lit", n_views=6, size=24)
+    same = build_nerf_scene("ground", tmp_path / "ground", n_views=6, size=24)
+    light = json.loads((tmp_path / "lit" / "scene.json").read_text())["lighting"]
+    assert light == lit.lighting and len(light) == 6
+    gains = np.array([x["gain"] for x in light])
+    assert gains.min() > 0.6 and gains.max() < 1.6 and np.ptp(gains) > 0.1
+    assert all(0.5 <= x["sun"] <= 1.0 for x in light)
+    # same poses as the ground scene, other light: the sky (which no cloud shades here) is as
+    # much brighter as the exposure's gain (up to where it clips); the sunlit ground is dimmer
+    # where a cloud passes
+    a, b = load_views(lit.transforms), load_views(same.transforms)
+    ratio = np.array([x.image[:2].mean() / y.image[:2].mean() for x, y in zip(a, b, strict=True)])
+    assert np.corrcoef(ratio, gains)[0, 1] > 0.95
+    assert same.lighting is None
