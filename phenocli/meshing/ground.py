@@ -45,7 +45,8 @@ GROUND_TILT_DEG = 20.0
 """A ground plane faces up within this angle (fields slope a few degrees, SfM's up is rough)."""
 GROUND_MIN_SHARE = 0.05
 """A plane must hold this share of the mesh's vertices below where the cameras look (of all of
-them without cameras) to be ground, not a leaf or a bench top."""
+them without cameras; of the up-facing ones where walls hid the ground) to be ground, not a leaf
+or a bench top."""
 GROUND_MIN_SPAN = 0.5
 """... and reach across this share of the mesh's horizontal extent (the ground runs under and past
 the plant; the flat underside of a crown does not)."""
@@ -54,9 +55,11 @@ FACING_UP = 0.2
 that an underside (of the ground, of the region closing a solid) is not ground. A thin ground
 slab whose top and underside share the inlier band averages 0.25-0.45 (the pass scene's NeRF;
 0.5 found no ground there); an underside -0.4 to -0.65 (the four NeRF scenes)."""
+NADIR_COS = 0.7
+"""A top-down pass: the cameras (their median) look within 45 degrees of straight down."""
 UPWARD = 0.5
-"""RANSAC looks for the ground among vertices whose normal is within 60 degrees of up (a rough
-ground's normals spread; a wall's are level)."""
+"""Where no ground is found among all vertices, it is looked for among those whose normal is
+within 60 degrees of up (a rough ground's normals spread; a wall's are level)."""
 GROUND_LAYER = 6.0
 """A rough ground's surface in a NeRF is a layer a few cm thick that RANSAC takes as several
 planes: those within this many inlier tolerances above the lowest are the same ground, and the
@@ -143,7 +146,7 @@ def _horizontal(up: F64) -> tuple[F64, F64]:
 
 
 def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None = None,
-               above: F64 | None = None) -> GroundPlane | None:
+               above: F64 | None = None, from_above: bool = False) -> GroundPlane | None:
     """The lowest large up-facing plane of the vertices ``v`` (inliers within ``tol`` m), or None.
 
     With ``normals`` (the vertices' outward normals) a plane counts only where its surface faces
@@ -151,20 +154,31 @@ def fit_ground(v: F64, up: F64, tol: float, seed: int = 0, normals: F64 | None =
     With ``above`` (where the cameras look: the plant stands there) a plane counts only below that
     point: a sheet of haze at the height of a ring of cameras is not the ground the plant stands
     on (the ground-plane scene's NeRF with a transparent far shell: a "ground" at 1.61 m over a
-    plant 1.40 m tall)."""
+    plant 1.40 m tall). ``from_above``: the cameras look down on the plant from above it (a
+    top-down pass); where no ground is found among all vertices, it is looked for among the
+    up-facing ones."""
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
     # the ground passes below where the cameras look: what lies above is never a candidate (a
     # sheet there, top and underside, can hold a third of the vertices and every RANSAC try)
-    cand = np.ones(len(v), bool) if above is None else (v - above) @ up < 0
-    n_cand = max(int(cand.sum()), 1)
-    if normals is not None:
-        # only surface that faces up can be the ground's top: walls (the sides of a region closed
-        # as unseen matter, a box's faces) would take every RANSAC try first (a top-down pass,
-        # whose ground is rough: six vertical planes, no ground)
-        cand &= normals @ up > UPWARD
+    below = np.ones(len(v), bool) if above is None else (v - above) @ up < 0
+    g = _fit_ground(v, up, tol, normals, above, below)
+    if g is None and normals is not None and from_above:
+        # walls (the sides of a region closed as unseen matter, a box's faces) can take every
+        # RANSAC try first (a top-down pass, whose ground is rough: six vertical planes, no
+        # ground): then only surface that faces up, the ground's top, is looked at
+        g = _fit_ground(v, up, tol, normals, above, below & (normals @ up > UPWARD))
+    return g
+
+
+def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | None,
+                cand: npt.NDArray[np.bool_]) -> GroundPlane | None:
+    """``fit_ground`` among the vertices ``cand``."""
+    import open3d as o3d
+
     rest = np.flatnonzero(cand)
+    n_cand = max(len(rest), 1)
     found: list[GroundPlane] = []
     cos_tilt = np.cos(np.radians(GROUND_TILT_DEG))
     origin = v.mean(0)
@@ -228,14 +242,17 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
 
     up = up_vector(c2w)
     look = look_point(c2w) if c2w is not None and len(c2w) else None
+    from_above = False
     if look is not None and c2w is not None:
         # cameras that look down on the plant from above (a top-down pass) aim at the ground
         # around it: the ground passes below them, not below that point
         lowest = float((c2w[:, :3, 3] @ up).min())
-        if float(look @ up) < lowest:
+        down = float(np.median(c2w[:, :3, 2] @ up))  # OpenGL: +z points back, away from the view
+        from_above = float(look @ up) < lowest - clearance and down > NADIR_COS
+        if from_above:
             look = look + up * (lowest - float(look @ up))
     # RANSAC inliers within half the band: the band is cut above the plane, the plane is the surface
-    g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None, look)
+    g = fit_ground(v, up, clearance / 2, seed, vertex_normals(v, f) if len(f) else None, look, from_above)
     if g is None or len(f) == 0:
         log.warning("no ground plane found in the mesh: keeping it whole (give --roi)")
         return v, f, None
