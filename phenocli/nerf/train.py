@@ -39,7 +39,6 @@ PARTIAL_NAME = "checkpoint.partial.pt"
 METRICS_SCHEMA = "phenocli.nerf-metrics/1"
 DIST_WEIGHT = 0.01
 """mip-NeRF 360's λ_dist, the default in contracted space."""
-
 CONFIG_SCHEMA = "phenocli.nerf-config/1"
 BG_WARMUP = 300
 """Steps of ``bg_warmup`` where it is on (auto)."""
@@ -96,7 +95,9 @@ class NerfSettings:
     0.01 -> 0): the greenhouse scene 23.07 -> 24.08 dB, whose walls and benches stand in front
     of the lenses; the ground plane 25.67 -> 25.77, infinity 24.12 -> 24.12, pass 24.65 -> 24.47;
     the sample greenhouse's plants around their box, 600 steps: 25.51 -> 25.40 and 25.90 ->
-    25.81 dB. Left on: see the note of issue 14 for what the meshes said."""
+    25.81 dB. Left on: the ground scene side by side, 775 steps each, gave 23.94 against
+    23.99 dB and meshes alike (Chamfer 1.24 / 1.30 %), and the one run with it off and
+    ``appearance`` on grew a haze sheet at the upper ring of cameras."""
     occ_k: int = 32
     """K: the occlusion term penalises the density of the first K marching steps of each ray."""
     dist_weight: float | None = None
@@ -164,7 +165,8 @@ class NerfSettings:
     or white balance changes between shots (a phone's auto-exposure, clouds passing). Off by
     default: where the light does not change the gains take up what the field has not learned
     yet, view by view, and the held-out views, rendered with the views' mean, lose by it (the
-    greenhouse scene, 6 CPU-minutes: see the note of issue 14)."""
+    greenhouse scene, 6 CPU-minutes: the gains drift from 0.93 to 1.13 along the ring, and the
+    held-out views' PSNR is 1.3 dB under their colour-aligned PSNR)."""
     bg_warmup: int | None = None
     """Before training, fit the learned background alone for this many steps (of 4096 rays; about a
     second on one CPU thread) to the training rays (contract: those that look above the cameras'
