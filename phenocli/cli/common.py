@@ -141,7 +141,11 @@ def config_table(ctx: typer.Context, config: Path | None) -> dict[str, Any]:
 def _coerce(value: Any, default: Any, name: str, where: str) -> Any:
     from phenocli.errors import InputError
 
-    if isinstance(default, bool) or default is None:
+    if isinstance(default, bool):  # before int: a bool is an int to isinstance
+        if not isinstance(value, bool):
+            raise InputError(f"{where}: {name} must be true or false, got {value!r}")
+        return value
+    if default is None:
         return value
     if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)

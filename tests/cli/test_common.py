@@ -63,3 +63,13 @@ def test_config_errors(tmp_path: Path) -> None:
     cfg.write_text('[detect]\nvoxel = -1.0\n')
     with pytest.raises(InputError, match="voxel must be > 0"):
         _run(cfg)
+
+
+def test_a_switch_in_the_config_must_be_true_or_false() -> None:
+    from phenocli.cli.common import _coerce
+
+    assert _coerce(True, False, "appearance", "c.toml [train-nerf]") is True
+    with pytest.raises(InputError, match="appearance must be true or false, got 'maybe'"):
+        _coerce("maybe", False, "appearance", "c.toml [train-nerf]")
+    with pytest.raises(InputError, match="must be true or false"):
+        _coerce(1, False, "appearance", "c.toml [train-nerf]")
