@@ -27,7 +27,7 @@ import numpy.typing as npt
 from phenocli.log import get_logger
 from phenocli.meshing.clean import remove_unreferenced
 
-__all__ = ["GroundPlane", "fit_ground", "look_point", "separate_plant", "up_vector"]
+__all__ = ["GroundPlane", "fit_ground", "look_point", "separate_plant", "settle_on_density", "up_vector"]
 
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
@@ -65,6 +65,10 @@ GROUND_LAYER = 6.0
 planes: those within this many inlier tolerances above the lowest are the same ground, and the
 ground is the layer's top (the infinity scene: planes at -0.022 and +0.005 m, a cut at the
 lower one left the ground in the mesh)."""
+SUPPORT = 2000
+"""At most this many vertices of the ground's layer are kept to settle its level on the density."""
+MIN_COLUMNS = 20
+"""``settle_on_density`` moves the level only where this many columns hold a surface."""
 RANSAC_TRIES = 6
 """Planes looked for, each after removing the last one's inliers."""
 GROW = 0.15
@@ -90,15 +94,23 @@ class GroundPlane:
     """The plane is ``x . normal = offset``."""
     share: float
     """Share of the vertices on it."""
+    level: float | None = None
+    """The ground's surface, ``x . normal = level`` (below ``offset``, the top of the ground's
+    layer, where the mesh is cut): what the plant's height is measured from. None: ``offset``.
+    From the mesh, the median of its layer's up-facing vertices; :func:`settle_on_density` puts
+    it where the field's density peaks."""
+    support: F64 | None = None
+    """(k, 3) up-facing vertices of the ground's layer (at most ``SUPPORT`` of them)."""
 
     def height(self, x: F64) -> F64:
         """Signed height of points ``(n, 3)`` above the plane (m)."""
         return np.asarray(x @ self.normal - self.offset)
 
-    def z_at(self, xy: F64) -> float:
-        """World z of the plane at ``xy`` (2,)."""
+    def z_at(self, xy: F64, surface: bool = False) -> float:
+        """World z of the plane at ``xy`` (2,); ``surface``: of the ground's mean surface."""
         n = self.normal
-        return float((self.offset - n[0] * xy[0] - n[1] * xy[1]) / n[2]) if abs(n[2]) > 1e-9 else 0.0
+        off = self.level if surface and self.level is not None else self.offset
+        return float((off - n[0] * xy[0] - n[1] * xy[1]) / n[2]) if abs(n[2]) > 1e-9 else 0.0
 
 
 def up_vector(c2w: F64 | None) -> F64:
@@ -178,6 +190,7 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
     import open3d as o3d
 
     rest = np.flatnonzero(cand)
+    every = rest.copy()
     n_cand = max(len(rest), 1)
     found: list[GroundPlane] = []
     cos_tilt = np.cos(np.radians(GROUND_TILT_DEG))
@@ -196,13 +209,18 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
         n, d = n / norm, d / norm
         if n @ up < 0:
             n, d = -n, -d
-        share = len(inl) / n_cand
-        span = float(np.max(np.ptp(flat[rest[inl]], axis=0))) if len(inl) else 0.0
+        # a rough ground's surface is a layer that RANSAC cuts into slices, each holding a part
+        # of it (the topdown scene's NeRF: a slice of 28 % spanning 0.43 of the mesh, the whole
+        # layer 0.98; the lit scene's: seven slices of 2-6 %): share and span are the layer's
+        off = float(-d + n @ origin)
+        slab = every[np.abs(v[every] @ n - off) <= GROUND_LAYER * tol / 2]
+        share = len(slab) / n_cand
+        span = float(np.max(np.ptp(flat[slab], axis=0))) if len(slab) else 0.0
         faces_up = normals is None or float((normals[rest[inl]] @ n).mean()) > FACING_UP
-        under = above is None or float(above @ n) > float(-d + n @ origin)
+        under = above is None or float(above @ n) > off
         if (n @ up >= cos_tilt and share >= GROUND_MIN_SHARE and span >= GROUND_MIN_SPAN * extent
                 and faces_up and under):
-            found.append(GroundPlane(n, float(-d + n @ origin), share))
+            found.append(GroundPlane(n, off, share))
         rest = np.delete(rest, inl)
     if not found:
         return None
@@ -210,7 +228,53 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
     above_of = {id(g): float(g.height(origin[None])[0]) for g in found}
     low = max(above_of.values())
     layer = [g for g in found if above_of[id(g)] >= low - GROUND_LAYER * tol]
-    return min(layer, key=lambda g: above_of[id(g)])
+    top = min(layer, key=lambda g: above_of[id(g)])
+    # the mesh is cut at the layer's top; the plant stands on its middle: the median of the
+    # surface facing up from the layer's lowest plane to its top (the NeRF scenes' flat ground
+    # at 0: tops at 3.5-5 cm, heights 2.4-4.6 % short)
+    h = top.height(v[every])
+    sel = (h >= above_of[id(top)] - low - tol) & (h <= tol)
+    if normals is not None:
+        sel &= normals[every] @ top.normal > UPWARD
+    if sel.any():
+        top.level = top.offset + float(np.median(h[sel]))
+        pick = np.flatnonzero(sel)
+        top.support = v[every[pick[np.linspace(0, len(pick) - 1, min(len(pick), SUPPORT)).astype(int)]]]
+    return top
+
+
+def settle_on_density(g: GroundPlane, sigma: npt.NDArray[np.float32], lo: F64, spacing: F64,
+                      reach: float, iso: float) -> GroundPlane:
+    """``g`` with its ``level`` where the field's density peaks under the mesh's ground.
+
+    A NeRF's ground is a soft layer of density: the iso-surface at the level that suits the plant
+    lies on its upper tail, a few cm above where the density peaks (the NeRF scenes' flat ground
+    at z = 0: the mesh's ground at 3.5-5 cm, the density's peak at 0.3-1.3 cm, and seen from
+    straight above the layer stays mostly transparent: optical depth 0.17), and the plant's
+    height measured from it is short by that much. Along the normal through each ``support``
+    vertex, from ``reach`` (m) above it to three ``reach`` below, through ``sigma`` (a grid from
+    ``lo`` with ``spacing``): where the column turns opaque, the depth where its transmittance
+    falls to 0.5 (a solid ground's top: the median depth of volume rendering); where it does not,
+    the height of its peak density. Over columns whose peak reaches ``iso``, the median of those;
+    ``g`` unchanged where there are fewer than ``MIN_COLUMNS``."""
+    from scipy.ndimage import map_coordinates
+
+    if g.support is None or len(g.support) == 0:
+        return g
+    step = float(spacing.min()) / 4
+    t = np.arange(reach, -3 * reach - step / 2, -step)
+    pts = g.support[:, None, :] + t[None, :, None] * g.normal
+    idx = ((pts - lo) / spacing).reshape(-1, 3).T
+    s = map_coordinates(sigma, idx, order=1, mode="constant", cval=0.0).reshape(pts.shape[:2])
+    ok = s.max(1) >= iso
+    if int(ok.sum()) < MIN_COLUMNS:
+        return g
+    s, pts = s[ok], pts[ok]
+    trans = np.exp(-np.cumsum(s * step, axis=1))
+    opaque = trans[:, -1] < 0.5
+    k = np.where(opaque, np.argmax(trans < 0.5, axis=1), np.argmax(s, axis=1))
+    g.level = g.offset + float(np.median(g.height(pts[np.arange(len(k)), k])))
+    return g
 
 
 def _looked_at(cent: F64, labels: I64, n_comp: int, c2w: F64, tol: float) -> F64:

@@ -23,7 +23,7 @@ from phenocli.meshing.extract import (
     visible_surface_threshold,
 )
 from phenocli.meshing.field import RadianceField
-from phenocli.meshing.ground import separate_plant
+from phenocli.meshing.ground import separate_plant, settle_on_density
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
 
@@ -108,7 +108,10 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
         level = visible_surface_threshold(grid, camera_centers)
     if level is None:
         level = surface_threshold(grid)
+    raw = grid.sigma
     if s.fill_unseen and cameras:
+        if s.separate_ground:
+            raw = grid.sigma.copy()  # the field's own density, for the ground's level under the fill
         check_level(grid, level)  # the NeRF's own density must reach the surface; the fill adds none where it does not
         filled = fill_unseen(grid, cameras, level)
         log.info(f"closed {100 * filled:.1f} % of the region as unseen matter")
@@ -122,7 +125,8 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
         c2w = np.stack([c.c2w for c in cameras]) if cameras else None
         v, faces, plane = separate_plant(v, faces, c2w, s.ground_clearance * cell)
         if plane is not None and ground_z is None and len(v):
-            ground_z = plane.z_at(v[:, :2].mean(0))
+            plane = settle_on_density(plane, raw, grid.lo, grid.spacing, s.ground_clearance * cell, level)
+            ground_z = plane.z_at(v[:, :2].mean(0), surface=True)
     if s.footprint is not None:
         v, faces = clip_to_footprint(v, faces, np.asarray(s.footprint, float))
     v, faces = keep_large_components(v, faces, s.min_component,

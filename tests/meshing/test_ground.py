@@ -142,3 +142,44 @@ def test_up_is_found_from_the_cameras_in_any_frame(kind: str) -> None:
     if kind == "topdown":
         mean_y = poses[:, :3, 1].mean(0)
         assert abs(float(mean_y[2])) < 0.2
+
+
+def test_the_ground_level_is_where_the_density_is_not_where_the_mesh_cuts() -> None:
+    """A NeRF's ground is a soft layer: the iso-surface lies on its upper tail, above where the
+    density peaks. The plant's height is measured from the peak (from where a solid ground turns
+    opaque: its top), not from the mesh's ground."""
+    from phenocli.meshing.ground import GroundPlane, settle_on_density
+
+    step = 0.005
+    lo = np.array([-1.0, -1.0, -0.3]) + OFFSET
+    z = lo[2] + step * np.arange(121) - OFFSET[2]
+    rng = np.random.default_rng(3)
+    support = np.column_stack([rng.uniform(-0.8, 0.8, (300, 2)), np.full(300, 0.04)]) + OFFSET
+    up = np.array([0.0, 0.0, 1.0])
+    spacing = np.array([0.01, 0.01, step])
+    for profile, want in [(2.0 * np.exp(-0.5 * ((z - 0.01) / 0.02) ** 2), 0.01),  # soft, never opaque
+                          (np.where(z < 0.0, 400.0, 0.0), 0.0)]:  # a solid ground, top at 0
+        sigma = np.broadcast_to(profile.astype(np.float32), (201, 201, len(z))).copy()
+        g = GroundPlane(up, 0.04 + OFFSET[2], 0.3, support=support)
+        level = settle_on_density(g, sigma, lo, spacing, 0.04, 0.5).level
+        assert level is not None and level - OFFSET[2] == pytest.approx(want, abs=0.004)
+    # no column holds a surface: the mesh's own level stays
+    g = GroundPlane(up, 0.04 + OFFSET[2], 0.3, level=0.03 + OFFSET[2], support=support)
+    empty = np.zeros((201, 201, len(z)), np.float32)
+    assert settle_on_density(g, empty, lo, spacing, 0.04, 0.5).level == pytest.approx(0.03 + OFFSET[2])
+
+
+def test_a_rough_ground_is_one_layer_not_many_thin_planes() -> None:
+    """RANSAC cuts a rough ground's layer (here 8 cm of bumps, inliers within 5 mm) into slices
+    that each hold too little of the mesh to be ground; the layer together holds a fifth of it."""
+    rng = np.random.default_rng(5)
+    ground = np.column_stack([rng.uniform(-1.5, 1.5, (4000, 2)), rng.uniform(0.0, 0.08, 4000)])
+    plant = np.column_stack([rng.normal(0, 0.3, (16000, 2)), rng.uniform(0.2, 1.5, 16000)])
+    v = np.vstack([ground, plant]) + OFFSET
+    normals = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    normals[len(ground):] = np.column_stack([rng.normal(size=(16000, 2)), np.zeros(16000)])
+    normals[len(ground):] /= np.linalg.norm(normals[len(ground):], axis=1, keepdims=True)
+    g = fit_ground(v, np.array([0.0, 0.0, 1.0]), 0.005, normals=normals)
+    assert g is not None and g.normal[2] > 0.99
+    assert 0.0 <= g.offset - g.normal @ OFFSET <= 0.09  # within the layer, its top where the mesh is cut
+    assert g.level is not None and g.level - g.normal @ OFFSET == pytest.approx(0.04, abs=0.015)
