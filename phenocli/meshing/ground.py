@@ -4,12 +4,15 @@ A NeRF of a plant photographed in a field holds the ground too (issue 14: the gr
 and a crown "2.6 m" wide for one of 0.93 m). Without a map or a plant box, the plant is what
 stands on the ground in the middle of the cameras' view:
 
-1. *up* is the cameras' mean up vector (people and robots hold cameras upright), or +z;
+1. *up* comes from the cameras (:func:`up_vector`: cameras are held level, so their right axes
+   are horizontal), or +z without cameras;
 2. the ground is the lowest large plane of the mesh facing up: RANSAC planes (open3d) whose
    normal lies within ``GROUND_TILT_DEG`` of up, among the vertices below where the cameras look,
-   the lowest of those that hold at least ``GROUND_MIN_SHARE`` of them (the top of its layer:
-   ``GROUND_LAYER``);
-3. faces within ``clearance`` of that plane (or below it) go;
+   the lowest of those whose layer (``GROUND_LAYER``: RANSAC cuts a rough ground's layer into thin
+   slices) holds at least ``GROUND_MIN_SHARE`` of them, and the top of that layer;
+3. faces within ``clearance`` of that plane (or below it) go; the plant's height is measured from
+   the ground's surface, where the field's density has it (``settle_on_density``), not from the
+   top of the layer where the mesh is cut;
 4. the component that reaches down to the plane and that most cameras' optical axes meet first
    (else the one nearest to the point closest to those axes) is the plant, with every other
    component above the ground whose centre lies over the plant's footprint (its convex hull on
@@ -98,7 +101,7 @@ class GroundPlane:
     """The ground's surface, ``x . normal = level`` (below ``offset``, the top of the ground's
     layer, where the mesh is cut): what the plant's height is measured from. None: ``offset``.
     From the mesh, the median of its layer's up-facing vertices; :func:`settle_on_density` puts
-    it where the field's density peaks."""
+    it where the field's own density has the surface."""
     support: F64 | None = None
     """(k, 3) up-facing vertices of the ground's layer (at most ``SUPPORT`` of them)."""
 
@@ -107,7 +110,7 @@ class GroundPlane:
         return np.asarray(x @ self.normal - self.offset)
 
     def z_at(self, xy: F64, surface: bool = False) -> float:
-        """World z of the plane at ``xy`` (2,); ``surface``: of the ground's mean surface."""
+        """World z of the plane at ``xy`` (2,); ``surface``: of the ground's surface (``level``)."""
         n = self.normal
         off = self.level if surface and self.level is not None else self.offset
         return float((off - n[0] * xy[0] - n[1] * xy[1]) / n[2]) if abs(n[2]) > 1e-9 else 0.0
@@ -245,7 +248,7 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
 
 def settle_on_density(g: GroundPlane, sigma: npt.NDArray[np.float32], lo: F64, spacing: F64,
                       reach: float, iso: float) -> GroundPlane:
-    """``g`` with its ``level`` where the field's density peaks under the mesh's ground.
+    """``g`` with its ``level`` where the field puts the ground's surface under the mesh's ground.
 
     A NeRF's ground is a soft layer of density: the iso-surface at the level that suits the plant
     lies on its upper tail, a few cm above where the density peaks (the NeRF scenes' flat ground
