@@ -17,7 +17,8 @@ stands on the ground in the middle of the cameras' view:
    (else the one nearest to the point closest to those axes) is the plant, with every other
    component above the ground whose centre lies over the plant's footprint (its convex hull on
    the ground, grown by ``GROW``): leaves that the surface level cut loose from the stem are the
-   plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) is not.
+   plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) or
+   floating above the top of all that is kept (haze at a ring of cameras over the plant) is not.
 """
 
 from __future__ import annotations
@@ -81,7 +82,9 @@ FOOTING = 3.0
 SHEET = 0.1
 """A loose component whose height is under this share of its width is a flat layer: wider than the
 plant's footprint, it is haze or a floor over the plant, not the plant's (the ground-plane scene's
-NeRF: a sheet 2 m wide at the upper ring of cameras, its centre over a crown of 0.9 m)."""
+NeRF: a sheet 2 m wide at the upper ring of cameras, its centre over a crown of 0.9 m); narrower
+and floating above the top of all that is kept, haze too (another NeRF of that scene: a sheet
+0.5 m wide at the upper ring, 0.2 m over the crown's top, the height +14.6 %)."""
 LOOK_CAMERAS = 64
 """At most this many cameras (evenly spaced in order) vote for what stands in the middle of the
 views: each vote passes over every face."""
@@ -374,7 +377,9 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
             break
         c = hull.mean(0)
         grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
-        grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
+        # a flat layer wider than the plant (haze, a floor over it) or floating over all that is
+        # kept (nothing holds a leaf above a plant's top: haze at a ring of cameras above it)
+        grown &= ~(sheet & ((wide > float(np.max(np.ptp(hull, axis=0)))) | (low > high[over].max() + clearance)))
         if not (grown & ~over).any():
             break
         over |= grown

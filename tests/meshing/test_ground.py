@@ -69,17 +69,19 @@ def test_a_sheet_above_where_the_cameras_look_is_not_the_ground() -> None:
     assert fit_ground(v, up, 0.01, normals=normals, above=np.array([0.0, 0.0, 0.77])) is None
 
 
-def test_haze_sheet_at_the_cameras_and_a_ground_patch() -> None:
+@pytest.mark.parametrize(("sheet", "thick"), [(1.5, 0.03), (0.25, 0.02)])
+def test_haze_sheet_at_the_cameras_and_a_ground_patch(sheet: float, thick: float) -> None:
     """The ground-plane scene's NeRF (issue 14): a sheet of haze 3 m wide at the upper ring of
     cameras (1.6 m, over a tree 1.4 m tall; a third of the mesh) and only a patch of solid ground,
     touching the stem. The ground is the patch, found below where the cameras look; the sheet,
-    whose centre lies over the crown but whose faces mostly do not, is not the plant's."""
+    whose centre lies over the crown but whose faces mostly do not, is not the plant's. Nor is a
+    sheet narrower than the crown floating over it (another NeRF of that scene: 0.5 m wide)."""
     from phenocli.io.transforms import Intrinsics
     from phenocli.meshing.carve import Camera
     from phenocli.nerf.testscene import look_at
 
     centers = [[0, 0, 1.1], [0, 0, 0.35], [-0.5, 0.4, 0.0], [0, 0, 1.6]]
-    radii = [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.8, 0.8, 0.04], [1.5, 1.5, 0.03]]
+    radii = [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.8, 0.8, 0.04], [sheet, sheet, thick]]
     f = AnalyticField(centers, radii, [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], [0.6, 0.7, 0.9]])
     look = np.array([0.0, 0.0, 0.77])
     a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
