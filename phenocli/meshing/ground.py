@@ -17,8 +17,8 @@ stands on the ground in the middle of the cameras' view:
    (else the one nearest to the point closest to those axes) is the plant, with every other
    component above the ground whose centre lies over the plant's footprint (its convex hull on
    the ground, grown by ``GROW``): leaves that the surface level cut loose from the stem are the
-   plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) or
-   floating above the top of all that is kept (haze at a ring of cameras over the plant) is not.
+   plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) is not,
+   nor are small pieces floating over the plant's top (haze at a ring of cameras: ``FLOATING``).
 """
 
 from __future__ import annotations
@@ -79,12 +79,14 @@ GROW = 0.15
 """The plant's footprint is grown by this fraction of its size for loose leaves above it."""
 FOOTING = 3.0
 """A component stands on the ground when its lowest point is within this many clearances of it."""
+FLOATING = 0.25
+"""A kept piece no taller than this share of the plant's height, wholly above the top of the
+plant's body, is haze floating over it (see ``separate_plant``)."""
 SHEET = 0.1
 """A loose component whose height is under this share of its width is a flat layer: wider than the
 plant's footprint, it is haze or a floor over the plant, not the plant's (the ground-plane scene's
 NeRF: a sheet 2 m wide at the upper ring of cameras, its centre over a crown of 0.9 m); narrower
-and floating above the top of all that is kept, haze too (another NeRF of that scene: a sheet
-0.5 m wide at the upper ring, 0.2 m over the crown's top, the height +14.6 %)."""
+and floating over the plant, it is haze too (``FLOATING``)."""
 LOOK_CAMERAS = 64
 """At most this many cameras (evenly spaced in order) vote for what stands in the middle of the
 views: each vote passes over every face."""
@@ -377,12 +379,17 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
             break
         c = hull.mean(0)
         grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
-        # a flat layer wider than the plant (haze, a floor over it) or floating over all that is
-        # kept (nothing holds a leaf above a plant's top: haze at a ring of cameras above it)
-        grown &= ~(sheet & ((wide > float(np.max(np.ptp(hull, axis=0)))) | (low > high[over].max() + clearance)))
+        grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
         if not (grown & ~over).any():
             break
         over |= grown
+    # small pieces floating over the top of the plant's body (its main part and what is tall
+    # among the rest: a crown cut loose from its stem) are haze, not leaves: nothing holds them
+    # there (the ground scene's NeRF: haze at the upper ring of cameras broken into a hundred
+    # pieces up to 7 cm tall, 0.15 m over the crown; the height +14.6 %)
+    body = over & (high - low >= FLOATING * float(high[over].max()))
+    body[main] = True
+    over &= body | (low <= float(high[body].max()) + clearance)
     v2, f2 = remove_unreferenced(v, f[over[labels]])
     log.info(f"ground plane {g.share:.0%} of the mesh; the plant: {int(over.sum())} of {n_comp} components")
     return v2, f2, g
