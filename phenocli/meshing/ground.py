@@ -386,10 +386,15 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     # small pieces floating over the top of the plant's body (its main part and what is tall
     # among the rest: a crown cut loose from its stem) are haze, not leaves: nothing holds them
     # there (the ground scene's NeRF: haze at the upper ring of cameras broken into a hundred
-    # pieces up to 7 cm tall, 0.15 m over the crown; the height +14.6 %)
+    # pieces up to 7 cm tall, 0.15 m over the crown; the height +14.6 %). Pieces that stack up
+    # from the body's top without a gap (a crown in many pieces over a stem) are the plant's.
     body = over & (high - low >= FLOATING * float(high[over].max()))
     body[main] = True
-    over &= body | (low <= float(high[body].max()) + clearance)
+    rest = np.flatnonzero(over & ~body)
+    rest = rest[np.argsort(low[rest])]
+    reach = np.maximum.accumulate(np.concatenate([[float(high[body].max())], high[rest]]))[:-1]
+    gap = low[rest] > reach + clearance
+    over[rest[int(np.argmax(gap)):] if gap.any() else rest[:0]] = False
     v2, f2 = remove_unreferenced(v, f[over[labels]])
     log.info(f"ground plane {g.share:.0%} of the mesh; the plant: {int(over.sum())} of {n_comp} components")
     return v2, f2, g

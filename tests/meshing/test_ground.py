@@ -185,3 +185,27 @@ def test_a_rough_ground_is_one_layer_not_many_thin_planes() -> None:
     assert g is not None and g.normal[2] > 0.99
     assert 0.0 <= g.offset - g.normal @ OFFSET <= 0.09  # within the layer, its top where the mesh is cut
     assert g.level is not None and g.level - g.normal @ OFFSET == pytest.approx(0.04, abs=0.015)
+
+
+def test_a_crown_in_pieces_over_its_stem_is_the_plants() -> None:
+    """Small pieces stacked over the stem with gaps under the cut (a sparse crown that the
+    surface level breaks apart) are the plant's; only what floats over a gap is haze."""
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.meshing.carve import Camera
+    from phenocli.nerf.testscene import look_at
+
+    zs = [0.60, 0.77, 0.94, 1.11, 1.28]  # 3 cm gaps, one cell or more at this resolution
+    centers = [[0, 0, 0.25], [0, 0, 0.0], *[[0, 0, z] for z in zs], [0.1, 0.0, 1.6]]
+    radii = [[0.04, 0.04, 0.25], [1.5, 1.5, 0.04], *[[0.07, 0.07, 0.07]] * len(zs), [0.08, 0.08, 0.015]]
+    f = AnalyticField(centers, radii, [[0.45, 0.3, 0.2], [0.5, 0.4, 0.3], *[[0.2, 0.6, 0.2]] * len(zs),
+                                       [0.6, 0.7, 0.9]])
+    look = np.array([0.0, 0.0, 0.7])
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    eyes = [[2 * np.cos(t), 2 * np.sin(t), z] for z in (0.7, 1.6) for t in a]
+    cams = [Camera(look_at(np.array(e), look), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96)) for e in eyes]
+    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
+                       cams)
+    v = res.artefact.vertices
+    assert v[:, 2].max() == pytest.approx(1.35, abs=0.04)  # the top piece, not the haze at 1.6
+    for z in zs:
+        assert (np.abs(v[:, 2] - z) < 0.02).any()
