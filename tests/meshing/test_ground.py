@@ -8,7 +8,7 @@ import pytest
 
 from phenocli.meshing.field import AnalyticField
 from phenocli.meshing.ground import fit_ground, separate_plant
-from phenocli.meshing.pipeline import MeshSettings, extract_mesh
+from phenocli.meshing.pipeline import MeshResult, MeshSettings, extract_mesh
 
 OFFSET = np.array([500000.0, 4000000.0, 120.0])  # UTM-sized coordinates
 
@@ -69,6 +69,20 @@ def test_a_sheet_above_where_the_cameras_look_is_not_the_ground() -> None:
     assert fit_ground(v, up, 0.01, normals=normals, above=np.array([0.0, 0.0, 0.77])) is None
 
 
+def _mesh_from_two_rings(f: AnalyticField, look: np.ndarray) -> MeshResult:
+    """``pheno mesh`` without a map on ``f``, seen by 12 cameras on each of two rings (0.7 and
+    1.6 m high, 2 m out) looking at ``look``."""
+    from phenocli.io.transforms import Intrinsics
+    from phenocli.meshing.carve import Camera
+    from phenocli.nerf.testscene import look_at
+
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    eyes = [[2 * np.cos(t), 2 * np.sin(t), z] for z in (0.7, 1.6) for t in a]
+    cams = [Camera(look_at(np.array(e), look), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96)) for e in eyes]
+    return extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
+                        cams)
+
+
 @pytest.mark.parametrize(("sheet", "thick"), [(1.5, 0.03), (0.25, 0.02)])
 def test_haze_sheet_at_the_cameras_and_a_ground_patch(sheet: float, thick: float) -> None:
     """The ground-plane scene's NeRF (issue 14): a sheet of haze 3 m wide at the upper ring of
@@ -76,19 +90,10 @@ def test_haze_sheet_at_the_cameras_and_a_ground_patch(sheet: float, thick: float
     touching the stem. The ground is the patch, found below where the cameras look; the sheet,
     whose centre lies over the crown but whose faces mostly do not, is not the plant's. Nor is a
     sheet narrower than the crown floating over it (another NeRF of that scene: 0.5 m wide)."""
-    from phenocli.io.transforms import Intrinsics
-    from phenocli.meshing.carve import Camera
-    from phenocli.nerf.testscene import look_at
-
     centers = [[0, 0, 1.1], [0, 0, 0.35], [-0.5, 0.4, 0.0], [0, 0, 1.6]]
     radii = [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.8, 0.8, 0.04], [sheet, sheet, thick]]
     f = AnalyticField(centers, radii, [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], [0.6, 0.7, 0.9]])
-    look = np.array([0.0, 0.0, 0.77])
-    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    eyes = [[2 * np.cos(t), 2 * np.sin(t), z] for z in (0.7, 1.6) for t in a]
-    cams = [Camera(look_at(np.array(e), look), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96)) for e in eyes]
-    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
-                       cams)
+    res = _mesh_from_two_rings(f, np.array([0.0, 0.0, 0.77]))
     v, t = res.artefact.vertices, res.artefact.traits
     assert v[:, 2].max() < 1.45  # no sheet
     assert v[:, 2].min() > 0.03 and np.ptp(v[:, 0]) < 1.0  # no ground
@@ -190,21 +195,12 @@ def test_a_rough_ground_is_one_layer_not_many_thin_planes() -> None:
 def test_a_crown_in_pieces_over_its_stem_is_the_plants() -> None:
     """Small pieces stacked over the stem with gaps under the cut (a sparse crown that the
     surface level breaks apart) are the plant's; only what floats over a gap is haze."""
-    from phenocli.io.transforms import Intrinsics
-    from phenocli.meshing.carve import Camera
-    from phenocli.nerf.testscene import look_at
-
     zs = [0.60, 0.77, 0.94, 1.11, 1.28]  # 3 cm gaps, one cell or more at this resolution
     centers = [[0, 0, 0.25], [0, 0, 0.0], *[[0, 0, z] for z in zs], [0.1, 0.0, 1.6]]
     radii = [[0.04, 0.04, 0.25], [1.5, 1.5, 0.04], *[[0.07, 0.07, 0.07]] * len(zs), [0.08, 0.08, 0.015]]
     f = AnalyticField(centers, radii, [[0.45, 0.3, 0.2], [0.5, 0.4, 0.3], *[[0.2, 0.6, 0.2]] * len(zs),
                                        [0.6, 0.7, 0.9]])
-    look = np.array([0.0, 0.0, 0.7])
-    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    eyes = [[2 * np.cos(t), 2 * np.sin(t), z] for z in (0.7, 1.6) for t in a]
-    cams = [Camera(look_at(np.array(e), look), Intrinsics(80.0, 80.0, 64.0, 48.0, 128, 96)) for e in eyes]
-    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False),
-                       cams)
+    res = _mesh_from_two_rings(f, np.array([0.0, 0.0, 0.7]))
     v = res.artefact.vertices
     assert v[:, 2].max() == pytest.approx(1.35, abs=0.04)  # the top piece, not the haze at 1.6
     for z in zs:
