@@ -52,8 +52,11 @@ GROUND_MIN_SHARE = 0.05
 them without cameras; of the up-facing ones where walls hid the ground) to be ground, not a leaf
 or a bench top."""
 GROUND_MIN_SPAN = 0.5
-"""... and reach across this share of the mesh's horizontal extent (the ground runs under and past
+"""... and reach across this share of the candidates' horizontal extent (the ground runs under and past
 the plant; the flat underside of a crown does not)."""
+GROUND_MIN_SPAN_ALL = 0.25
+"""... and this share of the whole mesh's (where haze at the cameras spreads it: see
+``_fit_ground``)."""
 FACING_UP = 0.2
 """The mean cosine between a ground plane's normal and its surface's outward normals: above 0, so
 that an underside (of the ground, of the region closing a solid) is not ground. A thin ground
@@ -205,7 +208,13 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
     origin = v.mean(0)
     e1, e2 = _horizontal(up)
     flat = np.column_stack([v @ e1, v @ e2])
-    extent = float(np.max(np.ptp(flat, axis=0)))
+    # the span is taken against the candidates' extent: haze at a ring of cameras above where
+    # they look spreads the mesh far wider than the ground under the plant (the lit scene's NeRF
+    # at 3784 steps: a ring 2.85 m across at 1.6 m, the ground a patch of 1.05 m in the plant's
+    # shadow); and against the whole mesh's, by GROUND_MIN_SPAN_ALL, so that a few bits of a
+    # crown below that point are no ground
+    extent = float(np.max(np.ptp(flat[every], axis=0))) if len(every) else 0.0
+    extent_all = float(np.max(np.ptp(flat, axis=0)))
     for _ in range(RANSAC_TRIES):
         if len(rest) < 3 or len(rest) < GROUND_MIN_SHARE * n_cand:
             break
@@ -227,6 +236,7 @@ def _fit_ground(v: F64, up: F64, tol: float, normals: F64 | None, above: F64 | N
         faces_up = normals is None or float((normals[rest[inl]] @ n).mean()) > FACING_UP
         under = above is None or float(above @ n) > off
         if (n @ up >= cos_tilt and share >= GROUND_MIN_SHARE and span >= GROUND_MIN_SPAN * extent
+                and span >= GROUND_MIN_SPAN_ALL * extent_all
                 and faces_up and under):
             found.append(GroundPlane(n, off, share))
         rest = np.delete(rest, inl)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -42,7 +42,7 @@ from phenocli.errors import InputError
 from phenocli.io.transforms import CameraFrame, Transforms, write_transforms
 from phenocli.nerf.testscene import look_at
 
-__all__ = ["SCENE_KINDS", "NerfScene", "build_nerf_scene", "plant_mesh"]
+__all__ = ["SCENE_KINDS", "NerfScene", "build_nerf_scene", "plant_mesh", "scan_scene_map"]
 
 F64 = npt.NDArray[np.float64]
 SceneKind = Literal["ground", "infinity", "greenhouse", "pass", "rows", "topdown", "lit"]
@@ -227,6 +227,20 @@ def _lighting(n_views: int, rng: np.random.Generator) -> list[dict[str, float]]:
              "wb_b": float(wb[k, 2])} for k in range(n_views)]
 
 
+def _scene(kind: str, seed: int) -> tuple[Any, list[tuple[F64, npt.NDArray[np.int32], str]]]:
+    """The scene of ``kind`` (``phenocli.synth.scene.Scene``: the plant, id 0, and its setting)
+    and the plant's parts."""
+    from phenocli.synth.scene import Part, Scene, SceneParams, Terrain
+
+    if kind not in SCENE_KINDS:
+        raise InputError(f"scene kind must be one of {', '.join(SCENE_KINDS)}, got {kind!r}")
+    rng = np.random.default_rng(seed)
+    plant = plant_mesh(seed=seed)
+    parts = [Part(v, f, m, 0) for v, f, m in plant]
+    parts += [Part(v, f, m, pid) for v, f, m, pid in _setting(kind, rng)]
+    return Scene(SceneParams(), parts, [], Terrain(0.0, 0.0, 1.0, np.zeros((2, 2))), [], (0.0, 0.0), []), plant
+
+
 def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int = 200, seed: int = 0) -> NerfScene:
     """Render scene ``kind`` into ``folder`` (images/, transforms.json, truth/plant.ply,
     scene.json); returns where everything is and the plant's traits."""
@@ -234,16 +248,9 @@ def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int
     import trimesh
 
     from phenocli.synth.camera import CameraModel, CameraRenderer
-    from phenocli.synth.scene import Part, Scene, SceneParams, Terrain
 
-    if kind not in SCENE_KINDS:
-        raise InputError(f"scene kind must be one of {', '.join(SCENE_KINDS)}, got {kind!r}")
     folder = Path(folder)
-    rng = np.random.default_rng(seed)
-    plant = plant_mesh(seed=seed)
-    parts = [Part(v, f, m, 0) for v, f, m in plant]
-    parts += [Part(v, f, m, pid) for v, f, m, pid in _setting(kind, rng)]
-    scene = Scene(SceneParams(), parts, [], Terrain(0.0, 0.0, 1.0, np.zeros((2, 2))), [], (0.0, 0.0), [])
+    scene, plant = _scene(kind, seed)
     renderer = CameraRenderer(scene)
     pv = np.concatenate([v for v, _, _ in plant])
     pf = np.concatenate([f + sum(len(v) for v, _, _ in plant[:k]) for k, (_, f, _) in enumerate(plant)])
@@ -275,3 +282,39 @@ def build_nerf_scene(kind: str, folder: str | Path, n_views: int = 48, size: int
     d.update(transforms=str(path), truth_mesh=str(mesh_path))
     (folder / "scene.json").write_text(json.dumps(d, indent=2) + "\n")
     return info
+
+
+MAP_BEAMS = 64
+"""``scan_scene_map``: the LiDAR's beams, from ``MAP_FOV_DEG[0]`` to ``MAP_FOV_DEG[1]`` of elevation."""
+MAP_FOV_DEG = (-60.0, 30.0)
+"""A LiDAR on a phenotyping mast looks down at the plants it passes (a level ±15° one from a
+camera's height sees the ground only metres away)."""
+MAP_RADIUS = 6.0
+"""``scan_scene_map`` keeps returns within this horizontal distance (m) of the plant."""
+
+
+def scan_scene_map(kind: str, path: str | Path, seed: int = 0, n_views: int = 48) -> Path:
+    """A LiDAR map of scene ``kind`` (what ``pheno map`` would give the robot that took the
+    photos): one revolution of a ``MAP_BEAMS``-beam LiDAR at each camera's position, cast against
+    the scene with occlusion and 1 cm range noise, returns within ``MAP_RADIUS`` of the plant,
+    in the frame of the scene's transforms.json; written to ``path`` (PLY with intensity)."""
+    from phenocli.io.pointcloud import Cloud, write_cloud
+    from phenocli.synth.lidar import LidarModel, Raycaster
+
+    scene, plant = _scene(kind, seed)
+    top = float(max(v[:, 2].max() for v, _, _ in plant))
+    caster = Raycaster(scene)
+    lidar = LidarModel(beams=MAP_BEAMS, fov_min_deg=MAP_FOV_DEG[0], fov_max_deg=MAP_FOV_DEG[1], columns=720)
+    rng = np.random.default_rng(seed + 202)
+    xyz, inten = [], []
+    for c2w in _poses(kind, n_views, np.array([0.0, 0.0, 0.55 * top])):
+        T = np.eye(4)
+        T[:3, 3] = c2w[:3, 3]
+        rev = caster.scan(lidar, T, rng)
+        p = np.column_stack([rev["x"], rev["y"], rev["z"]]).astype(np.float64) + T[:3, 3]
+        keep = np.hypot(p[:, 0], p[:, 1]) <= MAP_RADIUS
+        xyz.append(p[keep])
+        inten.append(rev["intensity"][keep])
+    out = Path(path)
+    write_cloud(out, Cloud(np.concatenate(xyz), np.concatenate(inten)))
+    return out

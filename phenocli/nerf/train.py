@@ -14,6 +14,7 @@ import contextlib
 import math
 import os
 import re
+import statistics
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
@@ -590,7 +591,8 @@ class Trainer:
         """PSNR and SSIM of the held-out views (RGBA truths are composited over white)."""
         views = self.test_views if views is None else views
         self.model.field.eval()
-        per, images = [], []
+        per: list[dict[str, Any]] = []
+        images = []
         white = [v.image.shape[2] == 4 or self.model.background.kind == "random" for v in views]
         renders = self.model.render_views(views, bg=[1.0 if w else None for w in white])
         for v, r in zip(views, renders, strict=True):
@@ -601,9 +603,9 @@ class Trainer:
             if keep_images:
                 images.append((r["rgb"], truth))
         self.model.field.train()
-        out: dict[str, Any] = {"psnr_test": float(np.mean([q["psnr"] for q in per])) if per else None,
-                               "ssim_test": float(np.mean([q["ssim"] for q in per])) if per else None,
-                               "psnr_test_aligned": float(np.mean([q["psnr_aligned"] for q in per])) if per else None,
+        out: dict[str, Any] = {"psnr_test": statistics.fmean(q["psnr"] for q in per) if per else None,
+                               "ssim_test": statistics.fmean(q["ssim"] for q in per) if per else None,
+                               "psnr_test_aligned": statistics.fmean(q["psnr_aligned"] for q in per) if per else None,
                                "per_frame": per}
         if keep_images:
             out["images"] = images

@@ -60,9 +60,11 @@ def test_a_sheet_above_where_the_cameras_look_is_not_the_ground() -> None:
     x, y = np.meshgrid(g, g)
     sheet = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 1.6)])
     rng = np.random.default_rng(0)
-    crown = rng.normal([0.0, 0.0, 1.0], 0.2, (300, 3))
+    out = rng.normal(size=(300, 3))
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    crown = np.array([0.0, 0.0, 1.0]) + 0.3 * out  # a crown's surface, its outward normals
     v = np.concatenate([sheet, crown])
-    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(sheet), 1)), rng.normal(size=(300, 3))])
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(sheet), 1)), out])
     up = np.array([0.0, 0.0, 1.0])
     taken = fit_ground(v, up, 0.01, normals=normals)
     assert taken is not None and float(taken.height(np.array([[0.0, 0.0, 1.6]]))[0]) == pytest.approx(0.0, abs=0.02)
@@ -98,6 +100,24 @@ def test_haze_sheet_at_the_cameras_and_a_ground_patch(sheet: float, thick: float
     assert v[:, 2].max() < 1.45  # no sheet
     assert v[:, 2].min() > 0.03 and np.ptp(v[:, 0]) < 1.0  # no ground
     assert t["ground_z"] == pytest.approx(0.04, abs=0.03)
+    assert t["height_m"] == pytest.approx(1.36, rel=0.03)
+    assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
+
+
+def test_a_ground_patch_in_the_shadow_under_a_ring_of_haze() -> None:
+    """The lit scene's NeRF trained longer (3784 steps, issue 14): its ground is solid only in a
+    patch of about 1 m where the plant's shadow falls, and haze at the upper ring of cameras
+    spreads the mesh 2.85 m wide. The patch is the ground: its span is taken against what lies
+    below where the cameras look, not against the haze over it (before: no ground found, the
+    mesh kept whole, Chamfer 14 %, height +29 %)."""
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    ring = [[1.25 * np.cos(t), 1.25 * np.sin(t), 1.6] for t in a]
+    centers = [[0, 0, 1.1], [0, 0, 0.35], [-0.4, 0.35, 0.0], *ring]
+    radii = [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.55, 0.55, 0.04], *[[0.3, 0.3, 0.03]] * len(ring)]
+    colors = [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.5, 0.4, 0.3], *[[0.6, 0.7, 0.9]] * len(ring)]
+    res = _mesh_from_two_rings(AnalyticField(centers, radii, colors), np.array([0.0, 0.0, 0.77]))
+    v, t = res.artefact.vertices, res.artefact.traits
+    assert v[:, 2].max() < 1.45 and np.ptp(v[:, 0]) < 1.0  # no haze, no ground
     assert t["height_m"] == pytest.approx(1.36, rel=0.03)
     assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
 
