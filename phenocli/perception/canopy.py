@@ -108,6 +108,12 @@ one high return on a crown's flank is no top of its own. (Measured: MixedConifer
 less, their orchards 1: at 0.4 their pass counts are alike.)"""
 TOP_REACH_PX = 2.0
 """A top's height is the CHM's highest cell within this many cells of the smoothed top."""
+PROMINENCE = 0.015
+"""A tree top rises at least this share of its height above the saddle to a higher neighbouring
+top (``merge_flat``) ..."""
+PROMINENCE_REACH = 0.3
+"""... where that top stands within this share of its height (a tall tree beside a lower one
+of its own; farther, a gap lies between them)."""
 MIN_CROWN_SHARE = 0.3
 """A top whose crown covers less than this share of the median crown is no plant (module step
 3); on the airborne farms, 3 of 450 plants' crowns and half the false tops were smaller."""
@@ -347,11 +353,63 @@ def tree_tops(chm: CHM, scale: Scale) -> Tops:
 
 
 def canopy_tops(chm: CHM, scale: Scale, p: DetectParams) -> tuple[Tops, I32]:
-    """The tree tops and their crowns (module steps 2 and 3), small crowns dropped."""
+    """The tree tops and their crowns (module steps 2 and 3), tops without prominence merged
+    into their neighbour's crown, small crowns dropped."""
     tops = tree_tops(chm, scale)
     if len(tops.height) == 0:
         return tops, np.zeros(chm.z.shape, np.int32)
-    return prune_small(chm, tops, crowns(chm, tops, p), p)
+    tops, lab = merge_flat(chm, tops, crowns(chm, tops, p), p)
+    return prune_small(chm, tops, lab, p)
+
+
+def _pair_saddles(z: F64, lab: I32) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64]:
+    """Each pair of touching crowns (a < b, labels) and its saddle: the highest cell where they
+    meet (the lower of the two cells on either side)."""
+    a_all, b_all, z_all = [], [], []
+    for a, b, za, zb in ((lab[1:], lab[:-1], z[1:], z[:-1]), (lab[:, 1:], lab[:, :-1], z[:, 1:], z[:, :-1])):
+        meet = (a != b) & (a > 0) & (b > 0)
+        a_all.append(np.minimum(a[meet], b[meet]))
+        b_all.append(np.maximum(a[meet], b[meet]))
+        z_all.append(np.minimum(za[meet], zb[meet]))
+    a, b, zz = (np.concatenate(x) for x in (a_all, b_all, z_all))
+    if len(a) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    key = a.astype(np.int64) * (int(lab.max()) + 1) + b
+    pairs, inv = np.unique(key, return_inverse=True)
+    saddle = np.full(len(pairs), -np.inf)
+    np.maximum.at(saddle, inv, zz)
+    return pairs // (int(lab.max()) + 1), pairs % (int(lab.max()) + 1), saddle
+
+
+def merge_flat(chm: CHM, tops: Tops, lab: I32, p: DetectParams) -> tuple[Tops, I32]:
+    """Drop the tops that do not rise above the saddle to a higher neighbouring top by
+    ``PROMINENCE`` of their height, within ``PROMINENCE_REACH`` of their height of it: bumps of
+    one flat crown (topographic prominence), and share the crowns again. A window from the
+    tops' spacing cannot tell them where a plant stands alone: its own bumps are the only
+    spacing there is (one plant 1.4 m tall, seen from a drone or from one side: five tops
+    0.2-0.28 m apart, rising 0-1.2 cm over their saddles; MixedConifer's trees of 10 m and more
+    rise at least 1.2 %, 5 % of them under 3.2 %)."""
+    k = len(tops.height)
+    if k < 2 or PROMINENCE <= 0:
+        return tops, lab
+    z = chm.smooth
+    from scipy import ndimage as ndi
+
+    peak = np.asarray(ndi.maximum(z, lab, np.arange(1, k + 1)), dtype=np.float64).reshape(-1)
+    a, b, saddle = _pair_saddles(z, lab)
+    xy = chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1])
+    flat = np.zeros(k, dtype=bool)
+    for lo, hi in ((a, b), (b, a)):  # lo: the lower top of the pair (labels 1..k)
+        lower = peak[lo - 1] <= peak[hi - 1]
+        tie = (peak[lo - 1] == peak[hi - 1]) & (lo > hi)  # of two equal tops one stays
+        rise = peak[lo - 1] - saddle
+        near = np.hypot(*(xy[lo - 1] - xy[hi - 1]).T) <= PROMINENCE_REACH * peak[lo - 1]
+        m = lower & ~tie & near & (rise < PROMINENCE * peak[lo - 1])
+        flat[lo[m] - 1] = True
+    if not flat.any():
+        return tops, lab
+    kept = Tops(tops.pix[~flat], tops.height[~flat], tops.window[~flat])
+    return kept, crowns(chm, kept, p)
 
 
 def at_edge(chm: CHM, tops: Tops) -> npt.NDArray[np.bool_]:

@@ -726,6 +726,29 @@ def _brighter_than_the_stems(xy: F64, h: F64, intensity: F64, stems: F64, band: 
     return out
 
 
+def fill_own_holes(occ: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """``occ`` with the holes filled that lie within one footprint (a gap in a crown's returns),
+    not those that hold another footprint: walls or a fence all round a plot enclose the plants
+    in one hole, and filling it gave one plant the whole room (a plant in a greenhouse 8 x 6 m:
+    one instance 8.1 x 6.1 m, 2.6 m tall)."""
+    from scipy import ndimage as ndi
+
+    holes = ndi.binary_fill_holes(occ) & ~occ
+    if not holes.any():
+        return occ
+    comp, _ = ndi.label(occ, structure=np.ones((3, 3)))
+    hole, n_holes = ndi.label(holes)
+    pairs = []
+    for a, b in ((hole[1:], comp[:-1]), (hole[:-1], comp[1:]),
+                 (hole[:, 1:], comp[:, :-1]), (hole[:, :-1], comp[:, 1:])):
+        m = (a > 0) & (b > 0)
+        pairs.append(a[m].astype(np.int64) * (int(comp.max()) + 1) + b[m])
+    touch = np.unique(np.concatenate(pairs)) // (int(comp.max()) + 1)
+    own = np.bincount(touch, minlength=n_holes + 1) == 1  # a hole bordered by one footprint only
+    own[0] = False
+    return occ | own[hole]
+
+
 def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
     """Plants from their stems and the vegetation footprint (the module's steps 1-4)."""
     from scipy import ndimage as ndi
@@ -760,7 +783,7 @@ def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> Method
     count = grid.count(vxy)
     occ = count > 0
     occ = ndi.binary_closing(occ, structure=np.ones((3, 3), bool)) | occ
-    occ = ndi.binary_fill_holes(occ)
+    occ = fill_own_holes(occ)
     comp, _ = ndi.label(occ, structure=np.ones((3, 3)))
     siy, six = grid.index(found.seeds)  # the watershed seed lies on the stem's points
     stem_pix = np.column_stack([siy, six]).astype(np.float64)
