@@ -31,7 +31,8 @@ import numpy.typing as npt
 from phenocli.log import get_logger
 from phenocli.meshing.clean import remove_unreferenced
 
-__all__ = ["GroundPlane", "fit_ground", "look_point", "separate_plant", "settle_on_density", "up_vector"]
+__all__ = ["GroundPlane", "drop_floating", "fit_ground", "look_point", "separate_plant", "settle_on_density",
+           "up_vector"]
 
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
@@ -311,6 +312,52 @@ def _looked_at(cent: F64, labels: I64, n_comp: int, c2w: F64, tol: float) -> F64
     return votes
 
 
+def _not_floating(low: F64, high: F64, over: npt.NDArray[np.bool_], main: int,
+                  clearance: float) -> npt.NDArray[np.bool_]:
+    """``over`` (components kept) less the small pieces floating over the top of the plant's
+    body: its ``main`` component and the kept ones taller than ``FLOATING`` of the plant's
+    height. The rest, from the lowest up, stay while each begins within ``clearance`` of what
+    stands under it; from the first gap on they go. ``low``/``high``: each component's lowest
+    and highest height over the ground."""
+    over = over.copy()
+    body = over & (high - low >= FLOATING * float(high[over].max()))
+    body[main] = True
+    rest = np.flatnonzero(over & ~body)
+    rest = rest[np.argsort(low[rest])]
+    reach = np.maximum.accumulate(np.concatenate([[float(high[body].max())], high[rest]]))[:-1]
+    gap = low[rest] > reach + clearance
+    over[rest[int(np.argmax(gap)):] if gap.any() else rest[:0]] = False
+    return over
+
+
+def drop_floating(v: F64, f: I64, ground: float, clearance: float) -> tuple[F64, I64]:
+    """The mesh of a plant's box (``pheno mesh --instances``/``--roi`` with the ground known, z
+    up) less the haze floating over the plant: as ``separate_plant`` does without a map, the
+    pieces over a gap wider than ``clearance`` above the plant's body (its largest component
+    standing within ``FOOTING`` clearances of the ground, and what is tall). The ground-plane
+    scene's NeRF in the box of the plant its map's ``pheno detect`` found: haze at the upper
+    ring of cameras, 0.2 m over the crown and inside the box's margin: height +14.8 %."""
+    import trimesh
+
+    if len(f) == 0:
+        return v, f
+    labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(f), node_count=len(f))
+    n_comp = int(labels.max()) + 1
+    h = v[:, 2] - ground
+    low = np.full(n_comp, np.inf)
+    high = np.full(n_comp, -np.inf)
+    np.minimum.at(low, labels, h[f].min(1))
+    np.maximum.at(high, labels, h[f].max(1))
+    size = np.bincount(labels, minlength=n_comp).astype(float)
+    standing = low <= FOOTING * clearance
+    main = int(np.argmax(np.where(standing, size, -1.0) if standing.any() else size))
+    keep = _not_floating(low, high, np.ones(n_comp, bool), main, clearance)
+    if keep.all():
+        return v, f
+    log.info(f"dropped {int((~keep).sum())} pieces floating over the plant")
+    return remove_unreferenced(v, f[keep[labels]])
+
+
 def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
                    seed: int = 0) -> tuple[F64, I64, GroundPlane | None]:
     """The plant standing on the ground: the mesh without the ground and what is not the plant's
@@ -398,13 +445,7 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
     # there (the ground scene's NeRF: haze at the upper ring of cameras broken into a hundred
     # pieces up to 7 cm tall, 0.15 m over the crown; the height +14.6 %). Pieces that stack up
     # from the body's top without a gap (a crown in many pieces over a stem) are the plant's.
-    body = over & (high - low >= FLOATING * float(high[over].max()))
-    body[main] = True
-    rest = np.flatnonzero(over & ~body)
-    rest = rest[np.argsort(low[rest])]
-    reach = np.maximum.accumulate(np.concatenate([[float(high[body].max())], high[rest]]))[:-1]
-    gap = low[rest] > reach + clearance
-    over[rest[int(np.argmax(gap)):] if gap.any() else rest[:0]] = False
+    over = _not_floating(low, high, over, main, clearance)
     v2, f2 = remove_unreferenced(v, f[over[labels]])
     log.info(f"ground plane {g.share:.0%} of the mesh; the plant: {int(over.sum())} of {n_comp} components")
     return v2, f2, g

@@ -23,7 +23,7 @@ from phenocli.meshing.extract import (
     visible_surface_threshold,
 )
 from phenocli.meshing.field import RadianceField
-from phenocli.meshing.ground import separate_plant, settle_on_density
+from phenocli.meshing.ground import drop_floating, separate_plant, settle_on_density
 from phenocli.meshing.traits import plant_traits
 from phenocli.meshing.uv import UvMethod, unwrap
 
@@ -127,6 +127,9 @@ def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None
         if plane is not None and ground_z is None and len(v):
             plane = settle_on_density(plane, raw, grid.lo, grid.spacing, s.ground_clearance * cell, level)
             ground_z = plane.z_at(v[:, :2].mean(0), surface=True)
+    elif ground_z is not None:  # a plant's box: what floats over the plant is haze
+        cell = float(np.max(hi - lo)) / (s.resolution - 1)
+        v, faces = drop_floating(v, faces, ground_z, s.ground_clearance * cell)
     if s.footprint is not None:
         v, faces = clip_to_footprint(v, faces, np.asarray(s.footprint, float))
     v, faces = keep_large_components(v, faces, s.min_component,

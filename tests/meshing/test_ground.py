@@ -225,3 +225,23 @@ def test_a_crown_in_pieces_over_its_stem_is_the_plants() -> None:
     assert v[:, 2].max() == pytest.approx(1.35, abs=0.04)  # the top piece, not the haze at 1.6
     for z in zs:
         assert (np.abs(v[:, 2] - z) < 0.02).any()
+
+
+@pytest.mark.parametrize("offset", [np.zeros(3), OFFSET])
+def test_haze_over_the_plant_in_its_box_goes(offset: np.ndarray) -> None:
+    """``pheno mesh --instances``: the plant's box, its ground known, reaches a little over the
+    crown, and the ground-plane scene's NeRF has haze there (pieces at the upper ring of cameras,
+    0.2 m over a crown 1.4 m tall: height +14.8 %, crown +34.6 %). The haze goes; a leaf resting
+    on the crown's top stays."""
+    plant = [[0, 0, 1.1], [0, 0, 0.35], [0.1, 0.0, 1.42]]
+    haze = [[x, y, 1.6] for x, y in ((-0.3, -0.3), (0.3, -0.25), (-0.25, 0.3), (0.3, 0.3))]
+    f = AnalyticField(np.array(plant + haze) + offset,
+                      [[0.45, 0.45, 0.3], [0.04, 0.04, 0.4], [0.08, 0.08, 0.025], *[[0.2, 0.2, 0.02]] * 4],
+                      [[0.2, 0.6, 0.2], [0.45, 0.3, 0.2], [0.2, 0.6, 0.2], *[[0.6, 0.7, 0.9]] * 4])
+    lo, hi = offset + np.array([-0.6, -0.6, 0.01]), offset + np.array([0.6, 0.6, 1.7])
+    res = extract_mesh(f, MeshSettings(resolution=128, texture_size=256, fill_unseen=False, visibility=False,
+                                       separate_ground=False, roi=(tuple(lo), tuple(hi)), ground_z=float(offset[2])))
+    v, t = res.artefact.vertices - offset, res.artefact.traits
+    assert v[:, 2].max() == pytest.approx(1.445, abs=0.02)  # the leaf on top, no haze
+    assert t["height_m"] == pytest.approx(1.445, rel=0.02)
+    assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
