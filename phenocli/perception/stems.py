@@ -727,26 +727,34 @@ def _brighter_than_the_stems(xy: F64, h: F64, intensity: F64, stems: F64, band: 
 
 
 def fill_own_holes(occ: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
-    """``occ`` with the holes filled that lie within one footprint (a gap in a crown's returns),
-    not those that hold another footprint: walls or a fence all round a plot enclose the plants
-    in one hole, and filling it gave one plant the whole room (a plant in a greenhouse 8 x 6 m:
-    one instance 8.1 x 6.1 m, 2.6 m tall)."""
+    """``occ`` with its holes filled (gaps in a crown's returns), but for a hole that borders
+    several footprints and is larger than the largest of them: walls or a fence all round a
+    plot enclose the plants in one hole, and filling it gave one plant the whole room (a plant
+    in a greenhouse 8 x 6 m: one instance 8.1 x 6.1 m, 2.6 m tall; its hole 45 m², the walls
+    2.8 m²). A gap in a crown holds a few specks at most (a forest farm's 1.8 m² hole in a
+    crown of 7.2 m²)."""
     from scipy import ndimage as ndi
 
     holes = ndi.binary_fill_holes(occ) & ~occ
     if not holes.any():
         return occ
-    comp, _ = ndi.label(occ, structure=np.ones((3, 3)))
+    comp, n_comp = ndi.label(occ, structure=np.ones((3, 3)))
     hole, n_holes = ndi.label(holes)
     pairs = []
     for a, b in ((hole[1:], comp[:-1]), (hole[:-1], comp[1:]),
                  (hole[:, 1:], comp[:, :-1]), (hole[:, :-1], comp[:, 1:])):
         m = (a > 0) & (b > 0)
-        pairs.append(a[m].astype(np.int64) * (int(comp.max()) + 1) + b[m])
-    touch = np.unique(np.concatenate(pairs)) // (int(comp.max()) + 1)
-    own = np.bincount(touch, minlength=n_holes + 1) == 1  # a hole bordered by one footprint only
-    own[0] = False
-    return occ | own[hole]
+        pairs.append(a[m].astype(np.int64) * (n_comp + 1) + b[m])
+    touch = np.unique(np.concatenate(pairs))
+    h_of, c_of = touch // (n_comp + 1), touch % (n_comp + 1)
+    comp_area = np.bincount(comp.ravel(), minlength=n_comp + 1)
+    hole_area = np.bincount(hole.ravel(), minlength=n_holes + 1)
+    border = np.bincount(h_of, minlength=n_holes + 1)
+    largest = np.zeros(n_holes + 1, np.int64)
+    np.maximum.at(largest, h_of, comp_area[c_of])
+    fill = (border <= 1) | (hole_area <= largest)
+    fill[0] = False
+    return occ | fill[hole]
 
 
 def detect_stems(scene: Scene, p: DetectParams, stats: dict[str, Any]) -> MethodResult:
