@@ -16,6 +16,7 @@ plain wall time. Evaluation time is never counted.
     .venv/bin/python bench/bench_nerf.py --only occ --occ-minutes 3
     .venv/bin/python bench/bench_nerf.py --only speed --repeats 3
     .venv/bin/python bench/bench_nerf.py --eval work/nerf/ground --threads 1   # 8 views at 320x240
+    .venv/bin/python bench/bench_nerf.py --only mesh --scene ground --scene lit --budget 6 --clock cpu
 
 The issue-14 scenes (``phenocli.nerf.scenes``: ground, infinity, greenhouse, pass, rows, topdown,
 lit) with
@@ -338,6 +339,61 @@ def mesh_scores(nerf: Path, truth: Path, out: Path) -> dict[str, float]:
             "crown_pct": 100 * e["crown_diameter_m_rel_error"]}
 
 
+def mesh_scores_map(nerf: Path, data: Path, out: Path) -> dict[str, float]:
+    """``pheno mesh`` on a NeRF of a synthetic scene as a user with the robot's map runs it: the
+    scene's LiDAR map (``scan_scene_map``, made once), ``pheno detect`` on it, and the instance
+    nearest to where the cameras look (the plant photographed); scored as ``mesh_scores``."""
+    import numpy as np
+
+    from phenocli.evaluation.mesh import evaluate_mesh_files
+    from phenocli.io.instances import read_instances, write_instances
+    from phenocli.io.pointcloud import read_cloud
+    from phenocli.io.transforms import read_transforms
+    from phenocli.meshing.ground import look_point
+    from phenocli.meshing.pipeline import mesh_nerf_folder
+    from phenocli.nerf.scenes import scan_scene_map
+    from phenocli.perception.detect import DetectParams, detect
+
+    folder = data.parent
+    kind = json.loads((folder / "scene.json").read_text())["kind"]
+    cloud = folder / "map.ply"
+    if not cloud.is_file():
+        scan_scene_map(kind, cloud)
+    inst = out.parent / f"{out.name}_instances.json"
+    c = read_cloud(cloud)
+    write_instances(inst, detect(c.xyz, DetectParams(), c.intensity).instances)
+    look = look_point(np.stack([fr.transform_matrix for fr in read_transforms(data).frames]))
+    plant = min(read_instances(inst).instances, key=lambda i: float(np.hypot(*(np.asarray(i.center[:2]) - look[:2]))))
+    mesh_nerf_folder(nerf, out, instances=inst, plant=plant.id, map_path=cloud)
+    r = evaluate_mesh_files(out, folder / "truth" / "plant.ply")
+    e = r["trait_errors"]
+    return {"chamfer_pct": 100 * r["chamfer_rel_height"], "height_pct": 100 * e["height_m_rel_error"],
+            "crown_pct": 100 * e["crown_diameter_m_rel_error"]}
+
+
+def mesh_matrix(datasets: list[Path], out: Path, minutes: float, kind: str, threads: int) -> dict[str, Any]:
+    """phenocli trained for ``minutes`` on each synthetic scene (a run of that budget is reused),
+    then ``pheno mesh`` without and with a map: one table row each."""
+    import torch
+
+    torch.set_num_threads(threads)
+    rows = []
+    for data in datasets:
+        nerf = out / "mesh" / data.parent.name / "ours"
+        m = _ours(data, nerf, 60 * minutes, kind, threads)
+        row = {"scene": data.parent.name, "steps": m["steps"], "psnr": m["psnr_test"]}
+        rows.append({**row, "with": "no map",
+                     **mesh_scores(nerf, data.parent / "truth" / "plant.ply", nerf.parent / "mesh")})
+        rows.append({**row, "with": "map", **mesh_scores_map(nerf, data, nerf.parent / "mesh_map")})
+    print(f"\npheno mesh on phenocli's NeRF ({minutes:g} min, {kind} clock, {threads} thread(s)); errors over the "
+          "truth plant's height / crown (goals: 2 / 3 / 5 %)")
+    print(f"{'scene':<12}{'steps':>7}{'PSNR dB':>9}  {'with':<8}{'Chamfer %':>10}{'height %':>9}{'crown %':>8}")
+    for r in rows:
+        print(f"{r['scene']:<12}{r['steps']:>7}{r['psnr']:>9.2f}  {r['with']:<8}{r['chamfer_pct']:>10.2f}"
+              f"{r['height_pct']:>9.2f}{r['crown_pct']:>8.2f}")
+    return {"mesh": rows}
+
+
 def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: Path) -> dict[str, Any]:
     """phenocli and nerfacto on the same data, split, budget and threads, side by side."""
     import subprocess
@@ -383,7 +439,8 @@ def peer(data: Path, out: Path, minutes: float, kind: str, threads: int, venv: P
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=ROOT / "work" / "bench" / "nerf")
-    ap.add_argument("--only", choices=["curve", "occ", "speed"], action="append")
+    ap.add_argument("--only", choices=["curve", "occ", "speed", "mesh"], action="append",
+                    help="mesh: pheno mesh without and with a map on each --scene (--budget minutes)")
     ap.add_argument("--eval", type=Path, metavar="NERF", help="time the held-out evaluation of this trained NeRF "
                     "folder (8 views at 320x240; --data: its transforms.json) and nothing else")
     ap.add_argument("--marks", default="2,5,10", help="minutes at which to evaluate")
@@ -419,6 +476,11 @@ def main() -> None:
         (args.out / f"results_peer_{args.clock}.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
         return
     only = set(args.only or ["curve", "occ", "speed"])
+    if "mesh" in only:
+        res = mesh_matrix(datasets, args.out, args.budget, args.clock, args.threads)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"results_mesh_{args.clock}.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+        return
     import torch
 
     torch.set_num_threads(1)

@@ -108,9 +108,14 @@ one high return on a crown's flank is no top of its own. (Measured: MixedConifer
 less, their orchards 1: at 0.4 their pass counts are alike.)"""
 TOP_REACH_PX = 2.0
 """A top's height is the CHM's highest cell within this many cells of the smoothed top."""
-PROMINENCE = 0.015
-"""A tree top rises at least this share of its height above the saddle to a higher neighbouring
-top (``merge_flat``) ..."""
+PROMINENCE = 0.25
+"""A tree top rises at least this many CHM cells above the saddle to a higher neighbouring top
+(``merge_flat``): less is within what a cell's highest return varies on a crown's gentle top.
+Measured in cells (they follow the cloud's point spacing): one plant's crown bumps rise
+0-0.12 of a 0.1 m cell; the real trees of 10 m and more that another sensor also finds 0.48 or
+more (MixedConifer at 0.5 m cells: 1.2 % of a tree's height, 0.24 m, and up; spanner's ALS: a
+pine rising 1.3 % of its 27.8 m, 0.63 of a 0.57 m cell, that a share of the height, 1.5 %,
+took)..."""
 PROMINENCE_REACH = 0.3
 """... where that top stands within this share of its height (a tall tree beside a lower one
 of its own; farther, a gap lies between them)."""
@@ -382,13 +387,12 @@ def _pair_saddles(z: F64, lab: I32) -> tuple[npt.NDArray[np.int64], npt.NDArray[
 
 
 def merge_flat(chm: CHM, tops: Tops, lab: I32, p: DetectParams) -> tuple[Tops, I32]:
-    """Drop the tops that do not rise above the saddle to a higher neighbouring top by
-    ``PROMINENCE`` of their height, within ``PROMINENCE_REACH`` of their height of it: bumps of
-    one flat crown (topographic prominence), and share the crowns again. A window from the
-    tops' spacing cannot tell them where a plant stands alone: its own bumps are the only
-    spacing there is (one plant 1.4 m tall, seen from a drone or from one side: five tops
-    0.2-0.28 m apart, rising 0-1.2 cm over their saddles; MixedConifer's trees of 10 m and more
-    rise at least 1.2 %, 5 % of them under 3.2 %)."""
+    """Drop the tops that do not rise ``PROMINENCE`` cells above the saddle to a higher
+    neighbouring top within ``PROMINENCE_REACH`` of their height of it: bumps of one flat crown
+    (topographic prominence), and share the crowns again. A window from the tops' spacing
+    cannot tell them where a plant stands alone: its own bumps are the only spacing there is
+    (one plant 1.4 m tall, seen from a drone or from one side: five tops 0.2-0.28 m apart,
+    rising 0-1.2 cm over their saddles)."""
     k = len(tops.height)
     if k < 2 or PROMINENCE <= 0:
         return tops, lab
@@ -404,7 +408,7 @@ def merge_flat(chm: CHM, tops: Tops, lab: I32, p: DetectParams) -> tuple[Tops, I
         tie = (peak[lo - 1] == peak[hi - 1]) & (lo > hi)  # of two equal tops one stays
         rise = peak[lo - 1] - saddle
         near = np.hypot(*(xy[lo - 1] - xy[hi - 1]).T) <= PROMINENCE_REACH * peak[lo - 1]
-        m = lower & ~tie & near & (rise < PROMINENCE * peak[lo - 1])
+        m = lower & ~tie & near & (rise < PROMINENCE * chm.grid.res)
         flat[lo[m] - 1] = True
     if not flat.any():
         return tops, lab
