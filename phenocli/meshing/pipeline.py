@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any, get_args
@@ -35,7 +36,8 @@ log = get_logger(__name__)
 @dataclass
 class MeshSettings:
     resolution: int = 256
-    """Grid nodes along the longest side of the region."""
+    """Grid nodes along the longest side of the field's box; a region (``roi``, a plant's box)
+    smaller than the box gets as many as keep that cell (``region_resolution``)."""
     threshold: float | None = None
     """σ (per metre) of the surface; None: where the cameras see the surface (median-depth
     density), or without cameras the physical default ``SURFACE_SIGMA``."""
@@ -98,8 +100,33 @@ class MeshResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+MIN_REGION_RESOLUTION = 64
+"""``region_resolution`` never gives fewer grid nodes than this."""
+
+
+def region_resolution(lo: np.ndarray, hi: np.ndarray, bounds: np.ndarray, resolution: int) -> int:
+    """Grid nodes across the region ``lo``..``hi`` for the cell that ``resolution`` nodes give
+    across the field's box ``bounds`` (2, 3): a plant's box in a NeRF of the whole scene is
+    meshed at the cell of the whole scene's mesh, so traits agree with and without a map. A
+    finer cell resolves the density's peaks sharper, the visible level rises and the crown's
+    thin edge thins out (the lit scene's NeRF in its plant's box: crown -8.3 % at 256 nodes
+    across 1.6 m, -4.2 % at this cell, without a map -1.0 %; over the seven NeRF scenes with a
+    map, the mean crown error 6.4 % -> 5.1 %, within 5 %: 2 -> 4 scenes; the crown's trimmed
+    spread moves by a few % with the cell either way, rows' -5.6 % -> -9.0 %). Never more than
+    ``resolution``, nor fewer than ``MIN_REGION_RESOLUTION``."""
+    side = float(np.max(np.asarray(hi, float) - np.asarray(lo, float)))
+    box = float(np.max(bounds[1] - bounds[0]))
+    if not (box > 0 and side < box):
+        return resolution
+    return int(min(resolution, max(MIN_REGION_RESOLUTION, math.ceil((resolution - 1) * side / box) + 1)))
+
+
 def extract_mesh(f: RadianceField, s: MeshSettings, cameras: list[Camera] | None = None) -> MeshResult:
     lo, hi = (np.asarray(s.roi[0], float), np.asarray(s.roi[1], float)) if s.roi else (f.bounds[0], f.bounds[1])
+    res = region_resolution(lo, hi, f.bounds, s.resolution)
+    if res != s.resolution:
+        s = replace(s, resolution=res)
+        log.info(f"the region is smaller than the field's box: {res} grid nodes across it keep the box's cell")
     grid = sample_grid(f, lo, hi, s.resolution)
     timings = dict(grid.timings)
     camera_centers = np.array([c.c2w[:3, 3] for c in cameras or []], dtype=np.float64).reshape(-1, 3)

@@ -220,3 +220,19 @@ def test_pheno_mesh_on_a_trained_nerf(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "checkpoint" in proc.stderr and not (tmp_path / "m2").exists()
     proc = run_pheno("mesh", nerf, "-o", tmp_path / "m3", "--threshold", "1e9", "--resolution", "32")
     assert proc.returncode == 1 and "gives no surface" in proc.stderr and not (tmp_path / "m3").exists()
+
+
+def test_a_plants_box_in_a_scene_nerf_keeps_the_scenes_cell() -> None:
+    """``pheno mesh --instances`` on a NeRF of a whole scene: the plant's box (1.6 m) in a box of
+    2.92 m is meshed at the cell that 256 nodes give across the scene (11.5 mm), not at 256 across
+    the plant (6.3 mm), so traits agree with and without a map; a region as large as the box, or
+    larger, keeps the resolution asked for, and a tiny one keeps a floor of nodes."""
+    from phenocli.meshing.pipeline import MIN_REGION_RESOLUTION, region_resolution
+
+    box = np.array([[-1.46, -1.46, -0.69], [1.46, 1.46, 2.23]])
+    lo, hi = np.array([-0.55, -0.55, 0.01]), np.array([0.55, 0.55, 1.61])
+    res = region_resolution(lo, hi, box, 256)
+    assert (hi - lo).max() / (res - 1) == pytest.approx(2.92 / 255, rel=0.02)
+    assert region_resolution(box[0], box[1], box, 256) == 256
+    assert region_resolution(box[0] - 1, box[1] + 1, box, 192) == 192
+    assert region_resolution(lo / 100, hi / 100, box, 256) == MIN_REGION_RESOLUTION
