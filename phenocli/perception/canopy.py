@@ -16,7 +16,8 @@ plants from above are 0.3-5 m, a forest's trees 10-30 m.
    of the height, a tall tree's crown). A flat top is one top at its middle.
 3. Crowns: marker-controlled watershed of the inverted CHM (skimage) from the tops, masked to
    the canopy above ``min_height``; a cell lower than ``crown_ratio`` times its crown's top stays
-   out (gaps, understory; Dalponte and Coomes 2016).
+   out (gaps, understory; Dalponte and Coomes 2016). A top without prominence over the saddle
+   to a near higher one (``merge_flat``) is a bump of that crown, and small crowns go.
 4. Instances: the centre is the crown's apex (``crown_apexes``: the top of a quadratic
    surface fitted to the elevations of its upper part), where the stem of a symmetric crown
    stands, or the crown's centre where no dome fits (``crown_centres``: the height-weighted
@@ -114,8 +115,8 @@ PROMINENCE = 0.25
 Measured in cells (they follow the cloud's point spacing): one plant's crown bumps rise
 0-0.12 of a 0.1 m cell; the real trees of 10 m and more that another sensor also finds 0.48 or
 more (MixedConifer at 0.5 m cells: 1.2 % of a tree's height, 0.24 m, and up; spanner's ALS: a
-pine rising 1.3 % of its 27.8 m, 0.63 of a 0.57 m cell, that a share of the height, 1.5 %,
-took)..."""
+pine rising 1.3 % of its 27.8 m, 0.63 of a 0.57 m cell, which a rule in shares of the
+height, 1.5 %, merged away)..."""
 PROMINENCE_REACH = 0.3
 """... where that top stands within this share of its height (a tall tree beside a lower one
 of its own; farther, a gap lies between them)."""
@@ -393,12 +394,12 @@ def merge_flat(chm: CHM, tops: Tops, lab: I32, p: DetectParams) -> tuple[Tops, I
     cannot tell them where a plant stands alone: its own bumps are the only spacing there is
     (one plant 1.4 m tall, seen from a drone or from one side: five tops 0.2-0.28 m apart,
     rising 0-1.2 cm over their saddles)."""
+    from scipy import ndimage as ndi
+
     k = len(tops.height)
     if k < 2 or PROMINENCE <= 0:
         return tops, lab
     z = chm.smooth
-    from scipy import ndimage as ndi
-
     peak = np.asarray(ndi.maximum(z, lab, np.arange(1, k + 1)), dtype=np.float64).reshape(-1)
     a, b, saddle = _pair_saddles(z, lab)
     xy = chm.grid.centers(tops.pix[:, 0], tops.pix[:, 1])
