@@ -179,7 +179,11 @@ def test_megaplot_count(shared_data: Path) -> None:
     """No truth: a 100 m x 100 m corner of Megaplot (the whole plot takes CSF 20-35 s here).
     Our window follows the canopy (4.5-6 m at these trees' 15-30 m) and is never under 0.6 of the
     tops' spacing, so the count lies between the plain local-maximum filter's at fixed 6 and 4 m
-    windows on the same canopy model (97 against 94 and 209 measured; 125 at 5 m)."""
+    windows on the same canopy model (97 against 94 and 209 measured; 125 at 5 m). Tops that do
+    not rise a quarter of a CHM cell over the saddle to a near higher top are one crown's
+    (``canopy.merge_flat``): that takes 8 of the 97 here (0.02-1.2 % of their height; no truth
+    says whether they are trees; on MixedConifer, which has one, the same rule moves F1 0.865 ->
+    0.868), so the count may fall up to a tenth under the 6 m filter's (89 measured)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
@@ -190,4 +194,4 @@ def test_megaplot_count(shared_data: Path) -> None:
     xyz = xyz[np.all(xyz[:, :2] < lo + 100.0, axis=1)]
     ours, mode = _trees(xyz, min_height=2.0)
     assert mode == "canopy"
-    assert len(lmf_trees(xyz, 6.0)) <= len(ours) <= len(lmf_trees(xyz, 4.0)), len(ours)
+    assert 0.9 * len(lmf_trees(xyz, 6.0)) <= len(ours) <= len(lmf_trees(xyz, 4.0)), len(ours)
