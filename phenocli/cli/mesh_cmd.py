@@ -21,7 +21,8 @@ def mesh_command(
                                                    "(--roi; with --instances the plant's own ground is used).")] = None,
     ground_z: Annotated[Optional[float], typer.Option(help="Ground height under the plant (m).")] = None,
     resolution: Annotated[Optional[int], typer.Option(help="Grid nodes along the region's longest side "
-                                                      "(default 256).")] = None,
+                                                      "(default 256); a region smaller than the NeRF's box gets "
+                                                      "fewer, to keep the box's cell.")] = None,
     threshold: Annotated[Optional[float], typer.Option(
         help="σ per metre of the surface (default: the density where the cameras see it).")] = None,
     fill_unseen: Annotated[Optional[bool], typer.Option(help="Close space the cameras have in view but never "

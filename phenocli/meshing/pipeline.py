@@ -36,8 +36,8 @@ log = get_logger(__name__)
 @dataclass
 class MeshSettings:
     resolution: int = 256
-    """Grid nodes along the longest side of the field's box; a region (``roi``, a plant's box)
-    smaller than the box gets as many as keep that cell (``region_resolution``)."""
+    """Grid nodes along the longest side of the region; a region (``roi``, a plant's box) smaller
+    than the field's box gets as many as keep the box's cell (``region_resolution``)."""
     threshold: float | None = None
     """σ (per metre) of the surface; None: where the cameras see the surface (median-depth
     density), or without cameras the physical default ``SURFACE_SIGMA``."""
