@@ -329,11 +329,18 @@ def _ours(data: Path, out: Path, seconds: float, kind: str, threads: int) -> dic
 def mesh_scores(nerf: Path, truth: Path, out: Path) -> dict[str, float]:
     """``pheno mesh`` on a phenocli NeRF folder as a user with photos and no map runs it, scored
     with ``pheno eval mesh`` against the scene's truth mesh: Chamfer and trait errors (%)."""
-    from phenocli.evaluation.mesh import evaluate_mesh_files
     from phenocli.meshing.pipeline import mesh_nerf_folder
 
     mesh_nerf_folder(nerf, out)
-    r = evaluate_mesh_files(out, truth)  # pheno eval mesh's own defaults
+    return _mesh_errors(out, truth)
+
+
+def _mesh_errors(mesh: Path, truth: Path) -> dict[str, float]:
+    """``pheno eval mesh`` of a mesh folder against a truth mesh, with its own defaults: Chamfer
+    and trait errors (%)."""
+    from phenocli.evaluation.mesh import evaluate_mesh_files
+
+    r = evaluate_mesh_files(mesh, truth)
     e = r["trait_errors"]
     return {"chamfer_pct": 100 * r["chamfer_rel_height"], "height_pct": 100 * e["height_m_rel_error"],
             "crown_pct": 100 * e["crown_diameter_m_rel_error"]}
@@ -345,7 +352,6 @@ def mesh_scores_map(nerf: Path, data: Path, out: Path) -> dict[str, float]:
     nearest to where the cameras look (the plant photographed); scored as ``mesh_scores``."""
     import numpy as np
 
-    from phenocli.evaluation.mesh import evaluate_mesh_files
     from phenocli.io.instances import read_instances, write_instances
     from phenocli.io.pointcloud import read_cloud
     from phenocli.io.transforms import read_transforms
@@ -365,10 +371,7 @@ def mesh_scores_map(nerf: Path, data: Path, out: Path) -> dict[str, float]:
     look = look_point(np.stack([fr.transform_matrix for fr in read_transforms(data).frames]))
     plant = min(read_instances(inst).instances, key=lambda i: float(np.hypot(*(np.asarray(i.center[:2]) - look[:2]))))
     mesh_nerf_folder(nerf, out, instances=inst, plant=plant.id, map_path=cloud)
-    r = evaluate_mesh_files(out, folder / "truth" / "plant.ply")
-    e = r["trait_errors"]
-    return {"chamfer_pct": 100 * r["chamfer_rel_height"], "height_pct": 100 * e["height_m_rel_error"],
-            "crown_pct": 100 * e["crown_diameter_m_rel_error"]}
+    return _mesh_errors(out, folder / "truth" / "plant.ply")
 
 
 def mesh_matrix(datasets: list[Path], out: Path, minutes: float, kind: str, threads: int) -> dict[str, Any]:

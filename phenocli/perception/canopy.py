@@ -447,11 +447,9 @@ def crowns(chm: CHM, tops: Tops, p: DetectParams) -> I32:
 def _saddles(z: F64, lab: I32, k: int) -> F64:
     """(k,) highest cell of each crown where it touches another crown (0: touches none)."""
     out = np.zeros(k + 1)
-    for a, b, za, zb in ((lab[1:], lab[:-1], z[1:], z[:-1]), (lab[:, 1:], lab[:, :-1], z[:, 1:], z[:, :-1])):
-        meet = (a != b) & (a > 0) & (b > 0)
-        zz = np.minimum(za, zb)[meet]
-        np.maximum.at(out, a[meet], zz)
-        np.maximum.at(out, b[meet], zz)
+    a, b, saddle = _pair_saddles(z, lab)
+    np.maximum.at(out, a, saddle)
+    np.maximum.at(out, b, saddle)
     return out[1:]
 
 
