@@ -397,6 +397,8 @@ def flat_terrain(xy: F64, z: float, res: float) -> Terrain:
 
 
 def _median_slope(terrain: Terrain) -> float:
+    if min(terrain.z.shape) < 2:  # a patch under two cells across has no slope to measure
+        return 0.0
     gy, gx = np.gradient(terrain.z, terrain.res)
     s = np.degrees(np.arctan(np.hypot(gx, gy)))
     if terrain.known is not None and terrain.known.sum() >= 10:

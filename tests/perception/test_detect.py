@@ -187,6 +187,17 @@ def test_a_few_thousand_points(orchard_map: Path) -> None:
     assert 1 <= len(det.instances.instances) <= 20, det.stats
 
 
+def test_a_cloud_one_metre_across() -> None:
+    """3000 points on a 1 m square of ground with a plant's worth of returns over it (a scan cut
+    to one pot, say): the terrain is under two coarse cells across, whose slope cannot be
+    measured; detection goes on (before: a traceback from numpy's gradient)."""
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 1, 3000), rng.uniform(0, 1, 3000), rng.uniform(0, 0.02, 3000)])
+    xyz[:40, 2] = rng.uniform(0.3, 1.2, 40)
+    det = detect(xyz)
+    assert det.stats["mode"] in ("stems", "canopy")
+
+
 def test_params_are_checked() -> None:
     for kw, needle in (({"mode": "trees"}, "mode"), ({"resolution": 0.0}, "resolution"),
                        ({"stem_band": (1.0, 0.5)}, "stem_band"), ({"window": (0.0, 0.1)}, "window"),
