@@ -22,7 +22,11 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
                           footprint: npt.NDArray[np.float64] | None = None) -> tuple[F64, I64]:
     """Drop connected components with less than ``min_fraction`` of the largest one's area, and,
     with ``footprint`` ((k, 2) polygon of the plant's box), those whose centre lies outside it:
-    a neighbour's crown or a post that reaches into the region is not this plant."""
+    a neighbour's crown or a post that reaches into the region is not this plant. With a
+    footprint, the small pieces over the large ones inside it stay (``ground.gather_loose``): a
+    loose crown's NeRF meshes as a body and a rim of leaf clumps, each under 2 % of the body
+    (the greenhouse scene's plant in its box: 327 pieces, the rim 24 % of the surface, crown
+    -16.6 % without it)."""
     import trimesh
 
     if len(f) == 0:
@@ -41,7 +45,12 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
         if not ok.any():
             ok[:] = True  # nothing centred on the plant: keep what there is rather than nothing
     big = comp_area >= min_fraction * comp_area[ok].max()
-    keep = (ok & big)[labels]
+    seeds = ok & big
+    if footprint is not None:
+        from phenocli.meshing.ground import gather_loose
+
+        seeds = ok & gather_loose(tri[:, :, :2], labels, cent, seeds)
+    keep = seeds[labels]
     return remove_unreferenced(v, f[keep])
 
 

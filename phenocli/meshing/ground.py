@@ -31,7 +31,7 @@ import numpy.typing as npt
 from phenocli.log import get_logger
 from phenocli.meshing.clean import remove_unreferenced
 
-__all__ = ["GroundPlane", "drop_floating", "fit_ground", "look_point", "separate_plant", "settle_on_density",
+__all__ = ["GroundPlane", "drop_floating", "fit_ground", "gather_loose", "look_point", "separate_plant", "settle_on_density",
            "up_vector"]
 
 log = get_logger(__name__)
@@ -358,14 +358,39 @@ def drop_floating(v: F64, f: I64, ground: float, clearance: float) -> tuple[F64,
     return remove_unreferenced(v, f[keep[labels]])
 
 
+def gather_loose(corners: F64, labels: I64, cxy: F64, over: npt.NDArray[np.bool_],
+                 sheet: npt.NDArray[np.bool_] | None = None, wide: F64 | None = None) -> npt.NDArray[np.bool_]:
+    """``over`` (components kept) with the loose pieces over them: those whose centre ``cxy``
+    (n_comp, 2) lies within the kept ones' footprint (the convex hull of their faces'
+    ``corners`` (m, 3, 2) on the ground, face component ``labels`` (m,)) grown by ``GROW``,
+    ``FOOTPRINT_ROUNDS`` times (leaves over the plant, then those over them); a ``sheet``
+    wider (``wide``) than the footprint is not taken (haze or a floor over the plant)."""
+    from matplotlib.path import Path as MplPath
+    from scipy.spatial import ConvexHull
+
+    over = over.copy()
+    for _ in range(FOOTPRINT_ROUNDS):
+        pts = corners[over[labels]].reshape(-1, 2)
+        try:
+            hull = pts[ConvexHull(pts).vertices]
+        except Exception:  # a degenerate footprint (a flat sliver): what is kept so far
+            break
+        c = hull.mean(0)
+        grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
+        if sheet is not None and wide is not None:
+            grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
+        if not (grown & ~over).any():
+            break
+        over |= grown
+    return over
+
+
 def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
                    seed: int = 0) -> tuple[F64, I64, GroundPlane | None]:
     """The plant standing on the ground: the mesh without the ground and what is not the plant's
     (see the module's doc); ``clearance`` (m) is the band above the ground that is cut with it.
     Returns the mesh unchanged (and None) where no ground plane is found."""
     import trimesh
-    from matplotlib.path import Path as MplPath
-    from scipy.spatial import ConvexHull
 
     from phenocli.meshing.bake import vertex_normals
 
@@ -427,19 +452,8 @@ def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,
         main = int(np.argmin(dist))
     over = np.zeros(n_comp, bool)
     over[main] = True
-    for _ in range(FOOTPRINT_ROUNDS):  # loose leaves over the plant, then those over them
-        sel = over[labels]
-        pts = np.column_stack([v[f[sel]].reshape(-1, 3) @ e1, v[f[sel]].reshape(-1, 3) @ e2])
-        try:
-            hull = pts[ConvexHull(pts).vertices]
-        except Exception:  # a degenerate footprint (a flat sliver): what is kept so far
-            break
-        c = hull.mean(0)
-        grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
-        grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
-        if not (grown & ~over).any():
-            break
-        over |= grown
+    corners = np.stack([v[f] @ e1, v[f] @ e2], axis=2)
+    over = gather_loose(corners, labels, cxy, over, sheet, wide)
     # small pieces floating over the top of the plant's body (its main part and what is tall
     # among the rest: a crown cut loose from its stem) are haze, not leaves: nothing holds them
     # there (the ground scene's NeRF: haze at the upper ring of cameras broken into a hundred

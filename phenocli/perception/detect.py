@@ -33,6 +33,7 @@ from phenocli.log import get_logger
 from phenocli.perception.bev import Grid, dominant_direction
 from phenocli.perception.ground import CSFParams, GroundResult, Terrain, detection_ground, raised_floors, to_local
 from phenocli.perception.learned.infer import LearnedParams
+from phenocli.perception.wires import hanging_wires
 
 __all__ = ["DetectParams", "Detection", "MethodResult", "Scene", "choose_mode", "detect",
            "dominant_direction"]
@@ -115,6 +116,10 @@ class DetectParams:
     """Drop solid objects with a flat top over straight walls, crates, boxes and the edges of
     platforms and walls (``stems.box_like``); False: keep them (a crop trimmed to a flat
     block)."""
+    wires: bool = True
+    """Leave out wires and cables hanging over the plants (a trellis's top wire, overhead
+    cables: ``wires.hanging_wires``); they would raise the plants' tops and be taken for thin
+    plants between them."""
     min_points: int = 20
     """Fewer points than this are stray returns, not a plant (stem path)."""
     min_spacing: float = 0.3
@@ -181,7 +186,7 @@ class DetectParams:
             self.window = (float(self.window[0]), float(self.window[1]))
         if not 0 <= self.crown_ratio < 1:
             raise InputError(f"crown_ratio must be in [0, 1), got {self.crown_ratio}")
-        for name in ("slope", "stem_fit", "solid_clutter"):
+        for name in ("slope", "stem_fit", "solid_clutter", "wires"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not 0 <= self.stem_visibility <= 1:
@@ -345,11 +350,17 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
     if g.kind == "csf":
         terrain = raised_floors(xyz, terrain, p.min_height, p.raised_floor, stats)
     h = terrain.above(xyz)
-    stats["vegetation_points"] = int((h > p.min_height).sum())
     inten = None if intensity is None else np.asarray(intensity, dtype=np.float64).ravel()
     if inten is not None and (len(inten) != len(xyz) or not np.isfinite(inten).all()):
         log.warning("intensity ignored: not one finite value per point")
         inten = None
+    if p.wires:
+        wire = hanging_wires(xyz, h, p.min_height, stats)
+        if wire.any():
+            log.info(f"{stats['wires']} wire(s) hanging over the plants: {int(wire.sum())} points left out")
+            xyz, h = xyz[~wire], h[~wire]
+            inten = None if inten is None else inten[~wire]
+    stats["vegetation_points"] = int((h > p.min_height).sum())
     scene = Scene(xyz, h, terrain, origin, g.kind, inten)
     t = timed(stats, "ground (CSF + terrain)", t)
 

@@ -3,7 +3,8 @@ plant 1.4 m tall with a crown of 0.93 m on open ground, scanned from where the p
 Seen from a drone (``topdown``) or from one side (``pass``, with its two neighbours in the row),
 the canopy path took its crown's bumps for five plants: with no neighbour the tops' spacing is
 that of the bumps. In a greenhouse whose walls run all round, the stem path gave the plant the
-whole room (filling the hole the walls enclose)."""
+whole room (filling the hole the walls enclose). In the trellis row (``rows``) the wire over the
+plants at 1.70 m raised their tops to 1.72 m and a post with its piece of wire was a plant."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from phenocli.perception.detect import DetectParams, detect
 
 # (scene, plants in the map: x of each, height)
 SCENES = {"topdown": [(0.0, 1.40)], "pass": [(0.0, 1.40), (-1.6, 1.20), (1.6, 1.20)],
-          "greenhouse": [(0.0, 1.40)]}
+          "greenhouse": [(0.0, 1.40)], "rows": [(0.0, 1.40), (-1.6, 1.20), (1.6, 1.20)]}
 
 
 @pytest.mark.parametrize("kind", sorted(SCENES))
