@@ -22,11 +22,11 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
                           footprint: npt.NDArray[np.float64] | None = None) -> tuple[F64, I64]:
     """Drop connected components with less than ``min_fraction`` of the largest one's area, and,
     with ``footprint`` ((k, 2) polygon of the plant's box), those whose centre lies outside it:
-    a neighbour's crown or a post that reaches into the region is not this plant. With a
-    footprint, the small pieces over the large ones inside it stay (``ground.gather_loose``): a
-    loose crown's NeRF meshes as a body and a rim of leaf clumps, each under 2 % of the body
-    (the greenhouse scene's plant in its box: 327 pieces, the rim 24 % of the surface, crown
-    -16.6 % without it)."""
+    a neighbour's crown or a post that reaches into the region is not this plant. The small
+    pieces over the large ones stay (``ground.gather_loose``, z up): a loose crown's NeRF meshes
+    as a body and a rim of leaf clumps, each under 2 % of the body, most within 1-2 cm of a
+    leaf (the greenhouse scene's plant in its box: 327 pieces, the rim 24 % of the surface,
+    crown -16.6 % without it; the ground scene's without a map: -9.8 %)."""
     import trimesh
 
     if len(f) == 0:
@@ -36,21 +36,18 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     comp_area = np.bincount(labels, area)
     ok = np.ones(len(comp_area), bool)
+    sums = np.column_stack([np.bincount(labels, area * tri[:, :, k].mean(axis=1)) for k in range(2)])
+    cent = sums / np.maximum(comp_area, 1e-30)[:, None]
     if footprint is not None:
         from matplotlib.path import Path as MplPath
 
-        sums = np.column_stack([np.bincount(labels, area * tri[:, :, k].mean(axis=1)) for k in range(2)])
-        cent = sums / np.maximum(comp_area, 1e-30)[:, None]
         ok = MplPath(footprint).contains_points(cent)
         if not ok.any():
             ok[:] = True  # nothing centred on the plant: keep what there is rather than nothing
     big = comp_area >= min_fraction * comp_area[ok].max()
-    seeds = ok & big
-    if footprint is not None:
-        from phenocli.meshing.ground import gather_loose
+    from phenocli.meshing.ground import gather_loose
 
-        seeds = ok & gather_loose(tri[:, :, :2], labels, cent, seeds)
-    keep = seeds[labels]
+    keep = (ok & gather_loose(tri[:, :, :2], labels, cent, ok & big))[labels]
     return remove_unreferenced(v, f[keep])
 
 
