@@ -31,8 +31,8 @@ import numpy.typing as npt
 from phenocli.log import get_logger
 from phenocli.meshing.clean import remove_unreferenced
 
-__all__ = ["GroundPlane", "drop_floating", "fit_ground", "gather_loose", "look_point", "separate_plant", "settle_on_density",
-           "up_vector"]
+__all__ = ["GroundPlane", "drop_floating", "fit_ground", "gather_loose", "look_point", "separate_plant",
+           "settle_on_density", "up_vector"]
 
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]

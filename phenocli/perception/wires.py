@@ -11,10 +11,11 @@ robot's map has not got), so this is written here, in the terms of the module's 
    by height. The cell *hangs* where its top layer (the points within ``LAYER`` of its highest)
    stands at least ``GAP`` over everything below it in the cell, the ground included: a wire
    over the canopy or over the aisle. A leaf at a crown's top has its crown under it.
-2. Neighbouring hanging cells (8-connected) whose tops differ by at most ``STEP`` are joined; a piece is a wire where it is long
-   (``MIN_LENGTH``), thin across (``MAX_WIDTH``: a line of cells, not a patch of a sparse
-   canopy's tops), and its height runs on smoothly along it (a sagging wire is a parabola
-   within ``MAX_RESIDUAL``; the tops of a sparse canopy jump by decimetres from cell to cell).
+2. Neighbouring hanging cells (8-connected) whose tops differ by at most ``STEP`` are joined; a
+   piece is a wire where it is long (``MIN_LENGTH``), thin across (``MAX_WIDTH``: a line of
+   cells, not a patch of a sparse canopy's tops), and its height runs on smoothly along it (a
+   sagging wire is a parabola within ``MAX_RESIDUAL``; the tops of a sparse canopy jump by
+   decimetres from cell to cell).
 3. The top layers of the wire's cells are its points.
 
 A wire inside the canopy (a vine's catch wires) does not hang and stays in the vegetation: it

@@ -18,7 +18,7 @@ def _row(rng: np.random.Generator, yaw: float, wire_z: float | None) -> tuple[np
     """Ground, five plants (a 0.8 m crown of leaves on a stem, 1.3 m tall) 1.5 m apart along
     ``yaw`` and, at ``wire_z``, a wire over them with a little sag; (points, is_wire)."""
     d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    parts, wire = [], []
+    parts = []
     g = rng.uniform(-4, 4, (40_000, 2))
     parts.append(np.column_stack([g, 0.01 * rng.standard_normal(len(g))]))
     for k in range(-2, 3):
