@@ -3,7 +3,7 @@
 The crown traits measure the crown, not every vertex of the mesh: a mesh made from a NeRF also
 holds what stood around the plant (the ground or pot under it, haze, a neighbour's leaf, small
 floaters), and the largest extent of every vertex measures those. :func:`crown_part` keeps the
-crown and :func:`plant_traits` measures its spread robustly; truth meshes go through the same
+crown and :func:`plant_traits` measures its extent; truth meshes go through the same
 functions (``phenocli.evaluation.mesh``, ``phenocli.synth.visits``), so a mesh and its truth are
 compared by one definition.
 """
@@ -22,8 +22,8 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
 N_SAMPLES = 20000
-"""Area-weighted surface samples a plant is measured on: 200 in each 1 % tail of the spread, so the
-quantiles below move by well under a millimetre from one seed to another."""
+"""Area-weighted surface samples the crown's base and pieces are found on: 500 in each of
+CROWN_SLICES height slices, so the base moves by well under a slice from one seed to another."""
 GROUND_CLEARANCE_M = 0.03
 """Surface this close above ``ground_z`` is ground, not plant: the ground the map gives is good to a
 few centimetres, and marching cubes puts the NeRF's ground surface up to a cell above it."""
@@ -48,10 +48,13 @@ CLUSTER_POINTS = 2000
 """Samples the pieces are found on (the rest take their nearest one's piece): a leaf of 1 % of the
 crown's surface still holds about 20, and the pairs within the gap stay few enough to join quickly."""
 EXTENT_QUANTILE = 0.01
-"""The crown's spread along a direction leaves out this share of its surface at each end: a stray leaf
-tip, a floater or a neighbour's leaf (about 1 % of a crown's surface) does not set it, as LiDAR
-canopy heights take the 99th percentile rather than the highest return. On a smooth crown it reads
-about 2 % under the hull's extent, on mesh and truth alike."""
+""":func:`robust_widths`'s default share left out at each end of a spread of points (a stray point,
+a floater). The crown diameters themselves are the crown's extents (q = 0): its pieces
+(:func:`crown_part`) already leave out what is not the plant, and a share of the surface at each end
+depends on how the surface fills the crown. A leaf soup holds most of its leaves inside the crown
+and a NeRF's mesh only the shell round it, so 1 % of the surface at each end cut 20 % off a leaf
+crown's 0.96 m spread and 18 % off its shell's: the shell of the same leaves read +2..+7 % wider
+than the leaves (the issue-14 plant, seeds 0-3), their extents agree within 0.7 %."""
 N_DIRECTIONS = 180
 """Directions (1 degree apart) the largest spread is searched over: the widest spread is then found
 to within (1 - cos 0.5 deg), under 0.01 %."""
@@ -183,9 +186,10 @@ def plant_traits(v: F64, f: I64, ground_z: float | None = None, cell: float = 0.
     lowest vertex is taken. ``v`` (n, 3) float64 with z up, ``f`` (m, 3) int64.
 
     - ``height_m``: the highest vertex above the ground.
-    - ``crown_diameter_m``: the crown's largest horizontal spread, leaving out EXTENT_QUANTILE of
-      its surface at each end (:func:`robust_widths` on :func:`crown_part`'s samples);
-      ``crown_diameter_perpendicular_m`` the spread across that direction.
+    - ``crown_diameter_m``: the crown's largest horizontal spread, from leaf tip to leaf tip as a
+      tape across the crown reads it (the Feret diameter of :func:`crown_part`'s faces, whose
+      pieces leave out the stem, the ground, a neighbour's leaf and floaters);
+      ``crown_diameter_perpendicular_m`` the extent across that direction.
     - ``crown_base_height_m``: the crown's base above the ground (0 for a crown down to it).
     - ``crown_area_m2``: the crown's projection area, all within the outline of its faces projected
       on the ground (``cell`` metres a cell); ``crown_hull_area_m2`` the convex hull of it.
@@ -199,7 +203,7 @@ def plant_traits(v: F64, f: I64, ground_z: float | None = None, cell: float = 0.
     # measured about the plant's own middle: map coordinates of UTM size keep their precision
     o = np.array([*v[:, :2].mean(axis=0), 0.0])
     crown = crown_part(v - o, f, g)
-    dmax, dperp = robust_widths(crown.samples[:, :2])
+    dmax, dperp = robust_widths(crown.vertices[np.unique(crown.faces), :2], 0.0)
     out: dict[str, Any] = {
         "height_m": float(v[:, 2].max() - g),
         "ground_z": g,

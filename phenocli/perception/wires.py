@@ -17,6 +17,12 @@ robot's map has not got), so this is written here, in the terms of the module's 
    sagging wire is a parabola within ``MAX_RESIDUAL``; the tops of a sparse canopy jump by
    decimetres from cell to cell).
 3. The top layers of the wire's cells are its points.
+4. Only the wires that hang over the plants are left out: at least ``OVER_PLANTS`` of a wire's
+   cells lie over vegetation wider than a line of cells. A fence's wires over the ground (its
+   lower wires, posts or grass under the top one) stay with its posts, and the stem path leaves
+   the fence out whole (far longer than tall); with its wires taken away, each post with the
+   stubs of wire beside it passes for a thin plant (the farm matrix, seeds 0-29: four farms with
+   fences lost precision, 0.941 -> 0.889, 0.970 -> 0.941, 0.907 -> 0.880, 1.000 -> 0.984).
 
 A wire inside the canopy (a vine's catch wires) does not hang and stays in the vegetation: it
 does not raise a plant's top and lies within the row's boxes.
@@ -49,11 +55,14 @@ MAX_WIDTH = 0.06
 cells has under a third of a cell; a patch of canopy tops is as wide as it is long."""
 MAX_RESIDUAL = 0.03
 """Height (m, RMS) by which the piece's top layer leaves a parabola along its line."""
+OVER_PLANTS = 0.2
+"""A wire hangs over the plants where at least this share of its cells lies over vegetation (step
+4; the ``rows`` scene's trellis wire: about half its length over three crowns)."""
 
 
 def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | None = None) -> npt.NDArray[np.bool_]:
     """(n,) which points of ``xyz`` (n, 3; ``h`` (n,) their height above the ground) lie on a
-    wire hanging over the plants (the module's steps 1-3); ``stats`` gets ``wires`` (pieces)
+    wire hanging over the plants (the module's steps 1-4); ``stats`` gets ``wires`` (pieces)
     and ``wire_points``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -98,6 +107,7 @@ def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | N
     n, piece = connected_components(coo_matrix((np.ones(len(ia)), (ia, ib)), shape=(len(cells),) * 2),
                                     directed=False)
     wire_cell = np.zeros(len(starts), dtype=bool)
+    plants = _plant_cells(ks[starts], ~hanging | (n_layer < counts), nx, ny)
     pieces = 0
     for k in np.flatnonzero(np.bincount(piece, minlength=n) * CELL >= MIN_LENGTH):
         sel = piece == k
@@ -111,6 +121,8 @@ def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | N
         fit = np.polyval(np.polyfit(along, zt, 2), along)
         if np.sqrt(np.mean((zt - fit) ** 2)) > MAX_RESIDUAL:
             continue
+        if plants[cy[sel], cx[sel]].mean() < OVER_PLANTS:  # over the ground, a fence's other wires
+            continue
         wire_cell[cells[sel]] = True
         pieces += 1
     on = wire_cell[group] & layer
@@ -119,3 +131,16 @@ def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | N
         stats["wires"] = pieces
         stats["wire_points"] = int(out.sum())
     return out
+
+
+def _plant_cells(keys: npt.NDArray[np.int64], under: npt.NDArray[np.bool_], nx: int, ny: int) -> npt.NDArray[np.bool_]:
+    """(ny, nx) the cells over vegetation (step 4) from the cells' ``keys`` (``y * nx + x``) and
+    ``under``: whether a cell holds vegetation under its top layer or a top layer that does not
+    hang (not a wire over the ground only). Lines of such cells one or two wide are left out (a
+    binary opening of 3 x 3 cells): a fence's lower wire, a post or a rail is no plant."""
+    from scipy import ndimage
+
+    cy, cx = np.divmod(keys[under], nx)
+    veg = np.zeros((ny, nx), dtype=bool)
+    veg[cy, cx] = True
+    return np.asarray(ndimage.binary_opening(veg, structure=np.ones((3, 3), dtype=bool)), dtype=bool)

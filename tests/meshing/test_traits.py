@@ -120,3 +120,38 @@ def test_robust_widths_leave_out_the_tails() -> None:
     assert d0 == pytest.approx(4.0, rel=0.005) and p0 == pytest.approx(2.0, rel=0.01)
     d, p = robust_widths(np.vstack([xy, [[30.0, 0.0]]]))  # one far stray point does not count
     assert 0.9 * 4.0 < d < 4.0 and 0.9 * 2.0 < p < 2.0
+
+
+def _shell(v: F64, f: I64, cell: float = 0.01) -> tuple[F64, I64]:
+    """What a NeRF's mesh makes of a leaf crown: the leaves' occupancy at ``cell``, closed and filled,
+    through marching cubes: a shell round the crown with nothing inside."""
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    p, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), 400000, seed=1)
+    lo = p.min(axis=0) - 5 * cell
+    idx = np.floor((p - lo) / cell).astype(int)
+    g = np.zeros(idx.max(axis=0) + 6, bool)
+    g[tuple(idx.T)] = True
+    g = ndimage.binary_fill_holes(ndimage.binary_closing(g))
+    sv, sf, _, _ = marching_cubes(g.astype(np.float32), 0.5)
+    return sv * cell + lo, np.asarray(sf, np.int64)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_leaf_crown_and_its_shell_read_the_same_crown(seed: int) -> None:
+    """A crown of 700 leaves (most of them inside it) and the shell round them that a NeRF's mesh
+    holds read the same diameters, the leaves' tip-to-tip spread: a share of the surface left out at
+    each end would read the shell wider, since the shell has all its surface at the edge."""
+    from phenocli.nerf.scenes import plant_mesh
+
+    parts = plant_mesh(seed=seed)
+    n = np.cumsum([0] + [len(p[0]) for p in parts])
+    v = np.concatenate([p[0] for p in parts])
+    f = np.concatenate([p[1] + k for p, k in zip(parts, n[:-1], strict=True)]).astype(np.int64)
+    leaves = plant_traits(v, f, ground_z=0.0)
+    shell = plant_traits(*_shell(v, f), ground_z=0.0)
+    assert leaves["crown_diameter_m"] == pytest.approx(_feret(v[v[:, 2] > 0.6, :2]), rel=0.01)
+    assert shell["crown_diameter_m"] == pytest.approx(leaves["crown_diameter_m"], rel=0.015)
+    # across the widest direction, which on a near-round lobed crown may turn a few degrees
+    assert shell["crown_diameter_perpendicular_m"] == pytest.approx(leaves["crown_diameter_perpendicular_m"], rel=0.03)

@@ -73,3 +73,37 @@ def test_detect_leaves_the_wire_out_of_the_plants() -> None:
     assert max(i.height for i in inst) < 1.4  # 1.3 m plants under a wire at 1.75 m
     kept = detect(xyz + OFFSET, DetectParams(wires=False)).instances.instances
     assert max(i.height for i in kept) > 1.6  # what the wire did
+
+
+def _fence(rng: np.random.Generator, yaw: float, off: float) -> np.ndarray:
+    """A fence ``off`` m beside the row, along it: posts 1.1 m tall every 2.5 m and two wires
+    (0.45 and 1.05 m) between them with a little sag, over bare ground."""
+    d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    n = np.array([-d[1], d[0], 0.0])
+    parts = []
+    for x in np.arange(-3.75, 3.76, 2.5):
+        post = np.column_stack([0.03 * rng.standard_normal((300, 2)), rng.uniform(0, 1.1, 300)])
+        parts.append(x * d + off * n + post)
+    for z in (0.45, 1.05):
+        t = rng.uniform(-3.75, 3.75, 1500)
+        sag = 0.04 * (1 - ((t + 3.75) % 2.5 / 1.25 - 1) ** 2)
+        parts.append(t[:, None] * d + off * n + np.column_stack([np.zeros((1500, 2)), z - sag])
+                     + 0.01 * rng.standard_normal((1500, 3)))
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+def test_a_fence_beside_the_row_keeps_its_wires_and_is_no_plant(yaw: float) -> None:
+    """A fence's wires hang over the ground only: they stay, and the fence stands apart whole (far
+    longer than tall); its posts with stubs of wire left beside them would pass for thin plants."""
+    rng = np.random.default_rng(6)
+    xyz, _ = _row(rng, yaw, None)
+    fence = _fence(rng, yaw, 1.5)
+    st: dict[str, int] = {}
+    assert not hanging_wires(fence + OFFSET, fence[:, 2], 0.05, st).any() and st["wires"] == 0
+    inst = detect(np.concatenate([xyz, fence]) + OFFSET, DetectParams()).instances.instances
+    assert len(inst) == 5
+    centres = np.array([i.center[:2] for i in inst]) - OFFSET[:2]
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    assert np.abs(centres @ np.array([-d[1], d[0]])).max() < 0.1  # all on the row, none on the fence
+
