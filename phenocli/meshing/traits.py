@@ -133,10 +133,13 @@ def _main_pieces(p: F64, gap: float, seed: int) -> npt.NDArray[np.bool_]:
     pairs = tree.query_pairs(gap, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(k, k))
     _, lab = connected_components(graph, directed=False)
-    lab = lab[tree.query(p)[1]]
+    dist, near = tree.query(p)
+    lab = lab[near]
     size = np.bincount(lab)
     keep = size >= MIN_PIECE_SHARE * size.max()
-    return np.asarray(keep[lab], dtype=bool)
+    # a sample farther than the gap from every one the pieces were found on lies on a piece too
+    # small to hold one of them (a floater), not on the piece of its nearest
+    return np.asarray(keep[lab] & (dist <= gap), dtype=bool)
 
 
 def crown_part(v: F64, f: I64, ground_z: float, seed: int = 0) -> CrownPart:
@@ -165,13 +168,15 @@ def crown_part(v: F64, f: I64, ground_z: float, seed: int = 0) -> CrownPart:
     cp = p[h >= base]
     if len(cf) == 0 or len(cp) < CROWN_SLICES:
         return CrownPart(v, f, p, 0.0)
-    on = _main_pieces(cp, PIECE_GAP_REL * top, seed)
+    gap = PIECE_GAP_REL * top
+    on = _main_pieces(cp, gap, seed)
     if not on.all():
         from scipy.spatial import cKDTree
 
-        # a face stays with the piece of the sample nearest its centre
-        near = cKDTree(cp).query(cv[cf].mean(axis=1))[1]
-        cf = cf[on[near]]
+        # a face stays with the piece of the sample nearest its centre, and goes where that is
+        # farther than the gap (a floater too small to hold a sample)
+        dist, near = cKDTree(cp).query(cv[cf].mean(axis=1))
+        cf = cf[on[near] & (dist <= gap)]
         used = np.unique(cf)
         remap = np.full(len(cv), -1, np.int64)
         remap[used] = np.arange(len(used))

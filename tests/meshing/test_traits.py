@@ -155,3 +155,16 @@ def test_a_leaf_crown_and_its_shell_read_the_same_crown(seed: int) -> None:
     assert shell["crown_diameter_m"] == pytest.approx(leaves["crown_diameter_m"], rel=0.015)
     # across the widest direction, which on a near-round lobed crown may turn a few degrees
     assert shell["crown_diameter_perpendicular_m"] == pytest.approx(leaves["crown_diameter_perpendicular_m"], rel=0.03)
+
+
+def test_a_small_floater_beside_the_crown_does_not_set_its_diameter() -> None:
+    """Specks a NeRF's mesh keeps in the air beside the crown (8 mm, 25 cm out from its edge: too
+    small to hold one of the samples the crown's pieces are found on) are not the crown."""
+    specks = []
+    for k, (dx, dy) in enumerate([(1, 0), (0, -1), (-0.7, 0.7)]):
+        s = trimesh.creation.icosphere(subdivisions=1, radius=0.004)
+        s.apply_translation([dx * (CROWN[0] + 0.25), dy * (CROWN[1] + 0.25), CROWN_Z + 0.05 * k])
+        specks.append(s)
+    t = plant_traits(*_mesh(_crown(), _stem(), *specks), ground_z=0.0)
+    assert t["crown_diameter_m"] == pytest.approx(2 * CROWN[0], rel=0.03)
+    assert t["crown_diameter_perpendicular_m"] == pytest.approx(2 * CROWN[1], rel=0.03)
