@@ -3,7 +3,7 @@
 The crown traits measure the crown, not every vertex of the mesh: a mesh made from a NeRF also
 holds what stood around the plant (the ground or pot under it, haze, a neighbour's leaf, small
 floaters), and the largest extent of every vertex measures those. :func:`crown_part` keeps the
-crown and :func:`plant_traits` measures its extent; truth meshes go through the same
+crown and :func:`plant_traits` measures its spread robustly; truth meshes go through the same
 functions (``phenocli.evaluation.mesh``, ``phenocli.synth.visits``), so a mesh and its truth are
 compared by one definition.
 """
@@ -22,8 +22,8 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
 N_SAMPLES = 20000
-"""Area-weighted surface samples the crown's base and pieces are found on: 500 in each of
-CROWN_SLICES height slices, so the base moves by well under a slice from one seed to another."""
+"""Area-weighted surface samples a plant is measured on: 60 in each EXTENT_QUANTILE tail of the
+spread, so the spread moves by a few millimetres at most from one seed to another."""
 GROUND_CLEARANCE_M = 0.03
 """Surface this close above ``ground_z`` is ground, not plant: the ground the map gives is good to a
 few centimetres, and marching cubes puts the NeRF's ground surface up to a cell above it."""
@@ -47,14 +47,18 @@ crown the mesh broke in two); smaller ones are a leaf or a floater that is not t
 CLUSTER_POINTS = 2000
 """Samples the pieces are found on (the rest take their nearest one's piece): a leaf of 1 % of the
 crown's surface still holds about 20, and the pairs within the gap stay few enough to join quickly."""
-EXTENT_QUANTILE = 0.01
-""":func:`robust_widths`'s default share left out at each end of a spread of points (a stray point,
-a floater). The crown diameters themselves are the crown's extents (q = 0): its pieces
-(:func:`crown_part`) already leave out what is not the plant, and a share of the surface at each end
-depends on how the surface fills the crown. A leaf soup holds most of its leaves inside the crown
-and a NeRF's mesh only the shell round it, so 1 % of the surface at each end cut 20 % off a leaf
-crown's 0.96 m spread and 18 % off its shell's: the shell of the same leaves read +2..+7 % wider
-than the leaves (the issue-14 plant, seeds 0-3), their extents agree within 0.7 %."""
+EXTENT_QUANTILE = 0.003
+"""The crown's spread along a direction leaves out this share of its surface at each end: a stray
+leaf tip or speck the mesh kept (:func:`crown_part`'s pieces leave out what stands apart) does not
+set it, as LiDAR canopy heights take a high percentile rather than the highest return. A larger
+share makes the spread depend on how the surface fills the crown: a leaf soup holds most of its
+leaves inside the crown and a NeRF's mesh only the shell round them, and at 1 % the shell of the
+same 700 leaves read +2.4..+6.8 % wider than the leaves (the issue-14 plant, seeds 0-3; now
++1.5..+3.0 %). Down to the extent (0), the mesh's surface a cell or two outside the crown's sets
+it (the demo's plants: up to +5.0 %). Over the twelve NeRF meshes of ``bench_nerf --only mesh``
+(four scenes, with and without a map) and ``make demo`` (four plants) the crown's error against
+its truth is at most 2.9 % (mean 1.0 %) at this share, 4.6 % (2.7 %) at 1 % and 5.0 % (3.0 %) at
+the extent."""
 N_DIRECTIONS = 180
 """Directions (1 degree apart) the largest spread is searched over: the widest spread is then found
 to within (1 - cos 0.5 deg), under 0.01 %."""
@@ -191,10 +195,10 @@ def plant_traits(v: F64, f: I64, ground_z: float | None = None, cell: float = 0.
     lowest vertex is taken. ``v`` (n, 3) float64 with z up, ``f`` (m, 3) int64.
 
     - ``height_m``: the highest vertex above the ground.
-    - ``crown_diameter_m``: the crown's largest horizontal spread, from leaf tip to leaf tip as a
-      tape across the crown reads it (the Feret diameter of :func:`crown_part`'s faces, whose
+    - ``crown_diameter_m``: the crown's largest horizontal spread, leaving out EXTENT_QUANTILE of
+      its surface at each end (:func:`robust_widths` on :func:`crown_part`'s samples, whose
       pieces leave out the stem, the ground, a neighbour's leaf and floaters);
-      ``crown_diameter_perpendicular_m`` the extent across that direction.
+      ``crown_diameter_perpendicular_m`` the spread across that direction.
     - ``crown_base_height_m``: the crown's base above the ground (0 for a crown down to it).
     - ``crown_area_m2``: the crown's projection area, all within the outline of its faces projected
       on the ground (``cell`` metres a cell); ``crown_hull_area_m2`` the convex hull of it.
@@ -208,7 +212,7 @@ def plant_traits(v: F64, f: I64, ground_z: float | None = None, cell: float = 0.
     # measured about the plant's own middle: map coordinates of UTM size keep their precision
     o = np.array([*v[:, :2].mean(axis=0), 0.0])
     crown = crown_part(v - o, f, g)
-    dmax, dperp = robust_widths(crown.vertices[np.unique(crown.faces), :2], 0.0)
+    dmax, dperp = robust_widths(crown.samples[:, :2])
     out: dict[str, Any] = {
         "height_m": float(v[:, 2].max() - g),
         "ground_z": g,

@@ -144,10 +144,7 @@ def test_the_plant_is_what_the_cameras_centre_on() -> None:
                        cams)
     t = res.artefact.traits
     assert t["height_m"] == pytest.approx(1.36, rel=0.03)
-    # the crown's extent on this coarse grid (128 nodes over the 7 m ground: 5.7 cm cells) of a
-    # field as sharp as a step is good to about a cell at each side; the stub is 0.12 m across
-    cell = float(np.max(f.bounds[1] - f.bounds[0])) / 127
-    assert t["crown_diameter_m"] == pytest.approx(0.9, abs=0.045 + 2 * cell)
+    assert t["crown_diameter_m"] == pytest.approx(0.9, rel=0.05)
 
 
 @pytest.mark.parametrize("kind", ["ground", "pass", "rows", "topdown"])

@@ -141,8 +141,8 @@ def _shell(v: F64, f: I64, cell: float = 0.01) -> tuple[F64, I64]:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_leaf_crown_and_its_shell_read_the_same_crown(seed: int) -> None:
     """A crown of 700 leaves (most of them inside it) and the shell round them that a NeRF's mesh
-    holds read the same diameters, the leaves' tip-to-tip spread: a share of the surface left out at
-    each end would read the shell wider, since the shell has all its surface at the edge."""
+    holds read nearly the same diameters: the share of the surface left out at each end is small,
+    since the shell has all its surface at the edge (at 1 % it read them 4.6 and 6.8 % apart)."""
     from phenocli.nerf.scenes import plant_mesh
 
     parts = plant_mesh(seed=seed)
@@ -151,20 +151,20 @@ def test_a_leaf_crown_and_its_shell_read_the_same_crown(seed: int) -> None:
     f = np.concatenate([p[1] + k for p, k in zip(parts, n[:-1], strict=True)]).astype(np.int64)
     leaves = plant_traits(v, f, ground_z=0.0)
     shell = plant_traits(*_shell(v, f), ground_z=0.0)
-    assert leaves["crown_diameter_m"] == pytest.approx(_feret(v[v[:, 2] > 0.6, :2]), rel=0.01)
-    assert shell["crown_diameter_m"] == pytest.approx(leaves["crown_diameter_m"], rel=0.015)
-    # across the widest direction, which on a near-round lobed crown may turn a few degrees
-    assert shell["crown_diameter_perpendicular_m"] == pytest.approx(leaves["crown_diameter_perpendicular_m"], rel=0.03)
+    for k in ("crown_diameter_m", "crown_diameter_perpendicular_m"):
+        assert shell[k] == pytest.approx(leaves[k], rel=0.035), k
 
 
-def test_a_small_floater_beside_the_crown_does_not_set_its_diameter() -> None:
+def test_a_small_floater_beside_the_crown_is_not_the_crown() -> None:
     """Specks a NeRF's mesh keeps in the air beside the crown (8 mm, 25 cm out from its edge: too
-    small to hold one of the samples the crown's pieces are found on) are not the crown."""
+    small to hold one of the samples the crown's pieces are found on) are not the crown: they
+    neither widen its hull nor its spread."""
     specks = []
     for k, (dx, dy) in enumerate([(1, 0), (0, -1), (-0.7, 0.7)]):
         s = trimesh.creation.icosphere(subdivisions=1, radius=0.004)
         s.apply_translation([dx * (CROWN[0] + 0.25), dy * (CROWN[1] + 0.25), CROWN_Z + 0.05 * k])
         specks.append(s)
     t = plant_traits(*_mesh(_crown(), _stem(), *specks), ground_z=0.0)
-    assert t["crown_diameter_m"] == pytest.approx(2 * CROWN[0], rel=0.03)
-    assert t["crown_diameter_perpendicular_m"] == pytest.approx(2 * CROWN[1], rel=0.03)
+    alone = plant_traits(*_mesh(_crown(), _stem()), ground_z=0.0)
+    assert t["crown_hull_area_m2"] == pytest.approx(alone["crown_hull_area_m2"], rel=0.01)
+    assert t["crown_diameter_m"] == pytest.approx(alone["crown_diameter_m"], rel=0.01)
