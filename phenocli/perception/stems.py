@@ -140,6 +140,11 @@ holds a twentieth (a tenth at most, on plants under 0.8 m, on the farm matrix)."
 BOX_TOP_SPAN = 0.6
 """A flat top covers at least this share of the object's width: a crate's lid or a platform's
 deck spans it; a crown's top is its apex."""
+BOX_TOP_ALONE = 0.5
+"""A flat top that holds at least this share of the returns is a solid object's whatever its walls
+show: a crate lower than half a metre leaves a few centimetres of wall above ``min_height``, seen
+on one side only (the matrix's greenhouses and orchards: crates of 0.3 m with 70-75 % of their
+returns in the lid, taken for plants); a plant's top slab holds a tenth at most."""
 BOX_WALLS = 0.8
 """A solid object's foot is at least this share of its top's longer side: walls go straight
 down, where a plant's stem or pot is narrower than its crown (potted plants on the matrix stand
@@ -851,7 +856,8 @@ def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64,
     percentile, which a stray return above does not set) that spans ``BOX_TOP_SPAN`` of the
     region's width, over walls that go straight down: its foot (the lowest ``BOX_WALL_SLICE``
     slice from ``floor`` above the ground that holds returns) is as long as the top along its
-    longer side (``BOX_WALLS``; a wall seen from one side is a line in plan view).
+    longer side (``BOX_WALLS``; a wall seen from one side is a line in plan view), or where the
+    top holds most of the returns (``BOX_TOP_ALONE``: a low crate whose walls are barely seen).
     The top is flat in elevation: a crate's lid or a deck is level on a slope, where its height
     above the sloping ground is not.
     A crown ends in a few leaves at its top; a crown with a flat top (a vase, a trimmed bush)
@@ -865,7 +871,8 @@ def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64,
     near = np.abs(z - np.repeat(top, counts)) <= BOX_TOP_SLAB
     top_span, n_top = _slab_span(near, starts, u, v)
     flat = (n_top >= BOX_TOP_SHARE * counts) & (top_span >= BOX_TOP_SPAN * width)
-    for r in np.flatnonzero(flat):  # loop over the few flat-topped regions
+    out = flat & (n_top >= BOX_TOP_ALONE * counts)
+    for r in np.flatnonzero(flat & ~out):  # loop over the few flat-topped regions
         sl = slice(starts[r], starts[r] + counts[r])
         hr, ur, vr = h[sl], u[sl], v[sl]
         below = z[sl] < top[r] - BOX_TOP_SLAB

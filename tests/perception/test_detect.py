@@ -530,8 +530,9 @@ def test_stalks_placed_on_the_stalk(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_box_like_tells_crates_from_crowns() -> None:
-    """A crate seen from one side (its lid and one wall) is a solid object; a crown with a flat
-    top on a thin stem (a vase) and a domed bush are not."""
+    """A crate seen from one side (its lid and one wall) is a solid object, and so is a low one
+    whose wall barely shows above the floor; a crown with a flat top on a thin stem (a vase) and
+    a domed bush are not."""
     from phenocli.perception.stems import box_like
 
     rng = np.random.default_rng(4)
@@ -551,14 +552,19 @@ def test_box_like_tells_crates_from_crowns() -> None:
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     dome = d * [0.3, 0.3, 0.25] + [0, 0, 0.5]
     dome = dome[dome[:, 2] > 0.2]
-    regions = [crate, vase, dome]
+    # a crate of 0.33 m: above the 0.2 m floor its lid and a few returns of half of one wall
+    low_lid = np.column_stack([rng.uniform(-0.3, 0.3, 60), rng.uniform(-0.22, 0.22, 60),
+                               0.33 + rng.normal(0, 0.01, 60)])
+    low_wall = np.column_stack([rng.uniform(-0.1, 0.15, 15), np.full(15, -0.22), rng.uniform(0.2, 0.3, 15)])
+    low_crate = np.vstack([low_lid, low_wall])
+    regions = [crate, vase, dome, low_crate]
     pts = np.vstack(regions)
     counts = np.array([len(x) for x in regions])
     starts = np.r_[0, np.cumsum(counts)[:-1]]
-    lab = np.repeat(np.arange(3), counts)
+    lab = np.repeat(np.arange(len(regions)), counts)
     width = np.array([0.5 * np.ptp(r[:, 0]) + 0.5 * np.ptp(r[:, 1]) for r in regions])
     solid = box_like(pts[:, 2], pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
-    assert solid.tolist() == [True, False, False]
+    assert solid.tolist() == [True, False, False, True]
 
 
 def test_a_post_brighter_than_the_farms_stems() -> None:
