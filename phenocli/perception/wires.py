@@ -107,7 +107,7 @@ def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | N
     n, piece = connected_components(coo_matrix((np.ones(len(ia)), (ia, ib)), shape=(len(cells),) * 2),
                                     directed=False)
     wire_cell = np.zeros(len(starts), dtype=bool)
-    plants = _plant_cells(ks[starts], ~hanging | (n_layer < counts), nx, ny)
+    plants: npt.NDArray[np.bool_] | None = None  # made for the first piece shaped like a wire
     pieces = 0
     for k in np.flatnonzero(np.bincount(piece, minlength=n) * CELL >= MIN_LENGTH):
         sel = piece == k
@@ -121,6 +121,8 @@ def hanging_wires(xyz: F64, h: F64, min_height: float, stats: dict[str, Any] | N
         fit = np.polyval(np.polyfit(along, zt, 2), along)
         if np.sqrt(np.mean((zt - fit) ** 2)) > MAX_RESIDUAL:
             continue
+        if plants is None:
+            plants = _plant_cells(ks[starts], ~hanging | (n_layer < counts), nx, ny)
         if plants[cy[sel], cx[sel]].mean() < OVER_PLANTS:  # over the ground, a fence's other wires
             continue
         wire_cell[cells[sel]] = True
