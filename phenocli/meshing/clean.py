@@ -5,10 +5,16 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["clip_to_footprint", "decimate", "keep_large_components", "keep_visible", "remove_unreferenced"]
+__all__ = ["clip_to_footprint", "decimate", "gather_loose", "keep_large_components", "keep_visible",
+           "remove_unreferenced"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
+
+GROW = 0.15
+"""The plant's footprint is grown by this fraction of its size for loose leaves above it."""
+FOOTPRINT_ROUNDS = 3
+"""Times the footprint grows to take the loose components over it."""
 
 
 def remove_unreferenced(v: F64, f: I64) -> tuple[F64, I64]:
@@ -18,12 +24,39 @@ def remove_unreferenced(v: F64, f: I64) -> tuple[F64, I64]:
     return v[used], remap[f]
 
 
+def gather_loose(corners: F64, labels: I64, cxy: F64, over: npt.NDArray[np.bool_],
+                 sheet: npt.NDArray[np.bool_] | None = None, wide: F64 | None = None) -> npt.NDArray[np.bool_]:
+    """``over`` (components kept) with the loose pieces over them: those whose centre ``cxy``
+    (n_comp, 2) lies within the kept ones' footprint (the convex hull of their faces'
+    ``corners`` (m, 3, 2) on the ground, face component ``labels`` (m,)) grown by ``GROW``,
+    ``FOOTPRINT_ROUNDS`` times (leaves over the plant, then those over them); a ``sheet``
+    wider (``wide``) than the footprint is not taken (haze or a floor over the plant)."""
+    from matplotlib.path import Path as MplPath
+    from scipy.spatial import ConvexHull
+
+    over = over.copy()
+    for _ in range(FOOTPRINT_ROUNDS):
+        pts = corners[over[labels]].reshape(-1, 2)
+        try:
+            hull = pts[ConvexHull(pts).vertices]
+        except Exception:  # a degenerate footprint (a flat sliver): what is kept so far
+            break
+        c = hull.mean(0)
+        grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
+        if sheet is not None and wide is not None:
+            grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
+        if not (grown & ~over).any():
+            break
+        over |= grown
+    return over
+
+
 def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
                           footprint: npt.NDArray[np.float64] | None = None) -> tuple[F64, I64]:
     """Drop connected components with less than ``min_fraction`` of the largest one's area, and,
     with ``footprint`` ((k, 2) polygon of the plant's box), those whose centre lies outside it:
     a neighbour's crown or a post that reaches into the region is not this plant. The small
-    pieces over the large ones stay (``ground.gather_loose``, z up): a loose crown's NeRF meshes
+    pieces over the large ones stay (:func:`gather_loose`, z up): a loose crown's NeRF meshes
     as a body and a rim of leaf clumps, each under 2 % of the body, most within 1-2 cm of a
     leaf (the greenhouse scene's plant in its box: 327 pieces, the rim 24 % of the surface,
     crown -16.6 % without it; the ground scene's without a map: -9.8 %)."""
@@ -45,8 +78,6 @@ def keep_large_components(v: F64, f: I64, min_fraction: float = 0.02,
         if not ok.any():
             ok[:] = True  # nothing centred on the plant: keep what there is rather than nothing
     big = comp_area >= min_fraction * comp_area[ok].max()
-    from phenocli.meshing.ground import gather_loose
-
     keep = (ok & gather_loose(tri[:, :, :2], labels, cent, ok & big))[labels]
     return remove_unreferenced(v, f[keep])
 

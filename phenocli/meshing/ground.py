@@ -16,7 +16,7 @@ stands on the ground in the middle of the cameras' view:
 4. the component that reaches down to the plane and that most cameras' optical axes meet first
    (else the one nearest to the point closest to those axes) is the plant, with every other
    component above the ground whose centre lies over the plant's footprint (its convex hull on
-   the ground, grown by ``GROW``): leaves that the surface level cut loose from the stem are the
+   the ground, grown by ``clean.GROW``): leaves that the surface level cut loose from the stem are the
    plant's too; a flat layer wider than that footprint (haze, a floor over it: ``SHEET``) is not,
    nor are small pieces floating over the plant's top (haze at a ring of cameras: ``FLOATING``).
 """
@@ -29,10 +29,10 @@ import numpy as np
 import numpy.typing as npt
 
 from phenocli.log import get_logger
-from phenocli.meshing.clean import remove_unreferenced
+from phenocli.meshing.clean import gather_loose, remove_unreferenced
 
-__all__ = ["GroundPlane", "drop_floating", "fit_ground", "gather_loose", "look_point", "separate_plant",
-           "settle_on_density", "up_vector"]
+__all__ = ["GroundPlane", "drop_floating", "fit_ground", "look_point", "separate_plant", "settle_on_density",
+           "up_vector"]
 
 log = get_logger(__name__)
 F64 = npt.NDArray[np.float64]
@@ -79,8 +79,6 @@ MIN_COLUMNS = 20
 """``settle_on_density`` moves the level only where this many columns hold a surface."""
 RANSAC_TRIES = 6
 """Planes looked for, each after removing the last one's inliers."""
-GROW = 0.15
-"""The plant's footprint is grown by this fraction of its size for loose leaves above it."""
 FOOTING = 3.0
 """A component stands on the ground when its lowest point is within this many clearances of it."""
 FLOATING = 0.25
@@ -94,8 +92,6 @@ and floating over the plant, it is haze too (``FLOATING``)."""
 LOOK_CAMERAS = 64
 """At most this many cameras (evenly spaced in order) vote for what stands in the middle of the
 views: each vote passes over every face."""
-FOOTPRINT_ROUNDS = 3
-"""Times the footprint grows to take the loose components over it."""
 
 
 @dataclass
@@ -356,33 +352,6 @@ def drop_floating(v: F64, f: I64, ground: float, clearance: float) -> tuple[F64,
         return v, f
     log.info(f"dropped {int((~keep).sum())} pieces floating over the plant")
     return remove_unreferenced(v, f[keep[labels]])
-
-
-def gather_loose(corners: F64, labels: I64, cxy: F64, over: npt.NDArray[np.bool_],
-                 sheet: npt.NDArray[np.bool_] | None = None, wide: F64 | None = None) -> npt.NDArray[np.bool_]:
-    """``over`` (components kept) with the loose pieces over them: those whose centre ``cxy``
-    (n_comp, 2) lies within the kept ones' footprint (the convex hull of their faces'
-    ``corners`` (m, 3, 2) on the ground, face component ``labels`` (m,)) grown by ``GROW``,
-    ``FOOTPRINT_ROUNDS`` times (leaves over the plant, then those over them); a ``sheet``
-    wider (``wide``) than the footprint is not taken (haze or a floor over the plant)."""
-    from matplotlib.path import Path as MplPath
-    from scipy.spatial import ConvexHull
-
-    over = over.copy()
-    for _ in range(FOOTPRINT_ROUNDS):
-        pts = corners[over[labels]].reshape(-1, 2)
-        try:
-            hull = pts[ConvexHull(pts).vertices]
-        except Exception:  # a degenerate footprint (a flat sliver): what is kept so far
-            break
-        c = hull.mean(0)
-        grown = MplPath(c + (hull - c) * (1 + GROW)).contains_points(cxy)
-        if sheet is not None and wide is not None:
-            grown &= ~(sheet & (wide > float(np.max(np.ptp(hull, axis=0)))))
-        if not (grown & ~over).any():
-            break
-        over |= grown
-    return over
 
 
 def separate_plant(v: F64, f: I64, c2w: F64 | None, clearance: float,

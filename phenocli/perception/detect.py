@@ -354,15 +354,16 @@ def detect(xyz_map: F64, params: DetectParams | None = None, intensity: npt.Arra
     if inten is not None and (len(inten) != len(xyz) or not np.isfinite(inten).all()):
         log.warning("intensity ignored: not one finite value per point")
         inten = None
+    t = timed(stats, "ground (CSF + terrain)", t)
     if p.wires:
         wire = hanging_wires(xyz, h, p.min_height, stats)
         if wire.any():
             log.info(f"{stats['wires']} wire(s) hanging over the plants: {int(wire.sum())} points left out")
             xyz, h = xyz[~wire], h[~wire]
             inten = None if inten is None else inten[~wire]
+        t = timed(stats, "wires", t)
     stats["vegetation_points"] = int((h > p.min_height).sum())
     scene = Scene(xyz, h, terrain, origin, g.kind, inten)
-    t = timed(stats, "ground (CSF + terrain)", t)
 
     mode, res = choose_mode(scene, p, stats) if p.mode == "auto" else (p.mode, None)
     stats["mode"] = mode
