@@ -22,9 +22,10 @@
    a piece of fence or wall, which spreads from the ground up. Posts (too thin,
    or, standing in foliage, a bare pole: a thin section that goes on above the stem zone to a
    top with no crown above it, ``bare_posts``), grass (too low), stray returns (too few
-   points), solid clutter (``box_like``: a crate, a platform's edge), fences (far longer than
-   tall, ``FENCE_ASPECT``) and, where most plants show a stem, stemless pieces of a touching
-   neighbour's crown (``FRAGMENT_SHARE``) are dropped.
+   points), solid clutter (``box_like``: a crate, a platform's edge, or ``walled``: returns on
+   one or two level walls), fences (far longer than tall, ``FENCE_ASPECT``) and, where most
+   plants show a stem, stemless pieces of a touching neighbour's crown (``FRAGMENT_SHARE``)
+   are dropped.
 
 Every step is vectorised over points; loops run over plants only.
 """
@@ -90,6 +91,13 @@ stem and fewer returns than this share of the stemmed plants' median is a piece 
 neighbour's crown (the matrix's ground forest: three of 25-32 returns, its trees 600 and
 more); a young plant among grown ones holds a quarter or so."""
 FRAGMENT_MIN_STEMS = 5
+FLOAT_SHARE = 0.3
+"""... and there, a region with no stem whose lowest returns (``FLOAT_QUANTILE``) stand at least
+this share of its height above the ground hangs in the air: a piece of a touching neighbour's
+crown beyond a neck of its footprint (the matrix's ground forest: an oval crown cut in two at
+its stem, the far piece's returns from 1.5 m up under a top at 5.4 m). A plant whose stem is
+hidden is hidden by its own foliage, which reaches down to the ground."""
+FLOAT_QUANTILE = 0.02
 FENCE_ASPECT = 4.0
 """A region longer than this many times its height is a fence or a rail, not a plant (the
 matrix's ground forest: pieces of a fence 5.2 and 11.5 m long, 0.95 m high; a plant's crown,
@@ -151,6 +159,37 @@ down, where a plant's stem or pot is narrower than its crown (potted plants on t
 at 0.6-0.7 of it)."""
 BOX_WALL_SLICE = 0.05
 """Height slices (m) in which ``box_like`` measures the walls' width."""
+WALL_BAND = 0.06
+"""Width (m) of the band about a vertical plane whose returns are that wall's: a wall's returns
+lie within range noise of it (1-3 cm a sigma on the matrix's sensors), a crown's scatter
+through its depth (``walled``)."""
+WALL_SHARE = 0.7
+"""A region whose returns under its top slab lie at least this share on one or two walls (a
+crate or a platform's edge seen from one side or round a corner) is solid where the first wall
+is also filled and level (``WALL_FILL``, ``WALL_TOP_SD``)."""
+WALL_FILL = 0.6
+"""... filled: in the median 5 cm column along the wall, its returns span at least this share of
+the height of the region's body (a board from the foot to the edge, where a stalk's leaves hang
+at their own heights)."""
+WALL_TOP_SD = 0.04
+"""... level: the standard deviation (m) of the wall's top along it, over its columns of
+``WALL_COLUMN_POINTS`` returns or more, is at most this (a crate's rim or a deck's
+edge; a crop's leaves end at their own heights)."""
+WALL_COLUMN_POINTS = 3
+"""A column along a wall counts in ``walled``'s fill and top with at least this many returns."""
+WALL_CONTINUOUS = 0.75
+"""... and at least this share of the 5 cm columns from one end of a wall to the other hold that
+many: a board returns all along it (the matrix's crates and platform edges: 0.78-1.0 of their
+columns), where a crop's returns crowd on its stalk and a few leaves (0.25-0.5)."""
+WALL_MIN_LENGTH = 0.3
+"""A wall runs at least this far (m, five bands): a crop's stalk and its leaves, or a post, fit
+within a couple of bands and pass the other tests of ``walled``."""
+WALL_MIN_POINTS = 30
+"""``walled`` tests regions with at least this many returns under the top slab."""
+WALL_SAMPLE = 1024
+"""``walled`` fits its walls to at most this many of a region's returns (every k-th)."""
+WALL_DIRECTIONS = 60
+"""Plan-view directions (over 180 degrees) that ``walled`` tries for a wall."""
 STALK_CORE = 0.5
 """A region seeded by a stem (a column from the ground up) that is thinner than ``min_crown`` in
 its 5-95 % core is still a plant when its core is at least this share of ``min_crown`` and its
@@ -847,6 +886,74 @@ def _slab_span(sel: npt.NDArray[np.bool_], starts: I64, u: F64, v: F64) -> tuple
     return np.where(n > 0, span, 0.0), n
 
 
+def _best_wall(q: F64, band: float) -> tuple[npt.NDArray[np.bool_], F64]:
+    """The vertical plane (a line in plan view, over ``WALL_DIRECTIONS`` directions) whose band
+    of width ``band`` holds most of the plan-view points ``q`` (n, 2): those points, and the
+    along-wall coordinate of every point (a Hough transform on a 1 cm histogram)."""
+    th = np.linspace(0.0, math.pi, WALL_DIRECTIONS, endpoint=False)
+    d = np.stack([np.cos(th), np.sin(th)])  # plane normals (2, K)
+    proj = q @ d  # (n, K)
+    lo = proj.min(axis=0)
+    step = 0.01
+    nb = int(np.ceil(float((proj.max(axis=0) - lo).max()) / step)) + 2
+    b = np.floor((proj - lo) / step).astype(np.int64)
+    k = proj.shape[1]
+    hist = np.bincount((b + nb * np.arange(k)).ravel(), minlength=nb * k).reshape(k, nb)
+    w = max(1, round(band / step))
+    c = np.concatenate([np.zeros((k, 1), np.int64), np.cumsum(hist, axis=1)], axis=1)
+    win = c[:, w:] - c[:, :-w]  # points in each band of w bins
+    kk, i0 = np.unravel_index(int(np.argmax(win)), win.shape)
+    inl = (b[:, kk] >= i0) & (b[:, kk] < i0 + w)
+    along = q @ np.array([-d[1, kk], d[0, kk]])
+    return inl, along
+
+
+def walled(u: F64, v: F64, z: F64, starts: I64, counts: I64, top: F64) -> npt.NDArray[np.bool_]:
+    """Which regions (runs from ``starts`` of plan-view ``u``, ``v`` and elevations ``z``, each
+    region's ``top`` its 99th elevation percentile) are walls: the returns under the top slab
+    lie on one or two vertical planes (``WALL_SHARE`` within ``WALL_BAND``), and the first is
+    filled from its foot to a level top (``WALL_FILL``, ``WALL_TOP_SD``). A crate or a
+    platform's edge whose lid or deck the scan saw too little of for ``box_like``'s flat top
+    (the scan passed beside it, at the height of its rim). A crown scatters its returns
+    through its depth; a crop's stalk and leaves lie near a plane but end at their own
+    heights."""
+    k = len(starts)
+    out = np.zeros(k, dtype=bool)
+    body = z < np.repeat(top, counts) - BOX_TOP_SLAB
+    nb = np.add.reduceat(body.astype(np.int64), starts) if k else np.zeros(0, np.int64)
+    for r in np.flatnonzero(nb >= WALL_MIN_POINTS):  # a loop over regions, each vectorised
+        sl = slice(starts[r], starts[r] + counts[r])
+        m = body[sl]
+        step = max(1, int(m.sum()) // WALL_SAMPLE)
+        q = np.column_stack([u[sl][m], v[sl][m]])[::step]
+        zr = z[sl][m][::step]
+        q = q - q.mean(axis=0)
+        inl, along = _best_wall(q, WALL_BAND)
+        rest = ~inl
+        n_on = int(inl.sum())
+        if rest.sum() >= 5:
+            inl2, _ = _best_wall(q[rest], WALL_BAND)
+            n_on += int(inl2.sum())
+        if n_on < WALL_SHARE * len(q):
+            continue
+        a, za = along[inl], zr[inl]
+        col = np.floor((a - a.min()) / BOX_WALL_SLICE).astype(np.int64)
+        nc = int(col.max()) + 1
+        hi = np.full(nc, -np.inf)
+        lo = np.full(nc, np.inf)
+        np.maximum.at(hi, col, za)
+        np.minimum.at(lo, col, za)
+        seen = np.bincount(col, minlength=nc) >= WALL_COLUMN_POINTS
+        if float(np.ptp(a)) < WALL_MIN_LENGTH or seen.sum() < max(3, WALL_CONTINUOUS * nc):
+            continue
+        extent = float(zr.max() - zr.min())
+        fill = float(np.median((hi - lo)[seen])) / extent if extent > 0 else 0.0
+        tops = hi[seen]
+        spread = float(np.std(tops))
+        out[r] = bool(fill >= WALL_FILL and spread <= WALL_TOP_SD)
+    return out
+
+
 def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64, width: F64,
              floor: float) -> npt.NDArray[np.bool_]:
     """Which regions (runs of ``lab``, sorted by label; ``h`` heights above the ground, ``z``
@@ -857,7 +964,9 @@ def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64,
     region's width, over walls that go straight down: its foot (the lowest ``BOX_WALL_SLICE``
     slice from ``floor`` above the ground that holds returns) is as long as the top along its
     longer side (``BOX_WALLS``; a wall seen from one side is a line in plan view), or where the
-    top holds most of the returns (``BOX_TOP_ALONE``: a low crate whose walls are barely seen).
+    top holds most of the returns (``BOX_TOP_ALONE``: a low crate whose walls are barely seen);
+    or, whatever its top, where its returns lie on one or two walls, filled and level
+    (``walled``: a crate seen beside its lid).
     The top is flat in elevation: a crate's lid or a deck is level on a slope, where its height
     above the sloping ground is not.
     A crown ends in a few leaves at its top; a crown with a flat top (a vase, a trimmed bush)
@@ -896,6 +1005,13 @@ def box_like(h: F64, z: F64, lab: I64, starts: I64, counts: I64, u: F64, v: F64,
         # its foot: the lowest slice with returns (the slices under the top hold few returns each)
         foot = span[np.flatnonzero(seen)[0]]
         out[r] = bool(foot >= BOX_WALLS * top_side)
+    if WALL_SHARE < 1:
+        rest = np.flatnonzero(~out)
+        if len(rest):
+            pick = np.repeat(~out, counts)
+            sub_counts = counts[rest]
+            sub_starts = np.r_[0, np.cumsum(sub_counts)[:-1]]
+            out[rest] = walled(u[pick], v[pick], z[pick], sub_starts, sub_counts, top[rest])
     return out
 
 
@@ -1016,8 +1132,14 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
     # plant's returns is a piece of a neighbour's crown (touching crowns), not a plant
     stemmed = keep & has_stem
     fragment = np.zeros(len(ids), dtype=bool)
-    if FRAGMENT_SHARE > 0 and stemmed.sum() >= FRAGMENT_MIN_STEMS and stemmed.sum() >= 0.5 * keep.sum():
-        fragment = keep & ~has_stem & (counts < FRAGMENT_SHARE * np.median(counts[stemmed]))
+    if stemmed.sum() >= FRAGMENT_MIN_STEMS and stemmed.sum() >= 0.5 * keep.sum():
+        if FRAGMENT_SHARE > 0:
+            fragment |= keep & ~has_stem & (counts < FRAGMENT_SHARE * np.median(counts[stemmed]))
+        if FLOAT_SHARE > 0:  # a crown piece hangs in the air
+            ph_s = ph[order]
+            q = starts + np.floor(FLOAT_QUANTILE * (counts - 1)).astype(np.int64)
+            lowest = ph_s[np.lexsort((ph_s, lab_sorted))][q]
+            fragment |= keep & ~has_stem & (lowest >= FLOAT_SHARE * hmax)
         keep &= ~fragment
     # a region far longer than it is tall is a fence or a rail (the stems it has are its
     # posts), not a plant

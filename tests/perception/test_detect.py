@@ -567,6 +567,58 @@ def test_box_like_tells_crates_from_crowns() -> None:
     assert solid.tolist() == [True, False, False, True]
 
 
+def test_walls_seen_beside_a_lid_are_solid_but_crowns_and_stalks_are_not() -> None:
+    """A crate seen round a corner (two walls of 0.5 and 0.4 m to a level rim, 2 cm range
+    noise, a few returns of its lid) and a platform's edge seen from one side are walls; a
+    crop's stalk with its leaves at their own heights, a bush's near face (a shell with depth)
+    and a crown from the side are not."""
+    from phenocli.perception.stems import box_like, walled
+
+    rng = np.random.default_rng(8)
+
+    def noisy(p: np.ndarray, sd: float = 0.02) -> np.ndarray:
+        return p + np.column_stack([rng.normal(0, sd, (len(p), 2)), np.zeros(len(p))])
+
+    t = rng.uniform(0, 1, 300)
+    crate = noisy(np.vstack([
+        np.column_stack([0.5 * t[:160], np.zeros(160), rng.uniform(0.2, 0.48, 160)]),
+        np.column_stack([np.zeros(140), 0.4 * t[160:], rng.uniform(0.2, 0.48, 140)]),
+        np.column_stack([rng.uniform(0, 0.5, 12), rng.uniform(0, 0.4, 12), 0.5 + rng.normal(0, 0.005, 12)])]))
+    edge = noisy(np.column_stack([rng.uniform(0, 1.2, 400), np.zeros(400), rng.uniform(0.2, 0.6, 400)]), 0.027)
+    # a crop: its stalk, and six leaves 0.25 m long at their own heights and directions
+    stalk = np.column_stack([rng.normal(0, 0.006, (120, 2)), rng.uniform(0.2, 1.1, 120)])
+    leaves = []
+    for k in range(6):
+        d = rng.uniform(0, 2 * np.pi)
+        s = rng.uniform(0.02, 0.25, 30)
+        leaves.append(np.column_stack([s * np.cos(d), s * np.sin(d), 0.3 + 0.13 * k + 0.4 * s]))
+    crop = noisy(np.vstack([stalk, *leaves]), 0.01)
+    a = rng.uniform(-1.0, 1.0, 500)
+    depth = rng.exponential(0.05, 500)
+    zb = rng.uniform(0.2, 0.8, 500)
+    rb = (0.4 - depth) * np.sqrt(np.clip(1 - ((zb - 0.5) / 0.35) ** 2, 0.05, 1))
+    bush = np.column_stack([rb * np.sin(a), -rb * np.cos(a), zb])
+    d3 = rng.normal(size=(600, 3))
+    d3 /= np.linalg.norm(d3, axis=1, keepdims=True)
+    crown = d3[d3[:, 1] < 0.2] * [0.5, 0.5, 0.6] + [0, 0, 1.2]
+    regions = [crate, edge, crop, bush, crown]
+    pts = np.vstack(regions)
+    counts = np.array([len(x) for x in regions])
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    top = np.array([np.percentile(x[:, 2], 99) for x in regions])
+    got = walled(pts[:, 0], pts[:, 1], pts[:, 2], starts, counts, top)
+    assert got.tolist() == [True, True, False, False, False]
+    lab = np.repeat(np.arange(len(regions)), counts)
+    width = np.array([0.5 * np.ptp(r[:, 0]) + 0.5 * np.ptp(r[:, 1]) for r in regions])
+    solid = box_like(pts[:, 2], pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
+    assert solid.tolist() == got.tolist()
+    # the same crate turned 30 degrees: the walls are found in any direction
+    c, s_ = np.cos(0.52), np.sin(0.52)
+    turned = crate @ np.array([[c, s_, 0], [-s_, c, 0], [0, 0, 1]])
+    assert walled(turned[:, 0], turned[:, 1], turned[:, 2], np.array([0]), np.array([len(turned)]),
+                  np.array([np.percentile(turned[:, 2], 99)])).tolist() == [True]
+
+
 def test_a_post_brighter_than_the_farms_stems() -> None:
     """Among trunks of one bark, the stems that return twice as bright (trellis posts in the
     hedge) are posts; too few stems to tell what the farm's stems return: none is."""
@@ -636,14 +688,54 @@ def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
     return np.vstack(parts), trees
 
 
+@pytest.mark.parametrize("float_share", [None, 0.0])
+def test_a_crown_piece_hanging_in_the_air_is_no_plant_but_a_bush_is(float_share: float | None,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Among six trees on seen trunks, a piece of crown with no stem under it (1200 returns from
+    2 to 3.2 m up, more than a tenth of a tree's) is no plant, unless the rule is off; a bush
+    with no stem seen, its foliage down to the ground, is one."""
+    import phenocli.perception.stems as stems
+
+    if float_share is not None:
+        monkeypatch.setattr(stems, "FLOAT_SHARE", float_share)
+    rng = np.random.default_rng(6)
+    parts = [np.column_stack([rng.uniform(-2, 14, 60000), rng.uniform(-4, 4, 60000), rng.normal(0, 0.01, 60000)])]
+    trees = np.column_stack([np.arange(6) * 2.2, np.zeros(6)])
+    for x, y in trees:
+        a = rng.uniform(0, 2 * np.pi, 1500)
+        parts.append(np.column_stack([x + 0.06 * np.cos(a), y + 0.06 * np.sin(a), rng.uniform(0, 1.6, 1500)]))
+        d = rng.normal(size=(4000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        parts.append(np.array([x, y, 2.6]) + d * [0.9, 0.9, 1.0])
+    d = rng.normal(size=(1200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    parts.append(np.array([5.5, -2.4, 2.6]) + d * [0.5, 0.4, 0.6])  # the hanging piece
+    bush_at = np.array([1.1, 2.6])
+    d = rng.normal(size=(2500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    bush = np.array([*bush_at, 0.35]) + d * [0.45, 0.45, 0.4]
+    parts.append(bush[bush[:, 2] > 0.0])
+    off = np.array([300_000.0, 5_000_000.0, 100.0])
+    det = detect(np.vstack(parts) + off)
+    c = det.instances.centers()[:, :2] - off[:2]
+    expect = np.vstack([trees, bush_at[None]])
+    near = np.hypot(*(c[:, None, :] - expect[None]).transpose(2, 0, 1)).min(axis=0) < 0.25
+    assert near.all(), (c, det.stats["dropped"])
+    piece = np.hypot(*(c - [5.5, -2.4]).T) < 0.5
+    assert piece.sum() == (1 if float_share == 0.0 else 0), (c, det.stats["dropped"])
+
+
 @pytest.mark.parametrize("rule", ["none", "FENCE_ASPECT", "FRAGMENT_SHARE"])
 def test_fences_and_stray_crown_pieces_are_no_plants(rule: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """The six trees and nothing else; without the fence rule the fence's two halves (5.5 m long,
-    0.9 m high) are plants, without the fragment rule the stray tuft is."""
+    0.9 m high) are plants, without the fragment rules (small, or hanging in the air) the stray
+    tuft is."""
     import phenocli.perception.stems as stems
 
     if rule != "none":
         monkeypatch.setattr(stems, rule, 0.0)
+    if rule == "FRAGMENT_SHARE":
+        monkeypatch.setattr(stems, "FLOAT_SHARE", 0.0)
     xyz, trees = _trees_with_clutter(np.random.default_rng(2))
     off = np.array([300_000.0, 5_000_000.0, 100.0])
     det = detect(xyz + off)
