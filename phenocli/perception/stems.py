@@ -93,10 +93,11 @@ more); a young plant among grown ones holds a quarter or so."""
 FRAGMENT_MIN_STEMS = 5
 FLOAT_SHARE = 0.3
 """... and there, a region with no stem whose lowest returns (``FLOAT_QUANTILE``) stand at least
-this share of its height above the ground hangs in the air: a piece of a touching neighbour's
-crown beyond a neck of its footprint (the matrix's ground forest: an oval crown cut in two at
-its stem, the far piece's returns from 1.5 m up under a top at 5.4 m). A plant whose stem is
-hidden is hidden by its own foliage, which reaches down to the ground."""
+this share of its height above ``min_height`` (where vegetation starts) hangs in the air: a
+piece of a touching neighbour's crown beyond a neck of its footprint (the matrix's ground
+forest: an oval crown cut in two at its stem, the far piece 0.43 of its height up; the same
+farm's tree whose trunk was missed 0.10). A plant whose stem is hidden is hidden by its own
+foliage, which reaches down to the ground."""
 FLOAT_QUANTILE = 0.02
 FENCE_ASPECT = 4.0
 """A region longer than this many times its height is a fence or a rail, not a plant (the
@@ -1139,7 +1140,8 @@ def _instances(vxy: F64, vz: F64, vh: F64, lab: npt.NDArray[np.int32], grid: Gri
             ph_s = ph[order]
             q = starts + np.floor(FLOAT_QUANTILE * (counts - 1)).astype(np.int64)
             lowest = ph_s[np.lexsort((ph_s, lab_sorted))][q]
-            fragment |= keep & ~has_stem & (lowest >= FLOAT_SHARE * hmax)
+            floor = p.min_height  # vegetation starts here: a bush's skirt is at it
+            fragment |= keep & ~has_stem & (lowest - floor >= FLOAT_SHARE * (hmax - floor))
         keep &= ~fragment
     # a region far longer than it is tall is a fence or a rail (the stems it has are its
     # posts), not a plant

@@ -692,8 +692,8 @@ def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
 def test_a_crown_piece_hanging_in_the_air_is_no_plant_but_a_bush_is(float_share: float | None,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """Among six trees on seen trunks, a piece of crown with no stem under it (1200 returns from
-    2 to 3.2 m up, more than a tenth of a tree's) is no plant, unless the rule is off; a bush
-    with no stem seen, its foliage down to the ground, is one."""
+    2 to 3.2 m up, more than a tenth of a tree's) is no plant, unless the rule is off; bushes
+    with no stem seen, their foliage down to the ground, are plants."""
     import phenocli.perception.stems as stems
 
     if float_share is not None:
@@ -710,15 +710,17 @@ def test_a_crown_piece_hanging_in_the_air_is_no_plant_but_a_bush_is(float_share:
     d = rng.normal(size=(1200, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     parts.append(np.array([5.5, -2.4, 2.6]) + d * [0.5, 0.4, 0.6])  # the hanging piece
-    bush_at = np.array([1.1, 2.6])
-    d = rng.normal(size=(2500, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    bush = np.array([*bush_at, 0.35]) + d * [0.45, 0.45, 0.4]
-    parts.append(bush[bush[:, 2] > 0.0])
+    # two bushes, 0.75 and 0.5 m tall: their skirts are where vegetation starts (min_height)
+    bushes = np.array([[1.1, 2.6], [7.7, 2.6]])
+    for (x, y), top in zip(bushes, (0.75, 0.5), strict=True):
+        d = rng.normal(size=(2500, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        bush = np.array([x, y, top / 2]) + d * [0.45, 0.45, top / 2]
+        parts.append(bush[bush[:, 2] > 0.0])
     off = np.array([300_000.0, 5_000_000.0, 100.0])
     det = detect(np.vstack(parts) + off)
     c = det.instances.centers()[:, :2] - off[:2]
-    expect = np.vstack([trees, bush_at[None]])
+    expect = np.vstack([trees, bushes])
     near = np.hypot(*(c[:, None, :] - expect[None]).transpose(2, 0, 1)).min(axis=0) < 0.25
     assert near.all(), (c, det.stats["dropped"])
     piece = np.hypot(*(c - [5.5, -2.4]).T) < 0.5
