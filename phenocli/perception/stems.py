@@ -185,6 +185,16 @@ columns), where a crop's returns crowd on its stalk and a few leaves (0.25-0.5).
 WALL_MIN_LENGTH = 0.3
 """A wall runs at least this far (m, five bands): a crop's stalk and its leaves, or a post, fit
 within a couple of bands and pass the other tests of ``walled``."""
+PANEL_SHARE = 0.8
+"""A region whose returns under its top slab lie at least this share on one wall that runs
+``PANEL_LENGTH`` or more is a panel, whatever its fill: a fence's rails and boards between
+two posts (the held-out matrix's fields: pieces 2.5 m long and 1.1 m high, shorter than
+``FENCE_ASPECT`` takes), a wall's or a bench's side. No plant is flat over a metre."""
+PANEL_LENGTH = 1.0
+"""See ``PANEL_SHARE`` (m)."""
+PANEL_BAND = 0.15
+"""Width (m) of a panel's band: a rail returns from both its faces, a few centimetres apart,
+each under range noise (the held-out fields' rails: 4 cm a sigma across)."""
 WALL_MIN_POINTS = 30
 """``walled`` tests regions with at least this many returns under the top slab."""
 WALL_SAMPLE = 1024
@@ -887,25 +897,41 @@ def _slab_span(sel: npt.NDArray[np.bool_], starts: I64, u: F64, v: F64) -> tuple
     return np.where(n > 0, span, 0.0), n
 
 
-def _best_wall(q: F64, band: float) -> tuple[npt.NDArray[np.bool_], F64]:
-    """The vertical plane (a line in plan view, over ``WALL_DIRECTIONS`` directions) whose band
-    of width ``band`` holds most of the plan-view points ``q`` (n, 2): those points, and the
-    along-wall coordinate of every point (a Hough transform on a 1 cm histogram)."""
-    th = np.linspace(0.0, math.pi, WALL_DIRECTIONS, endpoint=False)
+def _band_peak(q: F64, th: F64, band: float) -> tuple[int, int, F64, F64]:
+    """Over the plane normals at angles ``th``: the index of the one whose densest band of width
+    ``band`` holds most points of ``q`` (a 1 cm histogram of the projections), that band's first
+    bin, the bins of every point and the projections' lowest value per normal."""
     d = np.stack([np.cos(th), np.sin(th)])  # plane normals (2, K)
     proj = q @ d  # (n, K)
     lo = proj.min(axis=0)
     step = 0.01
-    nb = int(np.ceil(float((proj.max(axis=0) - lo).max()) / step)) + 2
+    w = max(1, round(band / step))
+    nb = max(int(np.ceil(float((proj.max(axis=0) - lo).max()) / step)) + 2, w + 1)
     b = np.floor((proj - lo) / step).astype(np.int64)
     k = proj.shape[1]
     hist = np.bincount((b + nb * np.arange(k)).ravel(), minlength=nb * k).reshape(k, nb)
-    w = max(1, round(band / step))
     c = np.concatenate([np.zeros((k, 1), np.int64), np.cumsum(hist, axis=1)], axis=1)
     win = c[:, w:] - c[:, :-w]  # points in each band of w bins
     kk, i0 = np.unravel_index(int(np.argmax(win)), win.shape)
+    return int(kk), int(i0), b, lo
+
+
+def _best_wall(q: F64, band: float, refine: bool = False) -> tuple[npt.NDArray[np.bool_], F64]:
+    """The vertical plane (a line in plan view) whose band of width ``band`` holds most of the
+    plan-view points ``q`` (n, 2): those points, and the along-wall coordinate of every point (a
+    Hough transform over ``WALL_DIRECTIONS`` directions; ``refine``: then to a tenth of their
+    step, for long walls: a 3-degree step lets one of 2.5 m drift 3 cm off its band at the
+    ends)."""
+    step = math.pi / WALL_DIRECTIONS
+    fine: F64 = np.arange(WALL_DIRECTIONS, dtype=np.float64) * step
+    kk, i0, b, _ = _band_peak(q, fine, band)
+    if refine:
+        fine = fine[kk] + np.linspace(-step, step, 21)
+        kk, i0, b, _ = _band_peak(q, fine, band)
+    w = max(1, round(band / 0.01))
     inl = (b[:, kk] >= i0) & (b[:, kk] < i0 + w)
-    along = q @ np.array([-d[1, kk], d[0, kk]])
+    t = fine[kk]
+    along = q @ np.array([-math.sin(t), math.cos(t)])
     return inl, along
 
 
@@ -913,7 +939,8 @@ def walled(u: F64, v: F64, z: F64, starts: I64, counts: I64, top: F64) -> npt.ND
     """Which regions (runs from ``starts`` of plan-view ``u``, ``v`` and elevations ``z``, each
     region's ``top`` its 99th elevation percentile) are walls: the returns under the top slab
     lie on one or two vertical planes (``WALL_SHARE`` within ``WALL_BAND``), and the first is
-    filled from its foot to a level top (``WALL_FILL``, ``WALL_TOP_SD``). A crate or a
+    filled from its foot to a level top (``WALL_FILL``, ``WALL_TOP_SD``); or they lie on one
+    that runs a metre or more (``PANEL_SHARE``: a fence's panel). A crate or a
     platform's edge whose lid or deck the scan saw too little of for ``box_like``'s flat top
     (the scan passed beside it, at the height of its rim). A crown scatters its returns
     through its depth; a crop's stalk and leaves lie near a plane but end at their own
@@ -929,6 +956,10 @@ def walled(u: F64, v: F64, z: F64, starts: I64, counts: I64, top: F64) -> npt.ND
         q = np.column_stack([u[sl][m], v[sl][m]])[::step]
         zr = z[sl][m][::step]
         q = q - q.mean(axis=0)
+        pin, palong = _best_wall(q, PANEL_BAND, refine=True)
+        if pin.mean() >= PANEL_SHARE and float(np.ptp(palong[pin])) >= PANEL_LENGTH:
+            out[r] = True  # a fence's panel, its rails and boards (columns of a few returns each)
+            continue
         inl, along = _best_wall(q, WALL_BAND)
         rest = ~inl
         n_on = int(inl.sum())

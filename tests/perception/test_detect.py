@@ -569,9 +569,9 @@ def test_box_like_tells_crates_from_crowns() -> None:
 
 def test_walls_seen_beside_a_lid_are_solid_but_crowns_and_stalks_are_not() -> None:
     """A crate seen round a corner (two walls of 0.5 and 0.4 m to a level rim, 2 cm range
-    noise, a few returns of its lid) and a platform's edge seen from one side are walls; a
-    crop's stalk with its leaves at their own heights, a bush's near face (a shell with depth)
-    and a crown from the side are not."""
+    noise, a few returns of its lid), a platform's edge seen from one side and a fence's panel
+    (two rails) are walls; a crop's stalk with its leaves at their own heights, a bush's near
+    face (a shell with depth) and a crown from the side are not."""
     from phenocli.perception.stems import box_like, walled
 
     rng = np.random.default_rng(8)
@@ -601,13 +601,20 @@ def test_walls_seen_beside_a_lid_are_solid_but_crowns_and_stalks_are_not() -> No
     d3 = rng.normal(size=(600, 3))
     d3 /= np.linalg.norm(d3, axis=1, keepdims=True)
     crown = d3[d3[:, 1] < 0.2] * [0.5, 0.5, 0.6] + [0, 0, 1.2]
-    regions = [crate, edge, crop, bush, crown]
+    # a fence's panel between two posts: two rails 2.5 m long at 0.3 and 0.9 m, returns from both
+    # faces of each rail (4 cm apart) under 2 cm noise, and the post in the middle
+    along = rng.uniform(-1.25, 1.25, 400)
+    rails = np.column_stack([along, rng.choice([-0.02, 0.02], 400), rng.choice([0.3, 0.9], 400)
+                             + rng.normal(0, 0.01, 400)])
+    post = np.column_stack([rng.normal(0, 0.02, 80), rng.normal(0, 0.02, 80), rng.uniform(0.2, 1.0, 80)])
+    panel = noisy(np.vstack([rails, post]))
+    regions = [crate, edge, crop, bush, crown, panel]
     pts = np.vstack(regions)
     counts = np.array([len(x) for x in regions])
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     top = np.array([np.percentile(x[:, 2], 99) for x in regions])
     got = walled(pts[:, 0], pts[:, 1], pts[:, 2], starts, counts, top)
-    assert got.tolist() == [True, True, False, False, False]
+    assert got.tolist() == [True, True, False, False, False, True]
     lab = np.repeat(np.arange(len(regions)), counts)
     width = np.array([0.5 * np.ptp(r[:, 0]) + 0.5 * np.ptp(r[:, 1]) for r in regions])
     solid = box_like(pts[:, 2], pts[:, 2], lab, starts, counts, pts[:, 0], pts[:, 1], width, 0.2)
