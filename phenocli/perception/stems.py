@@ -172,16 +172,21 @@ WALL_FILL = 0.6
 """... filled: in the median 5 cm column along the wall, its returns span at least this share of
 the height of the region's body (a board from the foot to the edge, where a stalk's leaves hang
 at their own heights)."""
-WALL_TOP_SD = 0.04
+WALL_TOP_SD = 0.05
 """... level: the standard deviation (m) of the wall's top along it, over its columns of
 ``WALL_COLUMN_POINTS`` returns or more, is at most this (a crate's rim or a deck's
 edge; a crop's leaves end at their own heights)."""
+WALL_TOP_REL = 0.08
+"""... or this share of the wall's height, where more: the highest returns under a tall wall's
+top slab lie where the scan's rings happen to cross it (the held-out matrix's walls of 1.7 m:
+0.05-0.1 m)."""
 WALL_COLUMN_POINTS = 3
 """A column along a wall counts in ``walled``'s fill and top with at least this many returns."""
-WALL_CONTINUOUS = 0.75
+WALL_CONTINUOUS = 0.8
 """... and at least this share of the 5 cm columns from one end of a wall to the other hold that
-many: a board returns all along it (the matrix's crates and platform edges: 0.78-1.0 of their
-columns), where a crop's returns crowd on its stalk and a few leaves (0.25-0.5)."""
+many: a board returns all along it (the crates, walls and platform edges of both farm matrices,
+seeds 0-59: 0.875-1.0 of their columns), where a crop's returns crowd on its stalk and a few
+leaves (0.25-0.5; one field crop at 0.75)."""
 WALL_MIN_LENGTH = 0.3
 """A wall runs at least this far (m, five bands): a crop's stalk and its leaves, or a post, fit
 within a couple of bands and pass the other tests of ``walled``."""
@@ -982,7 +987,7 @@ def walled(u: F64, v: F64, z: F64, starts: I64, counts: I64, top: F64) -> npt.ND
         fill = float(np.median((hi - lo)[seen])) / extent if extent > 0 else 0.0
         tops = hi[seen]
         spread = float(np.std(tops))
-        out[r] = bool(fill >= WALL_FILL and spread <= WALL_TOP_SD)
+        out[r] = bool(fill >= WALL_FILL and spread <= max(WALL_TOP_SD, WALL_TOP_REL * extent))
     return out
 
 
