@@ -114,8 +114,9 @@ class DetectParams:
     crowns seed the plants; 0: off."""
     solid_clutter: bool = True
     """Drop solid objects with a flat top over straight walls, crates, boxes and the edges of
-    platforms and walls (``stems.box_like``); False: keep them (a crop trimmed to a flat
-    block)."""
+    platforms and walls (``stems.box_like``), and those whose returns lie on one or two
+    vertical walls filled to a level rim or on one vertical band a metre long, a fence's panel
+    (``stems.walled``); False: keep them (a crop trimmed to a flat block, an espalier)."""
     wires: bool = True
     """Leave out wires and cables hanging over the plants (a trellis's top wire, overhead
     cables: ``wires.hanging_wires``); they would raise the plants' tops and be taken for thin
