@@ -23,9 +23,10 @@
    or, standing in foliage, a bare pole: a thin section that goes on above the stem zone to a
    top with no crown above it, ``bare_posts``), grass (too low), stray returns (too few
    points), solid clutter (``box_like``: a crate, a platform's edge, or ``walled``: returns on
-   one or two level walls), fences (far longer than tall, ``FENCE_ASPECT``) and, where most
-   plants show a stem, stemless pieces of a touching neighbour's crown (``FRAGMENT_SHARE``)
-   are dropped.
+   one or two level walls, or one a metre long, a fence's panel), fences (far longer than tall,
+   ``FENCE_ASPECT``) and, where most plants show a stem, stemless pieces of a touching
+   neighbour's crown (small, ``FRAGMENT_SHARE``, or hanging in the air, ``FLOAT_SHARE``) are
+   dropped.
 
 Every step is vectorised over points; loops run over plants only.
 """
@@ -902,10 +903,10 @@ def _slab_span(sel: npt.NDArray[np.bool_], starts: I64, u: F64, v: F64) -> tuple
     return np.where(n > 0, span, 0.0), n
 
 
-def _band_peak(q: F64, th: F64, band: float) -> tuple[int, int, F64, F64]:
+def _band_peak(q: F64, th: F64, band: float) -> tuple[int, int, I64]:
     """Over the plane normals at angles ``th``: the index of the one whose densest band of width
     ``band`` holds most points of ``q`` (a 1 cm histogram of the projections), that band's first
-    bin, the bins of every point and the projections' lowest value per normal."""
+    bin, and the bins of every point (n, K)."""
     d = np.stack([np.cos(th), np.sin(th)])  # plane normals (2, K)
     proj = q @ d  # (n, K)
     lo = proj.min(axis=0)
@@ -918,7 +919,7 @@ def _band_peak(q: F64, th: F64, band: float) -> tuple[int, int, F64, F64]:
     c = np.concatenate([np.zeros((k, 1), np.int64), np.cumsum(hist, axis=1)], axis=1)
     win = c[:, w:] - c[:, :-w]  # points in each band of w bins
     kk, i0 = np.unravel_index(int(np.argmax(win)), win.shape)
-    return int(kk), int(i0), b, lo
+    return int(kk), int(i0), b
 
 
 def _best_wall(q: F64, band: float, refine: bool = False) -> tuple[npt.NDArray[np.bool_], F64]:
@@ -929,10 +930,10 @@ def _best_wall(q: F64, band: float, refine: bool = False) -> tuple[npt.NDArray[n
     ends)."""
     step = math.pi / WALL_DIRECTIONS
     fine: F64 = np.arange(WALL_DIRECTIONS, dtype=np.float64) * step
-    kk, i0, b, _ = _band_peak(q, fine, band)
+    kk, i0, b = _band_peak(q, fine, band)
     if refine:
         fine = fine[kk] + np.linspace(-step, step, 21)
-        kk, i0, b, _ = _band_peak(q, fine, band)
+        kk, i0, b = _band_peak(q, fine, band)
     w = max(1, round(band / 0.01))
     inl = (b[:, kk] >= i0) & (b[:, kk] < i0 + w)
     t = fine[kk]
@@ -957,7 +958,7 @@ def walled(u: F64, v: F64, z: F64, starts: I64, counts: I64, top: F64) -> npt.ND
     for r in np.flatnonzero(nb >= WALL_MIN_POINTS):  # a loop over regions, each vectorised
         sl = slice(starts[r], starts[r] + counts[r])
         m = body[sl]
-        step = max(1, int(m.sum()) // WALL_SAMPLE)
+        step = max(1, -(-int(m.sum()) // WALL_SAMPLE))  # ceil: at most WALL_SAMPLE returns
         q = np.column_stack([u[sl][m], v[sl][m]])[::step]
         zr = z[sl][m][::step]
         q = q - q.mean(axis=0)
