@@ -674,11 +674,9 @@ def test_a_raised_floor_takes_in_what_holds_it_up_but_not_a_plant_beside_it() ->
     assert np.percentile(above, 95) < 0.1, np.percentile(above, 95)
 
 
-def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Six trees 2.2 m apart (trunks seen), a low fence 11 m long beside them (boards 0.9 m
-    high between two posts) and a stray tuft of 30 returns up in the air with no stem under it
-    (the tip of a neighbour's branch); map points and the trees' stems."""
-    parts = [np.column_stack([rng.uniform(-2, 14, 60000), rng.uniform(-3, 4, 60000), rng.normal(0, 0.01, 60000)])]
+def _six_trees(rng: np.random.Generator, parts: list[np.ndarray]) -> np.ndarray:
+    """Six trees 2.2 m apart along x, each a seen trunk (0.06 m, up to 1.6 m) under a crown of
+    0.9 m round 2.6 m, appended to ``parts``; their stems."""
     trees = np.column_stack([np.arange(6) * 2.2, np.zeros(6)])
     for x, y in trees:
         a = rng.uniform(0, 2 * np.pi, 1500)
@@ -686,6 +684,15 @@ def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarra
         d = rng.normal(size=(4000, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         parts.append(np.array([x, y, 2.6]) + d * [0.9, 0.9, 1.0])
+    return trees
+
+
+def _trees_with_clutter(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Six trees 2.2 m apart (trunks seen), a low fence 11 m long beside them (boards 0.9 m
+    high between two posts) and a stray tuft of 30 returns up in the air with no stem under it
+    (the tip of a neighbour's branch); map points and the trees' stems."""
+    parts = [np.column_stack([rng.uniform(-2, 14, 60000), rng.uniform(-3, 4, 60000), rng.normal(0, 0.01, 60000)])]
+    trees = _six_trees(rng, parts)
     parts.append(np.column_stack([rng.uniform(0, 11, 3000), 2.5 + rng.uniform(-0.25, 0.25, 3000),
                                   rng.uniform(0.05, 0.9, 3000)]))
     for px in (0.0, 11.0):
@@ -707,13 +714,7 @@ def test_a_crown_piece_hanging_in_the_air_is_no_plant_but_a_bush_is(float_share:
         monkeypatch.setattr(stems, "FLOAT_SHARE", float_share)
     rng = np.random.default_rng(6)
     parts = [np.column_stack([rng.uniform(-2, 14, 60000), rng.uniform(-4, 4, 60000), rng.normal(0, 0.01, 60000)])]
-    trees = np.column_stack([np.arange(6) * 2.2, np.zeros(6)])
-    for x, y in trees:
-        a = rng.uniform(0, 2 * np.pi, 1500)
-        parts.append(np.column_stack([x + 0.06 * np.cos(a), y + 0.06 * np.sin(a), rng.uniform(0, 1.6, 1500)]))
-        d = rng.normal(size=(4000, 3))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        parts.append(np.array([x, y, 2.6]) + d * [0.9, 0.9, 1.0])
+    trees = _six_trees(rng, parts)
     d = rng.normal(size=(1200, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     parts.append(np.array([5.5, -2.4, 2.6]) + d * [0.5, 0.4, 0.6])  # the hanging piece
